@@ -1,0 +1,135 @@
+"""Pure camera geometry on numpy arrays: conventions, projection, Sim(3) alignment, pose error.
+
+Conventions used everywhere in the project:
+- ``c2w`` is a 4x4 camera-to-world matrix in the OpenCV camera frame (+x right, +y down, +z forward).
+  OpenGL / NeRF / Blender files use (+x right, +y up, +z backward): ``c2w_gl = c2w_cv @ diag(1,-1,-1,1)``.
+- ``K`` is a 3x3 pinhole matrix in COLMAP's continuous pixel frame: the top-left pixel covers
+  [0,1]x[0,1], so the centre of pixel (row i, column j) is at (j + 0.5, i + 0.5).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def c2w_gl_to_cv(c2w_gl: np.ndarray) -> np.ndarray:
+    """(...,4,4) OpenGL camera-to-world -> OpenCV camera-to-world (flip camera y and z axes)."""
+    return np.asarray(c2w_gl, dtype=np.float64) @ GL_FROM_CV
+
+
+def c2w_cv_to_gl(c2w_cv: np.ndarray) -> np.ndarray:
+    return np.asarray(c2w_cv, dtype=np.float64) @ GL_FROM_CV
+
+
+def pixel_centers(height: int, width: int) -> np.ndarray:
+    """(H*W, 2) float64 (u, v) of pixel centres, row-major: pixel (i, j) -> (j + 0.5, i + 0.5)."""
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    return np.stack([u.ravel() + 0.5, v.ravel() + 0.5], axis=-1)
+
+
+def pixels_to_rays(uv: np.ndarray, K: np.ndarray, c2w: np.ndarray):
+    """Rays through continuous pixel coordinates.
+
+    uv: (N,2) pixel coordinates; K: (3,3); c2w: (4,4) OpenCV.
+    Returns origins (N,3) and unit directions (N,3) in the world frame.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    x = (uv[:, 0] - K[0, 2] - K[0, 1] * (uv[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
+    y = (uv[:, 1] - K[1, 2]) / K[1, 1]
+    d_cam = np.stack([x, y, np.ones_like(x)], axis=-1)
+    d_world = d_cam @ c2w[:3, :3].T
+    d_world /= np.linalg.norm(d_world, axis=-1, keepdims=True)
+    origins = np.broadcast_to(c2w[:3, 3], d_world.shape).copy()
+    return origins, d_world
+
+
+def project(points: np.ndarray, K: np.ndarray, c2w: np.ndarray):
+    """(N,3) world points -> (N,2) pixel coordinates and (N,) camera-z depths."""
+    w2c = np.linalg.inv(c2w)
+    p_cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = p_cam[:, 2]
+    uv_h = p_cam @ np.asarray(K, dtype=np.float64).T
+    return uv_h[:, :2] / uv_h[:, 2:3], z
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """OpenCV c2w for a camera at ``eye`` looking at ``target`` with world ``up`` pointing image-up."""
+    eye = np.asarray(eye, dtype=np.float64)
+    forward = np.asarray(target, dtype=np.float64) - eye
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, np.asarray(up, dtype=np.float64))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, down, forward, eye
+    return c2w
+
+
+def umeyama_sim3(src: np.ndarray, dst: np.ndarray):
+    """Least-squares similarity with dst ≈ s * R @ src + t (Umeyama 1991).
+
+    src, dst: (N,3) with N >= 3 non-collinear points. Returns (s, R (3,3), t (3,)).
+    Computed about the centroids so that far-from-origin inputs keep their precision.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var_s = (xs ** 2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var_s)
+    t = mu_d - s * R @ mu_s
+    return s, R, t
+
+
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """(...,3,3) rotation -> (...) angle in degrees, stable near 0 and 180."""
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    cos = np.clip((tr - 1.0) / 2.0, -1.0, 1.0)
+    # arccos loses precision near 0: use atan2 of |skew part| and cos
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                     R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    sin = np.linalg.norm(skew, axis=-1) / 2.0
+    return np.degrees(np.arctan2(sin, cos))
+
+
+def pose_errors(c2w_est: np.ndarray, c2w_true: np.ndarray) -> dict:
+    """Align estimated cameras to the truth with Sim(3) on their centres, then compare.
+
+    c2w_est, c2w_true: (N,4,4) OpenCV camera-to-world for the same N images, N >= 3.
+    Returns rotation errors (deg) and centre errors both absolute (truth units) and relative to the
+    truth's scene extent (the diagonal of the camera centres' bounding box).
+    """
+    c2w_est = np.asarray(c2w_est, dtype=np.float64)
+    c2w_true = np.asarray(c2w_true, dtype=np.float64)
+    s, R, t = umeyama_sim3(c2w_est[:, :3, 3], c2w_true[:, :3, 3])
+    centres = s * c2w_est[:, :3, 3] @ R.T + t
+    rot_aligned = R @ c2w_est[:, :3, :3]
+    rot_err = rotation_angle_deg(np.swapaxes(c2w_true[:, :3, :3], -1, -2) @ rot_aligned)
+    centre_err = np.linalg.norm(centres - c2w_true[:, :3, 3], axis=-1)
+    true_c = c2w_true[:, :3, 3]
+    extent = float(np.linalg.norm(true_c.max(0) - true_c.min(0)))
+    return {
+        "rotation_error_deg_median": float(np.median(rot_err)),
+        "rotation_error_deg_max": float(rot_err.max()),
+        "center_error_median": float(np.median(centre_err)),
+        "center_error_max": float(centre_err.max()),
+        "center_error_rel_median": float(np.median(centre_err) / extent) if extent > 0 else float("nan"),
+        "center_error_rel_max": float(centre_err.max() / extent) if extent > 0 else float("nan"),
+        "scene_extent": extent,
+        "sim3_scale": s,
+        "images_compared": int(len(c2w_est)),
+    }
+
+
+def robust_bounds(points: np.ndarray, percentile: float):
+    """Per-axis [p, 100-p] percentile box of (N,3) points -> (lo (3,), hi (3,))."""
+    lo = np.percentile(points, percentile, axis=0)
+    hi = np.percentile(points, 100.0 - percentile, axis=0)
+    return lo, hi
