@@ -35,8 +35,13 @@ class SfmConfig:
     """Neighbours matched per image in sequential matching."""
     mapper: str = "incremental"
     """'incremental' (COLMAP's default) or 'global' (COLMAP's global mapper, GLOMAP)."""
-    refine_principal_point: bool = True
-    """Refine the principal point in bundle adjustment (measured: 0.46 -> 0.27 deg on fountain-P11)."""
+    refine_principal_point: str = "auto"
+    """'auto': map with the principal point fixed, then refine it in a final bundle adjustment when
+    the field of view is at least ``pp_refine_min_fov_deg`` (measured here: fountain-P11 0.47 -> 0.36 deg,
+    Herz-Jesus 0.59 -> 0.21 deg; the narrow 24 deg temple gets worse, 0.76 -> 3.4 deg, as the principal
+    point and the rotation trade off). 'always' or 'never' force it."""
+    pp_refine_min_fov_deg: float = 40.0
+    """Narrowest horizontal field of view at which 'auto' refines the principal point."""
     min_num_matches: int = 15
     """Fewest verified matches for an image pair to count."""
     min_registered_fraction: float = 0.5

@@ -131,6 +131,7 @@ def ingest_photo(src: Path, max_side: int) -> dict:
         except Exception as e:  # PIL raises many types for broken files
             raise ValueError(f"not a readable image ({type(e).__name__}: {e})") from None
     decoded_size = im.size
+    fmt, mode0 = im.format, im.mode
     im = ImageOps.exif_transpose(im)
     rgb, alpha = _to_rgb8(im)
     h, w = rgb.shape[:2]
@@ -148,7 +149,9 @@ def ingest_photo(src: Path, max_side: int) -> dict:
     rotated = exif.get("orientation", 1) in (5, 6, 7, 8)
     orig_upright_w = orig_size[1] if rotated else orig_size[0]
     total_scale = rgb.shape[1] / orig_upright_w
-    return {"rgb": rgb, "alpha": alpha, "scale": total_scale, "orig_size": list(orig_size),
+    passthrough = fmt in ("JPEG", "PNG") and mode0 == "RGB" and src.suffix.lower() in (".jpg", ".jpeg", ".png") \
+        and exif.get("orientation", 1) == 1 and total_scale == 1.0
+    return {"rgb": rgb, "alpha": alpha, "scale": total_scale, "passthrough": passthrough, "orig_size": list(orig_size),
             "decoded_size": list(decoded_size), "exif": exif}
 
 
@@ -186,12 +189,16 @@ def ingest(ctx: StageContext) -> tuple[list[dict], list[dict]]:
         seen[digest] = src.name
         name = _stored_name(src)
         rgb = d["rgb"]
-        bgr = np.ascontiguousarray(rgb[..., ::-1])
-        params = [cv2.IMWRITE_JPEG_QUALITY, 95] if name.lower().endswith((".jpg", ".jpeg")) else []
-        ok, buf = cv2.imencode(Path(name).suffix, bgr, params)
-        if not ok:
-            raise StageError(f"could not encode {src.name} for SfM")
-        (img_out / name).write_bytes(buf.tobytes())
+        if d["passthrough"]:
+            # already upright 8-bit RGB at full size: keep the photographer's bytes (no re-encoding loss)
+            shutil.copyfile(src, img_out / name)
+        else:
+            bgr = np.ascontiguousarray(rgb[..., ::-1])
+            params = [cv2.IMWRITE_JPEG_QUALITY, 95] if name.lower().endswith((".jpg", ".jpeg")) else []
+            ok, buf = cv2.imencode(Path(name).suffix, bgr, params)
+            if not ok:
+                raise StageError(f"could not encode {src.name} for SfM")
+            (img_out / name).write_bytes(buf.tobytes())
         mask = None
         if d["alpha"] is not None:
             mask = d["alpha"]
@@ -287,7 +294,10 @@ def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
     if cfg.mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
         opts.min_num_matches = cfg.min_num_matches
-        opts.ba_refine_principal_point = cfg.refine_principal_point
+        if cfg.refine_principal_point not in ("auto", "always", "never"):
+            raise StageError(f"sfm.refine_principal_point is '{cfg.refine_principal_point}'; "
+                             "use 'auto', 'always' or 'never'")
+        opts.ba_refine_principal_point = cfg.refine_principal_point == "always"
         opts.random_seed = cfg.seed
         opts.num_threads = cfg.num_threads
         opts.multiple_models = True
@@ -300,6 +310,27 @@ def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
         opts.num_threads = cfg.num_threads
         return pycolmap.global_mapping(str(db_path), str(image_dir), str(sparse_dir), opts)
     raise StageError(f"sfm.mapper is '{cfg.mapper}'; use 'incremental' or 'global'")
+
+
+def _refine_principal_point(rec, cfg, notes: list) -> float:
+    """Final bundle adjustment with the principal point free, where the view is wide enough."""
+    import pycolmap
+
+    if cfg.refine_principal_point != "auto":
+        return 0.0
+    fovs = [math.degrees(2 * math.atan(c.width / (2 * c.focal_length_x))) for c in rec.cameras.values()]
+    if min(fovs) < cfg.pp_refine_min_fov_deg:
+        notes.append(f"principal point kept fixed: field of view {min(fovs):.0f} deg is below "
+                     f"{cfg.pp_refine_min_fov_deg:.0f} deg, where it is poorly constrained")
+        return 0.0
+    t = time.perf_counter()
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_principal_point = True
+    opts.print_summary = False
+    opts.ceres.solver_options.num_threads = cfg.num_threads
+    pycolmap.bundle_adjustment(rec, opts)
+    notes.append(f"principal point refined in a final bundle adjustment (field of view {min(fovs):.0f} deg)")
+    return time.perf_counter() - t
 
 
 def _known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_dir: Path, sparse_dir: Path):
@@ -409,6 +440,8 @@ def run(ctx: StageContext) -> dict:
         db.close()
         timings["matching"] = time.perf_counter() - t
         median_kp = float(np.median(list(n_kp.values()))) if n_kp else 0.0
+        few = (f" The photos have few features (median {median_kp:.0f} per photo): the surfaces look "
+               "textureless." if median_kp < 500 else "")
         if n_pairs == 0:
             raise StageError(
                 f"SfM found no image pairs with enough matching features among {len(kept)} photos "
@@ -423,10 +456,11 @@ def run(ctx: StageContext) -> dict:
         if not models:
             raise StageError(
                 f"SfM could not build a model from {len(kept)} photos ({n_pairs} matched pairs, median "
-                f"{median_kp:.0f} features per photo). Try: more overlap and baseline between photos, a "
+                f"{median_kp:.0f} features per photo).{few} Try: more overlap and baseline between photos, a "
                 "textured background, or known poses with --poses.")
         best_id = max(models, key=lambda i: models[i].num_reg_images())
         rec = models[best_id]
+        timings["principal_point_ba"] = _refine_principal_point(rec, cfg, notes)
         if models_found > 1:
             sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
             notes.append(f"{models_found} separate models found (sizes {sizes}); kept the largest. "

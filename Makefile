@@ -1,0 +1,34 @@
+# Two commands for a new user: `make reconstruct` and `make test`. Both create .venv on first use.
+PYTHON3 ?= python3
+VENV    := .venv
+PY      := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+
+PHOTOS ?=
+OUT    ?=
+PRESET ?= balanced
+POSES  ?=
+
+.PHONY: reconstruct test test-all venv clean-runs
+
+$(STAMP): requirements.txt scripts/system-deps.sh
+	bash scripts/system-deps.sh
+	test -x $(PY) || $(PYTHON3) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	$(PY) -c "import open3d, pymeshlab, pycolmap, cv2, torch; print('environment ready: torch', torch.__version__)"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+reconstruct: $(STAMP)
+	$(PY) -m pipeline reconstruct $(PHOTOS) --preset $(PRESET) $(if $(OUT),--out $(OUT)) $(if $(POSES),--poses $(POSES))
+
+test: $(STAMP)
+	$(PY) -m pytest -m "not slow"
+
+test-all: $(STAMP)
+	$(PY) -m pytest
+
+clean-runs:
+	rm -rf runs

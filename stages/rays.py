@@ -1,0 +1,274 @@
+"""Stage `rays`: undistorted pinhole views, the normalised scene frame, and one ray per pixel.
+
+Artifacts in OUT/rays/:
+  images/<name>.png   undistorted (and optionally downscaled) RGB views
+  masks/<name>.png    the same for masks, when the photos had any
+  rays_o.npy, rays_d.npy  (N,3) float32 origins and unit directions in the normalised frame
+  rgb.npy (N,3) uint8, mask.npy (N,) uint8 (255 = object, or everywhere when there are no masks)
+                      memory-mapped .npy, rays of view k at [offset_k, offset_k + W_k*H_k), row-major
+  cameras.json        per view: name, width, height, K, c2w (normalised frame, OpenCV), near_far, offset
+  scene.json          norm_from_world / world_from_norm (4x4, float64), object box (both frames),
+                      how the box and near/far were chosen
+  points.npy          sparse points in the normalised frame (for later stages and plots)
+
+The normalised frame is x_norm = scale * (x_world - centre): no rotation, so "up" stays where SfM put
+it, and every output can go back with ``world_from_norm``.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.geometry import pixel_centers, pixels_to_rays, robust_bounds
+from pipeline.runner import StageContext, StageError
+
+NAME = "rays"
+VERSION = 1
+REQUIRES = ("sfm",)
+SECTION = "rays"
+
+
+def normalisation(lo: np.ndarray, hi: np.ndarray, margin: float, radius: float):
+    """Box [lo, hi] grown by ``margin`` -> (centre, scale, norm_from_world 4x4)."""
+    centre = (lo + hi) / 2.0
+    half = (hi - lo) / 2.0 * (1.0 + margin)
+    half = np.maximum(half, half.max() * 1e-3)
+    scale = radius / float(half.max())
+    M = np.eye(4)
+    M[:3, :3] *= scale
+    M[:3, 3] = -scale * centre
+    return centre, scale, M, half
+
+
+def transform_c2w(M: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """Apply a similarity ``M`` (uniform scale) to a camera: rotation kept orthonormal."""
+    s = np.cbrt(np.linalg.det(M[:3, :3]))
+    out = np.eye(4)
+    out[:3, :3] = (M[:3, :3] / s) @ c2w[:3, :3]
+    out[:3, 3] = M[:3, :3] @ c2w[:3, 3] + M[:3, 3]
+    return out
+
+
+def closest_point_to_axes(c2ws: np.ndarray) -> np.ndarray:
+    """Least-squares point nearest to all optical axes (where the cameras look)."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c2w in c2ws:
+        d = c2w[:3, 2] / np.linalg.norm(c2w[:3, 2])
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ c2w[:3, 3]
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def visual_hull_box(views: list[dict], region_lo, region_hi, res: int):
+    """Bounds of the voxels inside every mask they project into (and seen by at least half the
+    views); None when nothing survives.
+
+    views: dicts with K, c2w (same frame as the region), mask (H,W) uint8.
+    """
+    axes = [np.linspace(region_lo[i], region_hi[i], res) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    keep = np.ones(len(grid), bool)
+    seen = np.zeros(len(grid), np.int32)
+    for v in views:
+        w2c = np.linalg.inv(v["c2w"])
+        p = grid @ w2c[:3, :3].T + w2c[:3, 3]
+        z = p[:, 2]
+        uv = p @ v["K"].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = uv[:, 0] / uv[:, 2]
+            vv = uv[:, 1] / uv[:, 2]
+        H, W = v["mask"].shape
+        inside = (z > 0) & (u >= 0) & (u < W) & (vv >= 0) & (vv < H)
+        m = np.zeros(len(grid), bool)
+        iu = np.clip(u[inside].astype(int), 0, W - 1)
+        iv = np.clip(vv[inside].astype(int), 0, H - 1)
+        m[inside] = v["mask"][iv, iu] > 127
+        keep &= m | ~inside
+        seen += inside
+    # a voxel that few cameras see is not constrained by the hull: only keep well-seen ones
+    keep &= seen >= max(2, len(views) // 2)
+    if not keep.any():
+        return None
+    step = (np.asarray(region_hi) - np.asarray(region_lo)) / (res - 1)
+    pts = grid[keep]
+    return pts.min(0) - step, pts.max(0) + step, int(keep.sum())
+
+
+def _undistort_maps(cam, pinhole):
+    """cv2.remap maps from the undistorted pinhole view into the distorted photo."""
+    uv = pixel_centers(pinhole.height, pinhole.width)
+    xy = pinhole.cam_from_img(uv)
+    src = cam.img_from_cam(np.concatenate([xy, np.ones((len(xy), 1))], 1), check_cheirality=False)
+    # COLMAP's continuous pixel frame has pixel centres at +0.5, cv2.remap at integers
+    src = (src - 0.5).astype(np.float32).reshape(pinhole.height, pinhole.width, 2)
+    return src[..., 0], src[..., 1]
+
+
+def _read(path: Path, flags):
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(path.read_bytes(), np.uint8), flags)
+    if img is None:
+        raise StageError(f"cannot read {path}; rerun with --force sfm")
+    return img
+
+
+def run(ctx: StageContext) -> dict:
+    import cv2
+    import pycolmap
+    from tqdm import tqdm
+
+    cfg = ctx.config
+    sfm = ctx.inputs["sfm"]
+    rec = pycolmap.Reconstruction(str(sfm / "sparse" / "0"))
+    image_ids = sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name)
+    if not image_ids:
+        raise StageError("the SfM model has no registered images; rerun sfm")
+    uopts = pycolmap.UndistortCameraOptions()
+    out_img = ctx.out_dir / "images"
+    out_img.mkdir()
+    has_masks = (sfm / "masks").is_dir()
+    if has_masks:
+        (ctx.out_dir / "masks").mkdir()
+
+    # 1. undistort every view (world frame, float64 cameras)
+    views = []
+    pinholes = {}
+    for iid in tqdm(image_ids, desc="[rays] undistorting", unit="view", leave=False):
+        image = rec.image(iid)
+        cam = rec.camera(image.camera_id)
+        if image.camera_id not in pinholes:
+            if cam.model_name in ("PINHOLE", "SIMPLE_PINHOLE"):
+                pinholes[image.camera_id] = (cam, None)
+            else:
+                pin = pycolmap.undistort_camera(uopts, cam)
+                pinholes[image.camera_id] = (pin, _undistort_maps(cam, pin))
+        pin, maps = pinholes[image.camera_id]
+        rgb = _read(sfm / "images" / image.name, cv2.IMREAD_COLOR)
+        mask = None
+        mpath = sfm / "masks" / (image.name + ".png")
+        if has_masks and mpath.exists():
+            mask = _read(mpath, cv2.IMREAD_GRAYSCALE)
+        if maps is not None:
+            rgb = cv2.remap(rgb, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            if mask is not None:
+                mask = cv2.remap(mask, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        K = np.asarray(pin.calibration_matrix(), dtype=np.float64)
+        if cfg.downscale > 1:
+            W, H = pin.width // cfg.downscale, pin.height // cfg.downscale
+            sx, sy = W / pin.width, H / pin.height
+            rgb = cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)
+            if mask is not None:
+                mask = cv2.resize(mask, (W, H), interpolation=cv2.INTER_AREA)
+            K = np.diag([sx, sy, 1.0]) @ K  # exact in the +0.5 pixel frame
+        w2c = np.eye(4)
+        w2c[:3, :4] = image.cam_from_world().matrix()
+        pids = [p.point3D_id for p in image.points2D if p.has_point3D()]
+        views.append({"name": image.name, "K": K, "c2w": np.linalg.inv(w2c), "rgb": rgb, "mask": mask,
+                      "point_ids": pids})
+
+    # 2. scene frame from the sparse points (or the cameras when there are none)
+    pts_all = {pid: p for pid, p in rec.points3D.items()}
+    good = np.array([p.xyz for p in pts_all.values() if p.track.length() >= cfg.min_track_length])
+    c2ws = np.stack([v["c2w"] for v in views])
+    notes = []
+    if len(good) >= 20:
+        lo, hi = robust_bounds(good, cfg.bounds_percentile)
+        box_source = "sparse points"
+    else:
+        centre = closest_point_to_axes(c2ws)
+        r = 0.5 * float(np.median(np.linalg.norm(c2ws[:, :3, 3] - centre, axis=1)))
+        lo, hi = centre - r, centre + r
+        box_source = "cameras (too few sparse points)"
+        notes.append(f"only {len(good)} sparse points: object box guessed from where the cameras look")
+    if has_masks and all(v["mask"] is not None for v in views):
+        c = (lo + hi) / 2
+        half = (hi - lo).max() * 0.75
+        hull = visual_hull_box(views, c - half, c + half, cfg.visual_hull_resolution)
+        if hull is not None:
+            lo, hi, n_vox = hull
+            box_source = f"visual hull of the masks ({n_vox} voxels)"
+        else:
+            notes.append("masks' visual hull is empty (masks and cameras disagree); box from sparse points")
+    centre, scale, norm_from_world, half = normalisation(lo, hi, cfg.box_margin, cfg.scene_radius)
+    world_from_norm = np.linalg.inv(norm_from_world)
+    aabb_norm = np.stack([-half * scale, half * scale])
+
+    # 3. near/far per view, in normalised units (ray distance along the optical axis)
+    corners = np.array([[x, y, z] for x in aabb_norm[:, 0] for y in aabb_norm[:, 1] for z in aabb_norm[:, 2]])
+    total = 0
+    cams = []
+    for v in views:
+        v["c2w_norm"] = transform_c2w(norm_from_world, v["c2w"])
+        w2c = np.linalg.inv(v["c2w_norm"])
+        zc = corners @ w2c[:3, :3].T + w2c[:3, 3]
+        box_near = max(float(zc[:, 2].min()), 1e-3)
+        box_far = max(float(zc[:, 2].max()), box_near * 1.01)
+        source = "object box"
+        near, far = box_near, box_far
+        if not has_masks and v["point_ids"]:
+            p = np.array([pts_all[i].xyz for i in v["point_ids"]]) * scale - scale * centre
+            z = (p @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
+            z = z[z > 0]
+            if len(z) >= 10:
+                near = float(np.percentile(z, cfg.near_far_percentile)) * (1 - cfg.near_far_margin)
+                far = float(np.percentile(z, 100 - cfg.near_far_percentile)) * (1 + cfg.near_far_margin)
+                near = max(near, 1e-3)
+                source = "sparse points"
+        H, W = v["rgb"].shape[:2]
+        cams.append({"name": v["name"], "width": W, "height": H, "K": v["K"].tolist(),
+                     "c2w": v["c2w_norm"].tolist(), "c2w_world": v["c2w"].tolist(),
+                     "near_far": [near, far], "near_far_source": source, "offset": total,
+                     "has_mask": v["mask"] is not None})
+        total += W * H
+
+    # 4. the ray bundle, written view by view into memory-mapped arrays
+    from numpy.lib.format import open_memmap
+
+    rays_o = open_memmap(ctx.out_dir / "rays_o.npy", "w+", np.float32, (total, 3))
+    rays_d = open_memmap(ctx.out_dir / "rays_d.npy", "w+", np.float32, (total, 3))
+    rgb_all = open_memmap(ctx.out_dir / "rgb.npy", "w+", np.uint8, (total, 3))
+    mask_all = open_memmap(ctx.out_dir / "mask.npy", "w+", np.uint8, (total,))
+    for v, c in tqdm(list(zip(views, cams)), desc="[rays] writing rays", unit="view", leave=False):
+        H, W = v["rgb"].shape[:2]
+        o, d = pixels_to_rays(pixel_centers(H, W), v["K"], v["c2w_norm"])
+        sl = slice(c["offset"], c["offset"] + W * H)
+        rays_o[sl] = o
+        rays_d[sl] = d
+        rgb_all[sl] = v["rgb"][..., ::-1].reshape(-1, 3)
+        mask_all[sl] = 255 if v["mask"] is None else v["mask"].reshape(-1)
+        cv2.imwrite(str(out_img / (v["name"] + ".png")), v["rgb"])
+        if v["mask"] is not None:
+            cv2.imwrite(str(ctx.out_dir / "masks" / (v["name"] + ".png")), v["mask"])
+    for a in (rays_o, rays_d, rgb_all, mask_all):
+        a.flush()
+    del rays_o, rays_d, rgb_all, mask_all
+
+    pts_norm = (np.array([p.xyz for p in pts_all.values()]).reshape(-1, 3) - centre) * scale
+    np.save(ctx.out_dir / "points.npy", pts_norm.astype(np.float32))
+    scene = {
+        "norm_from_world": norm_from_world.tolist(), "world_from_norm": world_from_norm.tolist(),
+        "scale": scale, "centre_world": centre.tolist(),
+        "aabb_norm": aabb_norm.tolist(), "aabb_world": [lo.tolist(), hi.tolist()],
+        "box_source": box_source, "has_masks": bool(has_masks), "rays": int(total), "views": len(cams),
+        "notes": notes,
+    }
+    (ctx.out_dir / "scene.json").write_text(json.dumps(scene, indent=2))
+    (ctx.out_dir / "cameras.json").write_text(json.dumps(cams, indent=1))
+    nf = np.array([c["near_far"] for c in cams])
+    for n in notes:
+        ctx.log(f"[rays] note: {n}")
+    return {
+        "views": len(cams), "rays": int(total),
+        "bundle_mb": round(total * (12 + 12 + 3 + 1) / 2**20, 1),
+        "box_source": box_source, "scale": scale,
+        "aabb_world": [lo.tolist(), hi.tolist()],
+        "near_range": [float(nf[:, 0].min()), float(nf[:, 0].max())],
+        "far_range": [float(nf[:, 1].min()), float(nf[:, 1].max())],
+        "has_masks": bool(has_masks), "notes": notes,
+    }

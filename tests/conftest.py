@@ -1,0 +1,67 @@
+"""Shared fixtures: small synthetic scenes rendered once per test session, real data when present."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pipeline.datasets import SHARED_DATA  # noqa: E402
+from pipeline.synth import SynthOptions, render_scene  # noqa: E402
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: longer cases, run by `make test-all` only")
+
+
+def small_options(**kw) -> SynthOptions:
+    base = dict(views=16, width=320, height=240, supersample=2)
+    base.update(kw)
+    return SynthOptions(**base)
+
+
+@pytest.fixture(scope="session")
+def turntable(tmp_path_factory) -> Path:
+    return render_scene("turntable", tmp_path_factory.mktemp("turntable"), small_options(), progress=False)
+
+
+@pytest.fixture(scope="session")
+def textureless(tmp_path_factory) -> Path:
+    return render_scene("textureless", tmp_path_factory.mktemp("textureless"), small_options(views=10),
+                        progress=False)
+
+
+@pytest.fixture(scope="session")
+def turntable_run(turntable, tmp_path_factory):
+    """The tiny pipeline run through `rays` on the turntable scene (shared, read-only for tests)."""
+    from pipeline.config import load_config
+    from pipeline.runner import RunInputs, reconstruct
+
+    ws = tmp_path_factory.mktemp("ws_turntable")
+    run = RunInputs(image_dir=turntable / "images", mask_dir=turntable / "masks",
+                    truth=turntable / "transforms.json")
+    report = reconstruct(run, ws, load_config("tiny"), until="rays", log=lambda s: None)
+    return ws, report
+
+
+def shared_set(name: str) -> Path:
+    path = SHARED_DATA / name
+    if not path.is_dir():
+        pytest.skip(f"real data set {name} not found at {path} (../shared/data is absent on this machine)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def turntable_posed_run(turntable, tmp_path_factory):
+    """The tiny run through `rays` with the true (metric) cameras given as --poses."""
+    from pipeline.config import load_config
+    from pipeline.runner import RunInputs, reconstruct
+
+    ws = tmp_path_factory.mktemp("ws_turntable_posed")
+    run = RunInputs(image_dir=turntable / "images", mask_dir=turntable / "masks",
+                    poses=turntable / "transforms.json")
+    report = reconstruct(run, ws, load_config("tiny"), until="rays", log=lambda s: None)
+    return ws, report

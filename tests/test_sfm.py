@@ -1,0 +1,85 @@
+"""SfM accuracy against known truth: synthetic scenes and the real shared sets."""
+import subprocess
+import sys
+
+import numpy as np
+import pycolmap
+import pytest
+
+from pipeline.cameras import frames_from_reconstruction, load_transforms_json
+from pipeline.config import load_config
+from pipeline.datasets import load_middlebury, load_strecha
+from pipeline.evaluate import compare_frames
+from pipeline.runner import RunInputs, StageError, reconstruct
+
+from conftest import ROOT, shared_set
+
+
+def test_turntable_all_registered_and_accurate(turntable_run):
+    ws, report = turntable_run
+    sfm = report["sfm"]
+    assert sfm["images_registered"] == sfm["images_total"] == 16
+    assert sfm["unregistered"] == []
+    assert 0 < sfm["reprojection_error_px"] < 1.0
+    pe = sfm["pose_error"]
+    assert pe["images_compared"] == 16
+    assert pe["rotation_error_deg_median"] < 0.5
+    assert pe["center_error_rel_median"] < 0.01 and pe["center_error_rel_max"] < 0.01
+    # the model opens as a COLMAP model beside its images, as the GUI expects
+    rec = pycolmap.Reconstruction(str(ws / "sfm" / "sparse" / "0"))
+    assert rec.num_reg_images() == 16
+    assert all((ws / "sfm" / "images" / rec.image(i).name).exists() for i in rec.reg_image_ids())
+    assert len(rec.cameras) == 1  # one camera for one photo size, no EXIF
+
+
+def test_textureless_fails_with_clear_error(textureless, tmp_path):
+    with pytest.raises(StageError) as e:
+        reconstruct(RunInputs(image_dir=textureless / "images"), tmp_path / "ws", load_config("tiny"),
+                    until="sfm", log=lambda s: None)
+    msg = str(e.value)
+    assert "textureless" in msg and "Try:" in msg and "--poses" in msg
+    assert not (tmp_path / "ws" / "sfm").exists()
+
+
+def test_textureless_cli_exit_code_and_message(textureless, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "pipeline", "reconstruct", str(textureless), "--out",
+                          str(tmp_path / "ws"), "--preset", "tiny"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 2
+    assert "error: SfM" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_known_poses_are_kept_and_points_triangulated(turntable, turntable_posed_run):
+    ws, report = turntable_posed_run
+    assert report["sfm"]["pose_source"] == "given" and report["sfm"]["points"] > 500
+    rec = pycolmap.Reconstruction(str(ws / "sfm" / "sparse" / "0"))
+    est = {f.name: f for f in frames_from_reconstruction(rec)}
+    for f in load_transforms_json(turntable / "transforms.json"):
+        e = est[f.name.split("/")[-1]]
+        assert np.abs(e.c2w - f.c2w).max() < 1e-9  # poses untouched, metric frame kept
+        assert np.allclose(e.K, f.K)
+    # triangulated points sit on the object or the ground: within the scene's 0.6 m square
+    pts = np.array([p.xyz for p in rec.points3D.values()])
+    assert np.percentile(np.abs(pts[:, :2]), 99) < 0.31 and np.percentile(pts[:, 2], [1, 99]).tolist()[0] > -0.01
+
+
+REAL_SETS = [
+    # name, loader, image folder, median rotation error bound (deg) -- measured 0.32 / 0.19 / 0.76
+    ("strecha_fountain-P11_x4", load_strecha, "images", 0.4),
+    ("strecha_Herz-Jesus-P8_x4", load_strecha, "images", 0.3),
+    ("middlebury_templeRing_subset", load_middlebury, ".", 1.0),
+]
+
+
+@pytest.mark.parametrize("name,loader,images,max_rot", REAL_SETS, ids=[r[0] for r in REAL_SETS])
+def test_real_sets_register_all_and_match_truth(name, loader, images, max_rot, tmp_path):
+    folder = shared_set(name)
+    truth = loader(folder)
+    report = reconstruct(RunInputs(image_dir=folder / images), tmp_path / "ws", load_config("balanced"),
+                         until="sfm", log=lambda s: None)
+    assert report["sfm"]["images_registered"] == len(truth)
+    rec = pycolmap.Reconstruction(str(tmp_path / "ws" / "sfm" / "sparse" / "0"))
+    e = compare_frames(frames_from_reconstruction(rec), truth)
+    assert e["images_compared"] == len(truth)
+    assert e["rotation_error_deg_median"] < max_rot
+    assert e["center_error_rel_median"] < 0.003
