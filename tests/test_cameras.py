@@ -1,0 +1,84 @@
+"""transforms.json in and out, and the shared sets' loaders."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.cameras import Frame, PosesError, load_transforms_json, write_transforms_json
+from pipeline.datasets import load_middlebury, load_strecha
+from pipeline.geometry import look_at, project
+
+from conftest import shared_set
+
+
+def test_round_trip_and_blender_camera_angle(tmp_path):
+    K = np.array([[300.0, 0, 161.0], [0, 301.0, 119.5], [0, 0, 1]])
+    frames = [Frame(f"{i}.png", K, 320, 240, look_at([math.cos(i), math.sin(i), 0.5], [0, 0, 0])) for i in range(3)]
+    write_transforms_json(tmp_path / "t.json", frames)
+    back = load_transforms_json(tmp_path / "t.json")
+    for a, b in zip(frames, back):
+        assert np.allclose(a.c2w, b.c2w) and np.allclose(a.K, b.K) and b.name == a.name  # not on disk: matched by file name
+    # Blender style: shared camera_angle_x, no w/h (read from the image), OpenGL axes, no extension
+    from PIL import Image
+
+    (tmp_path / "train").mkdir()
+    Image.new("RGB", (200, 100)).save(tmp_path / "train" / "r_0.png")
+    c2w_gl = np.array([[1.0, 0, 0, 0], [0, 0, -1, -4], [0, 1, 0, 0], [0, 0, 0, 1]])
+    (tmp_path / "b.json").write_text(json.dumps({"camera_angle_x": 2 * math.atan(0.5),
+                                                 "frames": [{"file_path": "./train/r_0",
+                                                             "transform_matrix": c2w_gl.tolist()}]}))
+    (f,) = load_transforms_json(tmp_path / "b.json")
+    assert f.width == 200 and f.height == 100 and f.name == "train/r_0.png"
+    assert f.K[0, 0] == pytest.approx(200.0) and f.K[0, 2] == 100.0
+    assert np.allclose(f.c2w[:3, 2], [0, 1, 0])  # looks along world +y
+
+
+@pytest.mark.parametrize("matrix,message", [
+    ([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], None),
+    ([[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "not a rigid transform"),
+    ([[float("nan"), 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "NaN"),
+    ([[1, 0, 0], [0, 1, 0]], "must be 4x4"),
+])
+def test_bad_matrices_are_named(tmp_path, matrix, message):
+    (tmp_path / "t.json").write_text(json.dumps({"fl_x": 100, "w": 10, "h": 10,
+                                                 "frames": [{"file_path": "a.png", "transform_matrix": matrix}]}))
+    if message is None:
+        load_transforms_json(tmp_path / "t.json")
+    else:
+        with pytest.raises(PosesError, match=f"frame 0: .*{message}"):
+            load_transforms_json(tmp_path / "t.json")
+
+
+def test_frame_paths_cannot_escape_the_photo_folder(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (tmp_path / "secret.png").write_bytes(b"x")
+    (tmp_path / "t.json").write_text(json.dumps({"fl_x": 100, "w": 10, "h": 10, "frames": [
+        {"file_path": "../secret.png", "transform_matrix": np.eye(4).tolist()}]}))
+    with pytest.raises(PosesError, match="outside the photo folder"):
+        load_transforms_json(tmp_path / "t.json", photo_dir=photos)
+
+
+def test_malformed_json_names_the_file(tmp_path):
+    (tmp_path / "t.json").write_text("{frames: oops")
+    with pytest.raises(PosesError, match="t.json: cannot be read as JSON"):
+        load_transforms_json(tmp_path / "t.json")
+
+
+@pytest.mark.parametrize("name,loader", [("strecha_fountain-P11_x4", load_strecha),
+                                         ("middlebury_templeRing_subset", load_middlebury)])
+def test_shared_loaders_put_the_scene_in_front_of_every_camera(name, loader):
+    """All optical axes meet in front of every camera and that point projects inside every image."""
+    frames = loader(shared_set(name))
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for f in frames:
+        d = f.c2w[:3, 2]
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ f.c2w[:3, 3]
+    x = np.linalg.solve(A, b)
+    for f in frames:
+        uv, z = project(x[None], f.K, f.c2w)
+        assert z[0] > 0
+        assert 0 < uv[0, 0] < f.width and 0 < uv[0, 1] < f.height

@@ -1,0 +1,72 @@
+"""Photo ingest: one orientation convention (EXIF applied by us, upright pixels to COLMAP), odd formats."""
+import numpy as np
+import pytest
+from PIL import Image
+
+from pipeline.config import load_config
+from pipeline.runner import RunInputs, reconstruct
+from stages.sfm import ingest_photo
+
+# PIL transpose that produces the stored pixels for an EXIF orientation, from the upright image
+STORE = {1: None, 3: Image.Transpose.ROTATE_180, 6: Image.Transpose.ROTATE_90, 8: Image.Transpose.ROTATE_270}
+
+
+def _save_with_orientation(upright: Image.Image, path, orientation: int):
+    stored = upright if STORE[orientation] is None else upright.transpose(STORE[orientation])
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    stored.save(path, quality=97, exif=exif.tobytes())
+
+
+@pytest.mark.parametrize("orientation", [1, 3, 6, 8])
+def test_exif_orientation_gives_upright_pixels(turntable, tmp_path, orientation):
+    upright = Image.open(turntable / "images" / "0000.jpg").convert("RGB")
+    path = tmp_path / f"o{orientation}.jpg"
+    _save_with_orientation(upright, path, orientation)
+    d = ingest_photo(path, max_side=4000)
+    ref = np.asarray(upright, dtype=np.float64)
+    assert d["rgb"].shape == ref.shape
+    assert np.abs(d["rgb"].astype(np.float64) - ref).mean() < 4.0  # JPEG re-encoding only
+    assert d["exif"]["orientation"] == orientation
+
+
+def test_mixed_orientations_register_with_true_poses(turntable, tmp_path):
+    """Orientations 1/3/6/8 mixed in one folder: SfM sees upright photos and recovers the true poses."""
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for k, src in enumerate(sorted((turntable / "images").glob("*.jpg"))):
+        _save_with_orientation(Image.open(src).convert("RGB"), photos / src.name, [1, 3, 6, 8][k % 4])
+    report = reconstruct(RunInputs(image_dir=photos, truth=turntable / "transforms.json"), tmp_path / "ws",
+                         load_config("tiny"), until="sfm", log=lambda s: None)
+    assert report["sfm"]["images_registered"] == 16
+    assert len(report["sfm"]["cameras"]) == 1  # all upright 320x240: one shared camera
+    assert report["sfm"]["pose_error"]["rotation_error_deg_median"] < 0.5
+
+
+def test_formats_grey_16bit_rgba_cmyk_and_downscale(tmp_path):
+    rng = np.random.default_rng(0)
+    rgb = (rng.random((90, 120, 3)) * 255).astype(np.uint8)
+    Image.fromarray(rgb[..., 0]).save(tmp_path / "grey.png")
+    Image.fromarray((rgb[..., 0].astype(np.uint16) * 257)).save(tmp_path / "deep.png")
+    rgba = np.concatenate([rgb, np.full((90, 120, 1), 128, np.uint8)], -1)
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "alpha.png")
+    Image.fromarray(rgb).convert("CMYK").save(tmp_path / "cmyk.jpg", quality=98)
+    g = ingest_photo(tmp_path / "grey.png", 1000)
+    assert g["rgb"].shape == (90, 120, 3) and np.array_equal(g["rgb"][..., 1], rgb[..., 0])
+    d = ingest_photo(tmp_path / "deep.png", 1000)
+    assert np.abs(d["rgb"][..., 0].astype(int) - rgb[..., 0]).max() <= 1
+    a = ingest_photo(tmp_path / "alpha.png", 1000)
+    assert np.array_equal(a["rgb"], rgb) and (a["alpha"] == 128).all()
+    c = ingest_photo(tmp_path / "cmyk.jpg", 1000)
+    assert c["rgb"].shape == (90, 120, 3) and np.abs(c["rgb"].astype(int) - rgb).mean() < 12
+    s = ingest_photo(tmp_path / "alpha.png", 60)
+    assert s["rgb"].shape == (45, 60, 3) and s["scale"] == 0.5
+
+
+def test_unreadable_files_are_rejected_with_reason(tmp_path):
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    (tmp_path / "text.jpg").write_text("not a photo")
+    with pytest.raises(ValueError, match="0 bytes"):
+        ingest_photo(tmp_path / "empty.jpg", 1000)
+    with pytest.raises(ValueError, match="not a readable image"):
+        ingest_photo(tmp_path / "text.jpg", 1000)
