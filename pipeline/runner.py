@@ -123,12 +123,14 @@ def write_report(path: Path, report: dict) -> None:
 
 
 def load_stage(name: str):
+    """The stage module, or None while it is not built (absent, or a package with no ``run`` yet)."""
     try:
-        return importlib.import_module(f"stages.{name}")
+        mod = importlib.import_module(f"stages.{name}")
     except ModuleNotFoundError as e:
         if e.name in (f"stages.{name}",):
             return None
         raise
+    return mod if hasattr(mod, "run") else None
 
 
 def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (), from_stage: str | None = None,

@@ -83,3 +83,11 @@ def test_real_sets_register_all_and_match_truth(name, loader, images, max_rot, t
     assert e["images_compared"] == len(truth)
     assert e["rotation_error_deg_median"] < max_rot
     assert e["center_error_rel_median"] < 0.003
+
+
+def test_global_mapper_option(turntable, tmp_path):
+    cfg = load_config("tiny", overrides=["sfm.mapper=global"])
+    report = reconstruct(RunInputs(image_dir=turntable / "images", truth=turntable / "transforms.json"),
+                         tmp_path / "ws", cfg, until="sfm", log=lambda s: None)
+    assert report["sfm"]["mapper"] == "global" and report["sfm"]["images_registered"] == 16
+    assert report["sfm"]["pose_error"]["rotation_error_deg_median"] < 0.5
