@@ -149,8 +149,20 @@ def write_transforms_json(path: Path, frames: list[Frame], extra: dict | None = 
     Path(path).write_text(json.dumps(out, indent=2))
 
 
+# COLMAP radial models as OpenCV coefficients (SIMPLE_RADIAL's k is OpenCV's k1 with k2 = p1 = p2 = 0)
+_DISTORTION_PARAMS = {"SIMPLE_RADIAL": ("k1",), "RADIAL": ("k1", "k2"), "OPENCV": ("k1", "k2", "p1", "p2")}
+
+
+def _distortion(cam) -> dict:
+    names = _DISTORTION_PARAMS.get(cam.model_name)
+    if names is None:
+        return {}
+    extra = [float(cam.params[i]) for i in cam.extra_params_idxs()]
+    return {n: v for n, v in zip(names, extra) if v != 0.0}
+
+
 def frames_from_reconstruction(rec) -> list[Frame]:
-    """Registered images of a pycolmap.Reconstruction as Frames (pinhole part of the camera only)."""
+    """Registered images of a pycolmap.Reconstruction as Frames (radial models as OpenCV k1, k2, p1, p2)."""
     frames = []
     for image_id in sorted(rec.reg_image_ids()):
         image = rec.image(image_id)
@@ -158,8 +170,8 @@ def frames_from_reconstruction(rec) -> list[Frame]:
         w2c = np.eye(4)
         w2c[:3, :4] = image.cam_from_world().matrix()
         K = cam.calibration_matrix()
-        frames.append(Frame(name=image.name, K=np.asarray(K, dtype=np.float64),
-                            width=int(cam.width), height=int(cam.height), c2w=np.linalg.inv(w2c)))
+        frames.append(Frame(name=image.name, K=np.asarray(K, dtype=np.float64), width=int(cam.width),
+                            height=int(cam.height), c2w=np.linalg.inv(w2c), distortion=_distortion(cam)))
     return frames
 
 

@@ -273,7 +273,7 @@ def _extraction_options(cfg):
     return opts
 
 
-def _match(db_path: Path, n_images: int, cfg, log) -> str:
+def _match(db_path: Path, n_images: int, cfg) -> str:
     import pycolmap
 
     mopts = pycolmap.FeatureMatchingOptions()
@@ -348,7 +348,6 @@ def _known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_
     if missing:
         raise StageError(f"poses file {ctx.run.poses} names {len(missing)} photos that are not in "
                          f"{ctx.run.image_dir} (or were skipped): {', '.join(missing[:5])}")
-    frames = [f for f in frames]
     db = pycolmap.Database.open(str(db_path))
     cam_ids = {}
     assignments = []
@@ -376,7 +375,7 @@ def _known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_
         pycolmap.extract_features(str(db_path), str(image_dir), image_names=names,
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ropts,
                                   extraction_options=_extraction_options(ctx.config), device=pycolmap.Device.cpu)
-    matcher = _match(db_path, len(assignments), ctx.config, ctx.log)
+    matcher = _match(db_path, len(assignments), ctx.config)
     db = pycolmap.Database.open(str(db_path))
     rec = pycolmap.Reconstruction()
     for cam in db.read_all_cameras():
@@ -434,7 +433,7 @@ def run(ctx: StageContext) -> dict:
         n_kp = {im.name: db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()}
         db.close()
         t = time.perf_counter()
-        matcher = _match(db_path, len(kept), cfg, ctx.log)
+        matcher = _match(db_path, len(kept), cfg)
         db = pycolmap.Database.open(str(db_path))
         n_pairs = db.num_verified_image_pairs()
         db.close()
@@ -472,7 +471,6 @@ def run(ctx: StageContext) -> dict:
         rec.write(str(sparse_dir / "0"))
         pose_source = "sfm"
     registered = {rec.image(i).name for i in rec.reg_image_ids()}
-    names = [k["name"] for k in kept]
     unregistered = [k["source"] for k in kept if k["name"] not in registered]
     n_reg = len(registered)
     if n_reg < max(3, math.ceil(cfg.min_registered_fraction * len(kept))):

@@ -34,17 +34,26 @@ def textureless(tmp_path_factory) -> Path:
                         progress=False)
 
 
-@pytest.fixture(scope="session")
-def turntable_run(turntable, tmp_path_factory):
-    """The tiny pipeline run through `rays` on the turntable scene (shared, read-only for tests)."""
+def _run_to_rays(tmp_path_factory, name: str, **inputs):
     from pipeline.config import load_config
     from pipeline.runner import RunInputs, reconstruct
 
-    ws = tmp_path_factory.mktemp("ws_turntable")
-    run = RunInputs(image_dir=turntable / "images", mask_dir=turntable / "masks",
-                    truth=turntable / "transforms.json")
-    report = reconstruct(run, ws, load_config("tiny"), until="rays", log=lambda s: None)
-    return ws, report
+    ws = tmp_path_factory.mktemp(name)
+    return ws, reconstruct(RunInputs(**inputs), ws, load_config("tiny"), until="rays", log=lambda s: None)
+
+
+@pytest.fixture(scope="session")
+def turntable_run(turntable, tmp_path_factory):
+    """The tiny pipeline run through `rays` on the turntable scene (shared, read-only for tests)."""
+    return _run_to_rays(tmp_path_factory, "ws_turntable", image_dir=turntable / "images",
+                        mask_dir=turntable / "masks", truth=turntable / "transforms.json")
+
+
+@pytest.fixture(scope="session")
+def turntable_posed_run(turntable, tmp_path_factory):
+    """The tiny run through `rays` with the true (metric) cameras given as --poses."""
+    return _run_to_rays(tmp_path_factory, "ws_turntable_posed", image_dir=turntable / "images",
+                        mask_dir=turntable / "masks", poses=turntable / "transforms.json")
 
 
 def shared_set(name: str) -> Path:
@@ -52,16 +61,3 @@ def shared_set(name: str) -> Path:
     if not path.is_dir():
         pytest.skip(f"real data set {name} not found at {path} (../shared/data is absent on this machine)")
     return path
-
-
-@pytest.fixture(scope="session")
-def turntable_posed_run(turntable, tmp_path_factory):
-    """The tiny run through `rays` with the true (metric) cameras given as --poses."""
-    from pipeline.config import load_config
-    from pipeline.runner import RunInputs, reconstruct
-
-    ws = tmp_path_factory.mktemp("ws_turntable_posed")
-    run = RunInputs(image_dir=turntable / "images", mask_dir=turntable / "masks",
-                    poses=turntable / "transforms.json")
-    report = reconstruct(run, ws, load_config("tiny"), until="rays", log=lambda s: None)
-    return ws, report

@@ -91,3 +91,17 @@ def test_global_mapper_option(turntable, tmp_path):
                          tmp_path / "ws", cfg, until="sfm", log=lambda s: None)
     assert report["sfm"]["mapper"] == "global" and report["sfm"]["images_registered"] == 16
     assert report["sfm"]["pose_error"]["rotation_error_deg_median"] < 0.5
+
+
+def test_colmap_model_folder_as_poses(turntable, turntable_run, tmp_path):
+    model = turntable_run[0] / "sfm" / "sparse" / "0"
+    report = reconstruct(RunInputs(image_dir=turntable / "images", poses=model), tmp_path / "ws",
+                         load_config("tiny"), until="sfm", log=lambda s: None)
+    assert report["sfm"]["pose_source"] == "given" and report["sfm"]["images_registered"] == 16
+    given = {f.name: f for f in frames_from_reconstruction(pycolmap.Reconstruction(str(model)))}
+    kept = frames_from_reconstruction(pycolmap.Reconstruction(str(tmp_path / "ws" / "sfm" / "sparse" / "0")))
+    for f in kept:
+        assert np.abs(f.c2w - given[f.name].c2w).max() < 1e-9
+        assert np.allclose(f.K, given[f.name].K)
+        assert set(f.distortion) == set(given[f.name].distortion) == {"k1"}  # SIMPLE_RADIAL's k survives
+        assert f.distortion["k1"] == pytest.approx(given[f.name].distortion["k1"], abs=1e-12)
