@@ -67,26 +67,28 @@ def _image_size(path: Path) -> tuple[int, int]:
 
 
 def resolve_frame_path(file_path: str, json_dir: Path, photo_dir: Path | None) -> str:
-    """A frame's file_path as a name relative to ``photo_dir``; it may not point outside it."""
+    """A frame's file_path as a name relative to the photo folder (``photo_dir``, else the JSON's).
+
+    Leading folders that the photo folder lacks are dropped ("images/0001.jpg" matches "0001.jpg"),
+    a missing extension is looked up (Blender's "./train/r_0"). A path may not lead outside the
+    photo folder, by "..", an absolute path or a symbolic link: nothing outside it is ever read.
+    """
     p = Path(file_path)
-    candidates = []
-    base = photo_dir if photo_dir is not None else json_dir
-    for root in ([json_dir, base] if photo_dir is not None else [json_dir]):
-        full = (root / p).resolve()
-        candidates.append(full)
-        for suffix in ("", ".png", ".jpg", ".jpeg", ".JPG", ".PNG"):
-            f = full.with_name(full.name + suffix) if suffix else full
-            if f.exists():
-                try:
-                    return f.relative_to(base.resolve()).as_posix()
-                except ValueError:
-                    raise PosesError(f"frame '{file_path}' points outside the photo folder {base}; "
-                                     "poses may only name photos inside it") from None
-    # not on disk: match by file name alone
-    if ".." in p.parts or p.is_absolute():
-        raise PosesError(f"frame '{file_path}' points outside the photo folder {base}; "
+    base = Path(photo_dir if photo_dir is not None else json_dir)
+    outside = PosesError(f"frame '{file_path}' points outside the photo folder {base}; "
                          "poses may only name photos inside it")
-    return p.name
+    if p.is_absolute() or ".." in p.parts:
+        raise outside
+    parts = p.parts
+    for k in range(len(parts)):
+        rel = Path(*parts[k:]).as_posix()
+        for suffix in ("", ".png", ".jpg", ".jpeg", ".PNG", ".JPG"):
+            f = base / (rel + suffix)
+            if f.is_file():
+                if not f.resolve().is_relative_to(base.resolve()):
+                    raise outside
+                return rel + suffix
+    return p.name  # not on disk: matched by file name
 
 
 def load_transforms_json(path: Path, photo_dir: Path | None = None) -> list[Frame]:
