@@ -70,3 +70,15 @@ def test_unreadable_files_are_rejected_with_reason(tmp_path):
         ingest_photo(tmp_path / "empty.jpg", 1000)
     with pytest.raises(ValueError, match="not a readable image"):
         ingest_photo(tmp_path / "text.jpg", 1000)
+
+
+def test_huge_jpeg_is_decoded_reduced(tmp_path):
+    """A 12000x9000 photo is decoded at reduced size in the DCT domain, never at full size."""
+    big = Image.linear_gradient("L").resize((12000, 9000)).convert("RGB")
+    big.save(tmp_path / "huge.jpg", quality=80)
+    del big
+    d = ingest_photo(tmp_path / "huge.jpg", max_side=1600)
+    assert d["orig_size"] == [12000, 9000]
+    assert max(d["decoded_size"]) <= 3200  # the JPEG draft shrank it by at least 4x at decode time
+    assert d["rgb"].shape == (1200, 1600, 3)
+    assert d["scale"] == pytest.approx(1600 / 12000)
