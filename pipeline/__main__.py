@@ -35,7 +35,10 @@ def cmd_reconstruct(args) -> int:
         truth = truth or photos / "transforms.json"
     else:
         photos = Path(args.photos)
-        out = Path(args.out or Path("runs") / photos.resolve().name)
+        resolved = photos.resolve()
+        # "scan/images" is named after "scan", not after "images"
+        name = resolved.parent.name if resolved.name.lower() == "images" else resolved.name
+        out = Path(args.out or Path("runs") / name)
     image_dir, mask_dir = photo_inputs(photos)
     run = RunInputs(image_dir=image_dir, mask_dir=mask_dir, poses=Path(args.poses) if args.poses else None,
                     truth=truth)
