@@ -17,7 +17,6 @@ it, and every output can go back with ``world_from_norm``.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np

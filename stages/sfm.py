@@ -92,8 +92,6 @@ def _exif_info(im) -> dict:
 
 def _to_rgb8(im) -> tuple[np.ndarray, np.ndarray | None]:
     """Any PIL image (grey, 16-bit, RGBA, CMYK, palette) -> (H,W,3) uint8 RGB and optional alpha."""
-    from PIL import Image
-
     alpha = None
     if im.mode in ("I;16", "I;16B", "I;16L", "I"):
         a = np.asarray(im, dtype=np.float64)
