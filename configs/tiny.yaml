@@ -6,3 +6,12 @@ sfm:
 rays:
   downscale: 1
   visual_hull_resolution: 32
+nerf:
+  time_budget_s: 60
+  max_steps: 400
+  coarse_to_fine_levels: 2
+  upsample_at: [0.3]
+  sh_check_at: [0.5]
+  eval_every: 50
+  early_stop_after: 0.8
+  checkpoint_every_s: 10

@@ -75,6 +75,82 @@ class RaysConfig:
 
 
 @dataclass
+class NerfConfig:
+    model: str = "grid"
+    """'grid' (dense density + spherical-harmonics colour grids, sized by the scene) or 'vanilla'
+    (the seed's positional-encoding MLP, the benchmark baseline)."""
+    seed: int = 0
+    """Random seed for ray batches and initialisation."""
+    time_budget_s: float = 120.0
+    """Training stops when this many seconds of training have passed (evaluation not counted)."""
+    max_steps: int = 4000
+    """Training stops after this many steps (whichever limit comes first)."""
+    batch_rays: int = 4096
+    """Rays per training step (grid model)."""
+    holdout_every: int = 8
+    """Views 0, n, 2n, ... are held out for evaluation (0: none); --holdout FILE overrides."""
+    eval_every: int = 100
+    """Steps between held-out checks (on ``eval_rays`` fixed held-out rays)."""
+    eval_rays: int = 8192
+    early_stop_min_delta_db: float = 0.05
+    """A held-out check must beat the best by this much to count as improvement."""
+    early_stop_patience: int = 5
+    """Stop after this many held-out checks without improvement ..."""
+    early_stop_after: float = 0.6
+    """... once this fraction of the schedule has passed (the coarse phases are never cut short)."""
+    voxels_per_pixel: float = 1.0
+    """Grid voxel = pixel footprint at the object's distance / this (1: as fine as the photos resolve)."""
+    voxel_size: float = 0.0
+    """Fixed voxel size in normalised units (0: from the pixel footprint)."""
+    max_resolution: int = 256
+    """Most grid vertices along any axis."""
+    memory_budget_mb: float = 2048.0
+    """Grid parameters + gradients + optimiser state may not exceed this."""
+    coarse_to_fine_levels: int = 3
+    """Resolution levels, each twice the previous, ending at the chosen resolution."""
+    upsample_at: list[float] = field(default_factory=lambda: [0.15, 0.35])
+    """Progress fractions at which the next level starts (one per level after the first)."""
+    shrink_box: bool = True
+    """At each level the box shrinks to the occupied cells."""
+    sh_degree_max: int = 2
+    """Highest spherical-harmonics degree for view-dependent colour."""
+    sh_check_at: list[float] = field(default_factory=lambda: [0.4, 0.6])
+    """Progress fractions at which the residual is tested for view dependence."""
+    sh_min_share: float = 0.1
+    """Raise the SH degree when view direction explains at least this share of the residual."""
+    sh_probe_rays: int = 32768
+    alpha_init: float = 0.01
+    """Opacity of one marching step in a fresh grid."""
+    step_voxels: float = 0.5
+    """Marching step in voxels."""
+    occupancy_alpha: float = 0.001
+    """A cell whose largest one-step opacity is below this is skipped."""
+    occupancy_every: int = 16
+    """Steps between occupancy-grid updates."""
+    lr_density: float = 0.1
+    lr_colour: float = 0.1
+    lr_decay: float = 0.1
+    """Learning rates fall by this factor over the schedule."""
+    tv_density: float = 0.0
+    """Total-variation weight on the density grid (random vertex subset per step)."""
+    tv_colour: float = 0.0
+    tv_vertices: int = 65536
+    opacity_weight: float = 0.1
+    """With masks: weight of the opacity-vs-mask loss (the background is not modelled)."""
+    max_nonfinite_steps: int = 20
+    """Give up after this many skipped non-finite steps."""
+    checkpoint_every_s: float = 30.0
+    """Seconds between checkpoints (an interrupted run resumes from the last)."""
+    render_chunk: int = 8192
+    """Rays per chunk when rendering full views."""
+    vanilla_batch_rays: int = 1024
+    vanilla_coarse_samples: int = 64
+    vanilla_fine_samples: int = 128
+    vanilla_width: int = 256
+    vanilla_lr: float = 5e-4
+
+
+@dataclass
 class Config:
     seed: int = 0
     """Global random seed."""
@@ -82,12 +158,18 @@ class Config:
     """'auto' (CUDA when available, else CPU), 'cpu' or 'cuda'."""
     sfm: SfmConfig = field(default_factory=SfmConfig)
     rays: RaysConfig = field(default_factory=RaysConfig)
+    nerf: NerfConfig = field(default_factory=NerfConfig)
 
 
 def _check_type(value, tp, where: str):
     origin = typing.get_origin(tp)
     if tp is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
+    if tp is float and isinstance(value, str):
+        try:  # YAML 1.1 reads "1e-4" (no dot) as a string
+            return float(value)
+        except ValueError:
+            pass
     if tp in (int, float, str, bool):
         if not isinstance(value, tp) or (tp is int and isinstance(value, bool)):
             raise ConfigError(f"{where}: expected {tp.__name__}, got {value!r}")
