@@ -13,9 +13,13 @@ SAMPLE_SCENE = "turntable"
 
 
 def photo_inputs(photos: Path) -> tuple[Path, Path | None]:
-    """A folder of photos, or a folder holding ``images/`` (and optionally ``masks/``)."""
+    """A folder of photos, or a folder holding ``images/`` (and optionally ``masks/``); for
+    ``scan/images`` a sibling ``scan/masks`` is found too."""
     image_dir = photos / "images" if (photos / "images").is_dir() else photos
-    for cand in (photos / "masks", image_dir / "masks"):
+    cands = [photos / "masks", image_dir / "masks"]
+    if image_dir.name.lower() == "images":
+        cands.append(image_dir.parent / "masks")
+    for cand in cands:
         if cand.is_dir():
             return image_dir, cand
     return image_dir, None
@@ -41,7 +45,7 @@ def cmd_reconstruct(args) -> int:
         out = Path(args.out or Path("runs") / name)
     image_dir, mask_dir = photo_inputs(photos)
     run = RunInputs(image_dir=image_dir, mask_dir=mask_dir, poses=Path(args.poses) if args.poses else None,
-                    truth=truth)
+                    truth=truth, holdout=Path(args.holdout) if args.holdout else None)
     report = reconstruct(run, out, cfg, force=tuple(args.force or ()), from_stage=args.from_stage,
                          until=args.until)
     print(f"report: {out / 'report.json'}")
@@ -68,6 +72,7 @@ def main(argv=None) -> int:
     r.add_argument("--config", action="append", help="extra YAML file merged over the preset")
     r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one config value")
     r.add_argument("--poses", help="known cameras: transforms.json or a COLMAP model folder")
+    r.add_argument("--holdout", help="text file naming the photos held out from NeRF training, one per line")
     r.add_argument("--truth", help="ground-truth transforms.json, for error figures in the report")
     r.add_argument("--force", action="append", choices=STAGE_ORDER, help="recompute this stage (repeatable)")
     r.add_argument("--from", dest="from_stage", choices=STAGE_ORDER, help="recompute from this stage on")

@@ -37,6 +37,8 @@ class RunInputs:
     poses: Path | None = None
     truth: Path | None = None
     """Ground-truth transforms.json (synthetic scenes, benchmarks); used for evaluation only."""
+    holdout: Path | None = None
+    """Text file naming the images held out from NeRF training (one per line)."""
 
 
 @dataclass
@@ -52,6 +54,8 @@ class StageContext:
     device: str = "cpu"
     log: Callable[[str], None] = print
     workspace: Path | None = None
+    resume_dir: Path | None = None
+    """Survives an interrupted run with the same key (checkpoints); removed when the stage commits."""
 
 
 def resolve_device(name: str) -> str:
@@ -180,8 +184,13 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
                     tmp = cache.tmp_dir_for(workspace, name)
                     shutil.rmtree(tmp, ignore_errors=True)
                     tmp.mkdir(parents=True)
+                    resume = workspace / ".resume" / f"{name}-{key[:16]}"
+                    for old in (workspace / ".resume").glob(f"{name}-*"):
+                        if old != resume:
+                            shutil.rmtree(old, ignore_errors=True)
                     ctx = StageContext(name=name, config=section, inputs={r: workspace / r for r in mod.REQUIRES},
-                                       out_dir=tmp, run=run, device=device, log=log, workspace=workspace)
+                                       out_dir=tmp, run=run, device=device, log=log, workspace=workspace,
+                                       resume_dir=resume)
                     log(f"[{name}] running")
                     committed = False
                     try:
@@ -192,6 +201,7 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
                                                         "config": to_dict(section), "upstream": upstream,
                                                         "figures": figures, "seconds": seconds})
                         committed = True
+                        shutil.rmtree(resume, ignore_errors=True)
                     except BaseException as e:
                         report["status"] = "interrupted" if isinstance(e, KeyboardInterrupt) else "failed"
                         report["failed_stage"] = name
