@@ -27,3 +27,24 @@ def sfm_pose_error(sfm_dir: Path, truth: Path) -> dict:
 
     rec = pycolmap.Reconstruction(str(Path(sfm_dir) / "sparse" / "0"))
     return compare_frames(frames_from_reconstruction(rec), load_transforms_json(Path(truth)))
+
+
+def raycast_depth(vertices: np.ndarray, triangles: np.ndarray, K: np.ndarray, c2w: np.ndarray,
+                  height: int, width: int) -> np.ndarray:
+    """True ray distance (H,W) from pixel centres to a mesh (inf where the ray misses), via open3d.
+
+    c2w is OpenCV (x right, y down, z forward), in the mesh's frame; distances in the mesh's units.
+    """
+    import open3d as o3d
+
+    from .geometry import pixel_centers, pixels_to_rays
+
+    # float32 in camera-centred coordinates, so far-from-origin scenes keep their precision
+    centre = np.asarray(c2w, np.float64)[:3, 3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor((np.asarray(vertices, np.float64) - centre).astype(np.float32)),
+                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    o, d = pixels_to_rays(pixel_centers(height, width), K, c2w)
+    rays = np.concatenate([o - centre, d], 1).astype(np.float32)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return t.reshape(height, width).astype(np.float64)
