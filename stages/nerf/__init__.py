@@ -1,2 +1,128 @@
-"""Stage `nerf` (in progress): the rendering math is in ``render``; the field and training loop
-land with their issue. Until this package has a ``run``, the runner stops after `rays`."""
+"""Stage `nerf`: a radiance field trained on the `rays` bundle, evaluated on held-out views.
+
+Artifacts in OUT/nerf/:
+  model.pt          the field's tensors (a plain state dict: loads with weights_only=True)
+  model.json        what the tensors are: kind, resolution, box, SH degree, ...
+  curve.json        training curve: step, seconds, training and held-out PSNR, samples per ray
+  holdout/<name>.png  rendered | real, for every held-out view
+  split.json        training and held-out view names
+"""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from pipeline.runner import StageContext, StageError
+
+NAME = "nerf"
+VERSION = 1
+REQUIRES = ("rays",)
+SECTION = "nerf"
+
+
+def read_holdout_file(path) -> list[str]:
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise StageError(f"--holdout file {p} does not exist; give a text file with one image name per line")
+    return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+
+
+def key_extra(run) -> dict:
+    holdout = getattr(run, "holdout", None)
+    return {"holdout": read_holdout_file(holdout)} if holdout else {}
+
+
+def load_model(nerf_dir, device="cpu"):
+    """The trained field from a `nerf` stage folder, in eval mode."""
+    import torch
+
+    from .train import build_model
+
+    spec = json.loads((nerf_dir / "model.json").read_text())
+    model = build_model(spec)
+    model.load_state_dict(torch.load(nerf_dir / "model.pt", map_location=device, weights_only=True))
+    return model.to(device).eval(), spec
+
+
+def run(ctx: StageContext) -> dict:
+    import torch
+
+    from .field import GridField
+    from .train import Trainer, TrainingError, evaluate_views, holdout_split, load_views
+
+    cfg = ctx.config
+    rays_dir = ctx.inputs["rays"]
+    cams = json.loads((rays_dir / "cameras.json").read_text())
+    scene = json.loads((rays_dir / "scene.json").read_text())
+    names = [c["name"] for c in cams]
+    listed = read_holdout_file(ctx.run.holdout) if getattr(ctx.run, "holdout", None) else None
+    try:
+        train_names, held_names = holdout_split(names, cfg.holdout_every, listed)
+    except TrainingError as e:
+        raise StageError(str(e)) from None
+    has_masks = bool(scene.get("has_masks"))
+    device = torch.device(ctx.device)
+    torch.manual_seed(cfg.seed)
+    t_load = time.perf_counter()
+    train = load_views(rays_dir, cams, train_names, device, has_masks)
+    held = load_views(rays_dir, cams, held_names, device, has_masks)
+    masks = None
+    if has_masks:
+        import cv2
+
+        masks = [cv2.imread(str(rays_dir / "masks" / (n + ".png")), cv2.IMREAD_GRAYSCALE) for n in train_names]
+        if any(m is None for m in masks):
+            masks = None
+    by_name = {c["name"]: c for c in cams}
+    ctx.log(f"[nerf] {len(train_names)} training views ({len(train)} rays), {len(held_names)} held out, "
+            f"loaded in {time.perf_counter() - t_load:.1f} s, device {device}")
+    aabb = np.asarray(scene["aabb_norm"], dtype=np.float64)
+    checkpoint = ctx.resume_dir / "checkpoint.pt" if ctx.resume_dir is not None else None
+    try:
+        trainer = Trainer(cfg, train, held, [by_name[n] for n in train_names], aabb, has_masks, device, ctx.log,
+                          masks_train=masks, checkpoint=checkpoint)
+        fit = trainer.fit()
+    except TrainingError as e:
+        raise StageError(str(e)) from None
+    model = trainer.model.eval()
+    bg = trainer.background().detach()
+    t_eval = time.perf_counter()
+    rows = evaluate_views(model, held, bg, ctx.out_dir / "holdout") if held_names else []
+    eval_seconds = time.perf_counter() - t_eval
+    # a few training views too, to show over-fitting next to the held-out figure
+    probe = train_names[:: max(1, len(train_names) // 3)][:3]
+    train_rows = evaluate_views(model, load_views(rays_dir, cams, probe, device, has_masks), bg)
+
+    torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, ctx.out_dir / "model.pt")
+    spec = dict(model.spec(), background=bg.cpu().tolist(), has_masks=has_masks)
+    (ctx.out_dir / "model.json").write_text(json.dumps(spec, indent=1))
+    (ctx.out_dir / "curve.json").write_text(json.dumps(trainer.curve, indent=1))
+    (ctx.out_dir / "split.json").write_text(json.dumps({"train": train_names, "holdout": held_names}, indent=1))
+    if checkpoint is not None and checkpoint.exists():
+        checkpoint.unlink()
+    params = model.params()
+    figures = {
+        "model": cfg.model, "steps": trainer.step, "train_seconds": round(trainer.seconds, 2),
+        "stopped_by": trainer.stopped_by, "params": int(params),
+        "param_mb": round(params * 4 / 2**20, 2),
+        "samples_per_ray": round(fit["samples_per_ray"], 1),
+        "train_views": len(train_names), "holdout_views": len(held_names),
+        "holdout_psnr_db": float(np.mean([r["psnr_db"] for r in rows])) if rows else None,
+        "holdout_ssim": float(np.mean([r["ssim"] for r in rows])) if rows else None,
+        "train_psnr_db": float(np.mean([r["psnr_db"] for r in train_rows])),
+        "holdout": rows, "eval_seconds": round(eval_seconds, 2),
+        "decisions": trainer.decisions, "nonfinite_steps": trainer.events["nonfinite_steps"],
+        "device": str(device),
+    }
+    if isinstance(model, GridField):
+        figures.update({"resolution": list(model.res), "sh_degree": model.sh_degree,
+                        "occupied_fraction": round(float(model.occupancy.float().mean()), 4),
+                        "capacity": trainer.capacity, "seen_cells": trainer.seen_info})
+    if rows:
+        ctx.log(f"[nerf] held-out PSNR {figures['holdout_psnr_db']:.2f} dB, SSIM {figures['holdout_ssim']:.3f} "
+                f"({len(rows)} views); training views {figures['train_psnr_db']:.2f} dB")
+    return figures

@@ -1,0 +1,203 @@
+"""The fast field: a dense density grid and a spherical-harmonics colour grid over the object box,
+with an occupancy grid for empty-space skipping.
+
+Density is sigma = softplus(raw + shift) / voxel_size, so a raw value of a few units makes one voxel
+opaque whatever the scene's scale, and the shift makes a fresh grid nearly transparent
+(alpha = ``alpha_init`` per marching step). Colour is sigmoid(sum_k SH_k(d) c_k) per channel.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from . import render
+from .grid import trilinear
+from .sh import num_coeffs, sh_basis
+
+
+class GridField(torch.nn.Module):
+    kind = "grid"
+
+    def __init__(self, aabb: torch.Tensor, res: tuple[int, int, int], sh_degree: int = 0,
+                 alpha_init: float = 1e-2, step_voxels: float = 0.5):
+        super().__init__()
+        self.register_buffer("aabb", aabb.clone().double().float())
+        self.res = tuple(int(r) for r in res)
+        self.sh_degree = int(sh_degree)
+        self.step_voxels = float(step_voxels)
+        self.alpha_init = float(alpha_init)
+        n = math.prod(self.res)
+        self.density = torch.nn.Parameter(torch.zeros(n, 1))
+        self.colour = torch.nn.Parameter(torch.zeros(n, 3 * num_coeffs(self.sh_degree)))
+        self.register_buffer("occupancy", torch.ones([r - 1 for r in self.res], dtype=torch.bool))
+        self.touched: tuple[list, list] | None = None
+        """While training: the corner indices read from (density, colour) this step."""
+
+    # ------------------------------------------------------------------ geometry of the grid
+    @property
+    def voxel_size(self) -> float:
+        ext = (self.aabb[1] - self.aabb[0]).double()
+        return float((ext / torch.tensor(self.res, dtype=torch.float64, device=ext.device).sub(1)).max())
+
+    @property
+    def step(self) -> float:
+        """Marching step along rays (normalised units)."""
+        return self.voxel_size * self.step_voxels
+
+    @property
+    def shift(self) -> float:
+        x = -math.log(1.0 - self.alpha_init) / self.step_voxels
+        return math.log(math.expm1(x))
+
+    def to_grid(self, x: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.aabb[0], self.aabb[1]
+        scale = (torch.tensor(self.res, device=x.device, dtype=x.dtype) - 1) / (hi - lo)
+        return (x - lo) * scale
+
+    def params(self) -> int:
+        return self.density.numel() + self.colour.numel()
+
+    # ------------------------------------------------------------------ evaluation
+    def sigma(self, x: torch.Tensor) -> torch.Tensor:
+        raw = trilinear(self.density, self.res, self.to_grid(x), self.touched[0] if self.touched else None)[:, 0]
+        return F.softplus(raw + self.shift) / self.voxel_size
+
+    def rgb(self, x: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        coef = trilinear(self.colour, self.res, self.to_grid(x), self.touched[1] if self.touched else None).view(len(x), 3, num_coeffs(self.sh_degree))
+        basis = sh_basis(dirs, self.sh_degree)
+        return torch.sigmoid((coef * basis[:, None, :]).sum(-1))
+
+    # ------------------------------------------------------------------ capacity changes
+    @torch.no_grad()
+    def resample(self, aabb: torch.Tensor, res: tuple[int, int, int]) -> None:
+        """Re-grid over a new box and resolution (coarse-to-fine, shrinking to the occupied box)."""
+        res = tuple(int(r) for r in res)
+        axes = [torch.linspace(float(aabb[0, i]), float(aabb[1, i]), res[i], device=self.aabb.device)
+                for i in range(3)]
+        pts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        g = self.to_grid(pts)
+        dens, col = [], []
+        for chunk in torch.split(g, 1 << 18):
+            dens.append(trilinear(self.density, self.res, chunk))
+            col.append(trilinear(self.colour, self.res, chunk))
+        # a vertex outside the old box reads the old boundary; make it empty instead
+        outside = ((pts < self.aabb[0]) | (pts > self.aabb[1])).any(-1)
+        d = torch.cat(dens)
+        d[outside] = -20.0
+        self.aabb = aabb.to(self.aabb)
+        self.res = res
+        self.density = torch.nn.Parameter(d.contiguous())
+        self.colour = torch.nn.Parameter(torch.cat(col).contiguous())
+        self.occupancy = torch.ones([r - 1 for r in res], dtype=torch.bool, device=self.aabb.device)
+
+    @torch.no_grad()
+    def raise_sh_degree(self, degree: int) -> None:
+        k_old, k_new = num_coeffs(self.sh_degree), num_coeffs(degree)
+        c = self.colour.view(-1, 3, k_old)
+        extra = torch.zeros(c.shape[0], 3, k_new - k_old, device=c.device)
+        self.colour = torch.nn.Parameter(torch.cat([c, extra], -1).reshape(c.shape[0], -1).contiguous())
+        self.sh_degree = degree
+
+    @torch.no_grad()
+    def cell_max_alpha(self) -> torch.Tensor:
+        """Largest alpha one marching step can reach inside each cell: trilinear interpolation never
+        exceeds its 8 corners and softplus is monotone, so the max over corners is exact."""
+        raw = self.density.view(1, 1, *self.res)
+        mx = F.max_pool3d(raw, kernel_size=2, stride=1)[0, 0]
+        sigma = F.softplus(mx + self.shift) / self.voxel_size
+        return -torch.expm1(-sigma * self.step)
+
+    def cell_centres(self) -> torch.Tensor:
+        lo, hi = self.aabb[0], self.aabb[1]
+        cells = [r - 1 for r in self.res]
+        axes = [lo[i] + (torch.arange(cells[i], device=lo.device) + 0.5) * (hi[i] - lo[i]) / cells[i]
+                for i in range(3)]
+        return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+    # ------------------------------------------------------------------ serialisation
+    def spec(self) -> dict:
+        return {"kind": self.kind, "res": list(self.res), "sh_degree": self.sh_degree,
+                "aabb": self.aabb.tolist(), "alpha_init": self.alpha_init, "step_voxels": self.step_voxels}
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> "GridField":
+        return cls(torch.tensor(spec["aabb"]), tuple(spec["res"]), spec["sh_degree"], spec["alpha_init"],
+                   spec["step_voxels"])
+
+
+# ---------------------------------------------------------------------------------- marching
+
+
+def march(field: GridField, rays_o: torch.Tensor, rays_d: torch.Tensor, near: torch.Tensor,
+          far: torch.Tensor, jitter: torch.Tensor | None = None, max_samples: int = 4096):
+    """Samples at a fixed step inside the box, kept only in occupied cells.
+
+    Returns ray_ids (M,), t (M,) interval centres, and the padded layout (pos (M,) flat index into
+    (R, K), K) with each ray's samples in order, so that transmittance is an ordinary cumsum.
+    """
+    R = rays_o.shape[0]
+    dev = rays_o.device
+    t0, t1, hit = render.ray_aabb(rays_o, rays_d, field.aabb)
+    t0 = torch.maximum(t0, near)
+    t1 = torch.minimum(t1, far)
+    hit = hit & (t1 > t0)
+    step = field.step
+    if not bool(hit.any()):
+        empty = torch.zeros(0, dtype=torch.long, device=dev)
+        return empty, torch.zeros(0, device=dev), empty, 1
+    S = min(int(math.ceil(float((t1 - t0)[hit].max()) / step)) + 1, max_samples)
+    u = jitter[:, None] if jitter is not None else torch.full((R, 1), 0.5, device=dev)
+    t = t0[:, None] + (torch.arange(S, device=dev, dtype=t0.dtype)[None] + u) * step
+    valid = hit[:, None] & (t < t1[:, None])
+    ray_ids, col = valid.nonzero(as_tuple=True)
+    ts = t[ray_ids, col]
+    pts = rays_o[ray_ids] + ts[:, None] * rays_d[ray_ids]
+    cells = torch.tensor(field.occupancy.shape, device=dev)
+    lo, hi = field.aabb[0], field.aabb[1]
+    c = ((pts - lo) / (hi - lo) * cells).floor().long()
+    c = torch.minimum(c.clamp_min(0), cells - 1)
+    occ = field.occupancy[c[:, 0], c[:, 1], c[:, 2]]
+    ray_ids, ts = ray_ids[occ], ts[occ]
+    counts = torch.bincount(ray_ids, minlength=R)
+    K = max(int(counts.max()) if len(counts) else 1, 1)
+    starts = torch.cumsum(counts, 0) - counts
+    pos = ray_ids * K + (torch.arange(len(ray_ids), device=dev) - starts[ray_ids])
+    return ray_ids, ts, pos, K
+
+
+def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=None,
+                colour_weight_threshold: float = 1e-4, want_depth: bool = False):
+    """Volume-render a batch of rays through the grid field.
+
+    Colour is evaluated only where the weight exceeds ``colour_weight_threshold`` (this is where
+    early ray termination happens: behind T < 1e-4 every weight is below it).
+    """
+    R = rays_o.shape[0]
+    ray_ids, ts, pos, K = march(field, rays_o, rays_d, near, far, jitter)
+    pts = rays_o[ray_ids] + ts[:, None] * rays_d[ray_ids]
+    sigma = field.sigma(pts) if len(pts) else torch.zeros(0, device=rays_o.device)
+    sigma_pad = torch.zeros(R * K, device=rays_o.device, dtype=sigma.dtype).index_put((pos,), sigma).view(R, K)
+    delta = torch.full_like(sigma_pad, field.step)
+    weights, transmittance, _ = render.render_weights(sigma_pad, delta)
+    w = weights.reshape(-1)[pos]
+    T = transmittance.reshape(-1)[pos]
+    live = (w > colour_weight_threshold) & render.live_samples(T)
+    rgb_s = field.rgb(pts[live], rays_d[ray_ids[live]])
+    rgb = torch.zeros(R, 3, device=rays_o.device, dtype=rgb_s.dtype).index_add(
+        0, ray_ids[live], w[live, None] * rgb_s)
+    opacity = render.accumulated_opacity(weights)
+    rgb = rgb + (1.0 - opacity)[:, None] * background
+    out = {"rgb": rgb, "opacity": opacity, "samples": len(ts), "colour_samples": int(live.sum())}
+    if want_depth:
+        t_pad = torch.zeros(R * K, device=rays_o.device).index_put((pos,), ts).view(R, K)
+        # padding repeats each ray's last t so the intervals stay ordered
+        last = torch.where(pos.new_zeros(R, K).reshape(-1).index_put((pos,), torch.ones_like(pos)).view(R, K) > 0,
+                           t_pad, torch.full_like(t_pad, -math.inf)).cummax(1).values
+        t_pad = torch.where(torch.isfinite(last), last, torch.zeros_like(last))
+        half = 0.5 * field.step
+        out["depth_expected"] = render.expected_depth(weights, t_pad - half, t_pad + half)
+        out["depth_median"] = render.median_depth(sigma_pad, t_pad - half, t_pad + half, fallback=0.0)
+        out["weights"], out["t_pad"], out["pos"], out["ray_ids"], out["ts"] = weights, t_pad, pos, ray_ids, ts
+    return out

@@ -1,0 +1,598 @@
+"""Training of the radiance field: data, capacity decisions, the loop, evaluation, checkpoints.
+
+Progress is max(step / max_steps, seconds / time_budget_s): every schedule (learning-rate decay,
+coarse-to-fine, colour capacity) runs on it, so a run cut short by its time budget still goes through
+every phase, and a run limited by steps is bit-for-bit repeatable on the CPU.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field as dc_field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.metrics import psnr, ssim
+
+from . import render
+from .field import GridField, render_grid
+from .vanilla import VanillaNeRF, render_vanilla
+
+
+class TrainingError(RuntimeError):
+    pass
+
+
+# ---------------------------------------------------------------------------------- data
+
+
+@dataclass
+class Views:
+    """Rays of a set of views, in memory on the training device."""
+
+    names: list
+    origins: torch.Tensor
+    directions: torch.Tensor
+    rgb: torch.Tensor
+    """(N,3) target colour in [0,1], composited on the background where there is a mask."""
+    mask: torch.Tensor
+    """(N,) 1 on the object, 0 on the background (all 1 without masks)."""
+    near_far: torch.Tensor
+    """(N,2) per-ray near/far (from its camera)."""
+    sizes: list = dc_field(default_factory=list)
+    """(H, W) per view, rays of view k contiguous."""
+
+    def __len__(self):
+        return self.origins.shape[0]
+
+
+def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool, background: float = 1.0) -> Views:
+    o = np.load(rays_dir / "rays_o.npy", mmap_mode="r")
+    d = np.load(rays_dir / "rays_d.npy", mmap_mode="r")
+    c = np.load(rays_dir / "rgb.npy", mmap_mode="r")
+    m = np.load(rays_dir / "mask.npy", mmap_mode="r")
+    by_name = {cam["name"]: cam for cam in cams}
+    parts = {k: [] for k in ("o", "d", "c", "m", "nf")}
+    sizes = []
+    for n in names:
+        cam = by_name[n]
+        sl = slice(cam["offset"], cam["offset"] + cam["width"] * cam["height"])
+        parts["o"].append(np.asarray(o[sl]))
+        parts["d"].append(np.asarray(d[sl]))
+        parts["c"].append(np.asarray(c[sl]))
+        parts["m"].append(np.asarray(m[sl]))
+        parts["nf"].append(np.broadcast_to(np.asarray(cam["near_far"], np.float32), (sl.stop - sl.start, 2)))
+        sizes.append((cam["height"], cam["width"]))
+    cat = {k: torch.from_numpy(np.concatenate(v) if v else np.zeros((0,))) for k, v in parts.items()}
+    mask = cat["m"].float().div(255.0) if has_masks else torch.ones(len(cat["m"]))
+    rgb = cat["c"].float().div(255.0).reshape(-1, 3)
+    rgb = rgb * mask[:, None] + background * (1 - mask[:, None])
+    return Views(list(names), cat["o"].reshape(-1, 3).float().to(device), cat["d"].reshape(-1, 3).float().to(device),
+                 rgb.to(device), mask.to(device), cat["nf"].reshape(-1, 2).float().to(device), sizes)
+
+
+def holdout_split(names: list, every: int, listed: list | None = None):
+    """Training and held-out view names: the listed names, else every ``every``-th view (0, n, 2n..)."""
+    if listed:
+        wanted = set(listed)
+        missing = sorted(wanted - set(names))
+        if missing:
+            raise TrainingError(f"held-out images not among the registered views: {', '.join(missing[:5])}")
+        held = [n for n in names if n in wanted]
+    elif every and every > 0 and len(names) > 2:
+        held = names[::every]
+    else:
+        held = []
+    train = [n for n in names if n not in set(held)]
+    if len(train) < 2:
+        raise TrainingError(f"only {len(train)} training views after holding out {len(held)}; "
+                            "lower nerf.holdout_every or shorten the held-out list")
+    return train, held
+
+
+# ---------------------------------------------------------------------------------- capacity
+
+
+def pixel_footprint(cams: list, aabb: np.ndarray) -> float:
+    """Median size of one pixel at the distance of the box centre (normalised units)."""
+    centre = aabb.mean(0)
+    f = []
+    for c in cams:
+        c2w = np.asarray(c["c2w"])
+        dist = np.linalg.norm(c2w[:3, 3] - centre)
+        K = np.asarray(c["K"])
+        f.append(dist / (0.5 * (K[0, 0] + K[1, 1])))
+    return float(np.median(f))
+
+
+def choose_resolution(cfg, cams: list, aabb: np.ndarray):
+    """Grid vertices per axis from the pixel footprint, capped by ``max_resolution`` and memory."""
+    footprint = pixel_footprint(cams, aabb)
+    voxel = footprint / cfg.voxels_per_pixel
+    if cfg.voxel_size > 0:
+        voxel = cfg.voxel_size
+    extent = aabb[1] - aabb[0]
+    res = np.ceil(extent / voxel).astype(int) + 1
+    why = "pixel footprint" if cfg.voxel_size <= 0 else "nerf.voxel_size"
+    if res.max() > cfg.max_resolution:
+        res = np.ceil(res * cfg.max_resolution / res.max()).astype(int)
+        why = "nerf.max_resolution"
+    channels = 1 + 3 * (cfg.sh_degree_max + 1) ** 2
+    # parameters, gradients and two Adam moments, float32
+    bytes_needed = int(np.prod(res)) * channels * 4 * 4
+    budget = cfg.memory_budget_mb * 2**20
+    if bytes_needed > budget:
+        res = np.floor(res * (budget / bytes_needed) ** (1 / 3)).astype(int)
+        why = "nerf.memory_budget_mb"
+    res = np.maximum(res, 4)
+    return tuple(int(r) for r in res), {"pixel_footprint": footprint, "voxel_size_target": voxel,
+                                        "resolution_limited_by": why}
+
+
+class Visibility:
+    """Which cells any training camera sees, and (with masks) which fall outside a mask."""
+
+    def __init__(self, cams: list, masks: list | None, device):
+        self.views = []
+        import cv2
+
+        for i, c in enumerate(cams):
+            w2c = torch.tensor(np.linalg.inv(np.asarray(c["c2w"])), dtype=torch.float32, device=device)
+            K = torch.tensor(c["K"], dtype=torch.float32, device=device)
+            m = None
+            if masks is not None:
+                m = masks[i]
+            self.views.append((w2c, K, c["width"], c["height"], c["near_far"][0], m))
+        self._cv2 = cv2
+
+    @torch.no_grad()
+    def cells(self, field: GridField) -> tuple[torch.Tensor, dict]:
+        centres = field.cell_centres()
+        seen = torch.zeros(len(centres), dtype=torch.bool, device=centres.device)
+        carved = torch.zeros_like(seen)
+        half_diag = 0.5 * field.voxel_size * math.sqrt(3)
+        for w2c, K, W, H, near, m in self.views:
+            p = centres @ w2c[:3, :3].T + w2c[:3, 3]
+            z = p[:, 2]
+            uv = p @ K.T
+            u = uv[:, 0] / uv[:, 2].clamp_min(1e-9)
+            v = uv[:, 1] / uv[:, 2].clamp_min(1e-9)
+            inside = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            seen |= inside
+            if m is not None:
+                # a cell is empty when its whole footprint lies outside the mask: dilate by its radius
+                radius = int(math.ceil(float(K[0, 0]) * half_diag / max(near, 1e-6))) + 1
+                md = self._cv2.dilate(m, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+                mt = torch.from_numpy(md > 127).to(centres.device)
+                iu = u[inside].long().clamp(0, W - 1)
+                iv = v[inside].long().clamp(0, H - 1)
+                out = torch.zeros_like(seen)
+                out[inside] = ~mt[iv, iu]
+                carved |= out
+        keep = seen & ~carved
+        return keep.view(*[r - 1 for r in field.res]), {"cells": len(centres), "seen": int(seen.sum()),
+                                                          "outside_masks": int((seen & carved).sum())}
+
+
+@torch.no_grad()
+def view_dependence(field: GridField, views: Views, idx: torch.Tensor, background) -> dict:
+    """How much of the colour residual a per-region linear function of the view direction explains.
+
+    Rays that hit the surface are grouped by coarse region of their surface point; in each region the
+    residual is fitted by least squares on [1] and on [1, d]. The energy the direction terms add, as a
+    fraction of the whole residual, is the view-dependent share that SH degree 1 could capture.
+    """
+    o, d = views.origins[idx], views.directions[idx]
+    out = render_grid(field, o, d, views.near_far[idx, 0], views.near_far[idx, 1], background, want_depth=True)
+    ok = out["opacity"] > 0.9
+    if int(ok.sum()) < 64:
+        return {"share": 0.0, "residual_mse": 0.0, "rays": int(ok.sum())}
+    e = (views.rgb[idx] - out["rgb"])[ok].double()
+    x = (o + d * out["depth_expected"][:, None])[ok]
+    dd = d[ok].double()
+    g = field.to_grid(x).div(8).floor().long()
+    key = (g[:, 0] * 4096 + g[:, 1]) * 4096 + g[:, 2]
+    _, gid = torch.unique(key, return_inverse=True)
+    G = int(gid.max()) + 1
+    B = torch.cat([torch.ones_like(dd[:, :1]), dd], 1)  # (M,4)
+    A = torch.zeros(G, 4, 4, dtype=torch.float64, device=B.device).index_add_(0, gid, B[:, :, None] * B[:, None, :])
+    b = torch.zeros(G, 4, 3, dtype=torch.float64, device=B.device).index_add_(0, gid, B[:, :, None] * e[:, None, :])
+    n = torch.bincount(gid, minlength=G)
+    use = n >= 12
+    A = A + 1e-6 * torch.eye(4, dtype=torch.float64, device=B.device)
+    coef = torch.linalg.solve(A, b)  # (G,4,3)
+    pred_full = (B[:, :, None] * coef[gid]).sum(1)
+    mean = b[:, 0, :] / A[:, 0, 0, None]
+    pred_const = mean[gid]
+    sel = use[gid]
+    total = float((e ** 2).sum())
+    gain = float(((e - pred_const) ** 2)[sel].sum() - ((e - pred_full) ** 2)[sel].sum())
+    return {"share": gain / max(total, 1e-12), "residual_mse": float((e ** 2).mean()), "rays": int(ok.sum())}
+
+
+# ---------------------------------------------------------------------------------- rendering
+
+
+def render_rays(model, rays_o, rays_d, near, far, background, generator=None, jitter=None,
+                want_depth=False):
+    if isinstance(model, GridField):
+        return render_grid(model, rays_o, rays_d, near, far, background, jitter=jitter, want_depth=want_depth,
+                           colour_weight_threshold=1e-4 if model.training else 1e-5)
+    return render_vanilla(model, rays_o, rays_d, near, far, background, generator=generator, want_depth=want_depth)
+
+
+@torch.no_grad()
+def render_views(model, views: Views, background, chunk: int = 8192, want_depth=False):
+    """Render every view of ``views`` in chunks; returns a list of dicts of (H,W,...) CPU tensors."""
+    was = model.training
+    model.eval()
+    outs = []
+    start = 0
+    for H, W in views.sizes:
+        parts = []
+        for s in range(start, start + H * W, chunk):
+            e = min(s + chunk, start + H * W)
+            r = render_rays(model, views.origins[s:e], views.directions[s:e], views.near_far[s:e, 0],
+                            views.near_far[s:e, 1], background, want_depth=want_depth)
+            parts.append({k: v.cpu() for k, v in r.items() if torch.is_tensor(v) and v.shape[:1] == (e - s,)})
+        outs.append({k: torch.cat([p[k] for p in parts]).reshape(H, W, *parts[0][k].shape[1:]) for k in parts[0]})
+        start += H * W
+    model.train(was)
+    return outs
+
+
+# ---------------------------------------------------------------------------------- checkpoints
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, device) -> dict | None:
+    if not path.exists():
+        return None
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except Exception:  # a torn or foreign file: start over rather than trust it
+        return None
+
+
+def build_model(spec: dict):
+    return GridField.from_spec(spec) if spec["kind"] == "grid" else VanillaNeRF.from_spec(spec)
+
+
+# ---------------------------------------------------------------------------------- training
+
+
+class Trainer:
+    def __init__(self, cfg, train: Views, held: Views, cams_train: list, aabb: np.ndarray, has_masks: bool,
+                 device, log, masks_train=None, checkpoint: Path | None = None):
+        self.cfg, self.train, self.held, self.device, self.log = cfg, train, held, device, log
+        self.has_masks = has_masks
+        self.checkpoint = checkpoint
+        self.decisions: list[str] = []
+        self.curve: list[dict] = []
+        self.events: dict = {"nonfinite_steps": 0, "lr_drops": 0}
+        torch.manual_seed(cfg.seed)
+        self.gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
+        self.bg_raw = torch.zeros(3, device=device, requires_grad=not has_masks)
+        aabb_t = torch.tensor(aabb, dtype=torch.float32, device=device)
+        if cfg.model == "vanilla":
+            self.model = VanillaNeRF(aabb_t, cfg.vanilla_coarse_samples, cfg.vanilla_fine_samples,
+                                     cfg.vanilla_width).to(device)
+            self.levels = []
+            self.decide(f"vanilla NeRF: 2 x 8x{cfg.vanilla_width} MLPs, {cfg.vanilla_coarse_samples} coarse + "
+                        f"{cfg.vanilla_fine_samples} fine samples per ray")
+        else:
+            res, why = choose_resolution(cfg, cams_train, aabb)
+            self.capacity = why
+            self.final_res = res
+            n_levels = max(1, cfg.coarse_to_fine_levels)
+            self.levels = [tuple(max(4, int(round((r - 1) / 2 ** (n_levels - 1 - i))) + 1) for r in res)
+                           for i in range(n_levels)]
+            self.decide(f"grid resolution {res[0]}x{res[1]}x{res[2]} from {why['resolution_limited_by']} "
+                        f"(pixel footprint {why['pixel_footprint']:.4f}, voxel {why['voxel_size_target']:.4f} "
+                        f"normalised units); coarse-to-fine levels {[list(l) for l in self.levels]}")
+            self.model = GridField(aabb_t, self.levels[0], 0, cfg.alpha_init, cfg.step_voxels).to(device)
+            self.visibility = Visibility(cams_train, masks_train, device)
+            self.refresh_seen()
+        self.step = 0
+        self.seconds = 0.0
+        self.level = 0
+        self.sh_checks_done = 0
+        self.lr_scale = 1.0
+        self.best = (-math.inf, 0)
+        self.stopped_by = None
+        self.make_optimizer()
+        val = torch.Generator().manual_seed(cfg.seed + 1)
+        n_val = min(cfg.eval_rays, len(held)) if len(held) else 0
+        self.val_idx = torch.randperm(len(held), generator=val)[:n_val].to(device) if n_val else None
+
+    def decide(self, text: str) -> None:
+        self.decisions.append(text)
+        self.log(f"[nerf] {text}")
+
+    # -------------------------------------------------------------- capacity schedule
+    def refresh_seen(self):
+        self.seen, info = self.visibility.cells(self.model)
+        self.model.occupancy = self.seen.clone()
+        self.seen_info = info
+
+    @torch.no_grad()
+    def update_occupancy(self):
+        alpha = self.model.cell_max_alpha()
+        self.model.occupancy = self.seen & (alpha > self.cfg.occupancy_alpha)
+
+    @torch.no_grad()
+    def occupied_box(self, margin_cells: int = 2):
+        occ = self.model.occupancy
+        if not bool(occ.any()):
+            return None
+        idx = occ.nonzero()
+        lo, hi = idx.min(0).values - margin_cells, idx.max(0).values + 1 + margin_cells
+        cells = torch.tensor(occ.shape, device=idx.device)
+        lo, hi = lo.clamp_min(0), torch.minimum(hi, cells)
+        a = self.model.aabb
+        size = (a[1] - a[0]) / cells
+        return torch.stack([a[0] + lo * size, a[0] + hi * size])
+
+    def maybe_grow(self, progress: float):
+        cfg = self.cfg
+        if not isinstance(self.model, GridField):
+            return
+        while self.level + 1 < len(self.levels) and progress >= cfg.upsample_at[self.level]:
+            self.level += 1
+            old_box = self.model.aabb.clone()
+            box = self.occupied_box()
+            target = self.levels[self.level]
+            if box is not None and cfg.shrink_box:
+                # keep the voxel size of the target level over the shrunk box
+                ext0 = (old_box[1] - old_box[0])
+                frac = ((box[1] - box[0]) / ext0).clamp(max=1.0)
+                target = tuple(max(4, int(math.ceil((t - 1) * float(f))) + 1) for t, f in zip(target, frac))
+            else:
+                box = old_box
+            self.model.resample(box, target)
+            self.refresh_seen()
+            self.update_occupancy()
+            self.make_optimizer()
+            vol = float(torch.prod(box[1] - box[0]) / torch.prod(old_box[1] - old_box[0]))
+            self.decide(f"step {self.step}: grid {list(target)} over the occupied box ({100 * vol:.0f} % of the "
+                        f"previous box volume), {self.model.params() / 1e6:.2f} M parameters")
+
+    def maybe_raise_sh(self, progress: float):
+        cfg = self.cfg
+        if not isinstance(self.model, GridField) or self.sh_checks_done >= len(cfg.sh_check_at):
+            return
+        if progress < cfg.sh_check_at[self.sh_checks_done] or self.model.sh_degree >= cfg.sh_degree_max:
+            return
+        self.sh_checks_done += 1
+        idx = torch.randint(0, len(self.train), (cfg.sh_probe_rays,), generator=self.gen).to(self.device)
+        vd = view_dependence(self.model, self.train, idx, self.background())
+        raise_it = vd["share"] >= cfg.sh_min_share
+        verdict = f"raise SH degree to {self.model.sh_degree + 1}" if raise_it else f"keep SH degree {self.model.sh_degree}"
+        self.decide(f"step {self.step}: view-dependent share of the colour residual {100 * vd['share']:.1f} % "
+                    f"(threshold {100 * cfg.sh_min_share:.0f} %, residual MSE {vd['residual_mse']:.2e}): {verdict}")
+        if raise_it:
+            self.model.raise_sh_degree(self.model.sh_degree + 1)
+            self.make_optimizer()
+
+    def background(self):
+        return torch.ones(3, device=self.device) if self.has_masks else torch.sigmoid(self.bg_raw)
+
+    def make_optimizer(self):
+        cfg = self.cfg
+        self.aux_opt = None
+        if isinstance(self.model, GridField):
+            from .grid import RowAdam
+
+            self.opt = RowAdam([self.model.density, self.model.colour], [cfg.lr_density, cfg.lr_colour])
+            if self.bg_raw.requires_grad:
+                self.aux_opt = torch.optim.Adam([self.bg_raw], lr=1e-2)
+        else:
+            params = list(self.model.parameters()) + ([self.bg_raw] if self.bg_raw.requires_grad else [])
+            self.opt = torch.optim.Adam(params, lr=cfg.vanilla_lr)
+
+    def set_lr(self, progress: float):
+        scale = self.lr_scale * self.cfg.lr_decay ** min(progress, 1.0)
+        if isinstance(self.model, GridField):
+            self.opt.lrs = [b * scale for b in self.opt.base_lrs]
+        else:
+            for g in self.opt.param_groups:
+                g["lr"] = self.cfg.vanilla_lr * scale
+
+    # -------------------------------------------------------------- steps
+    def progress(self) -> float:
+        return max(self.step / max(self.cfg.max_steps, 1), self.seconds / max(self.cfg.time_budget_s, 1e-9))
+
+    def train_step(self):
+        cfg = self.cfg
+        batch = cfg.batch_rays if isinstance(self.model, GridField) else cfg.vanilla_batch_rays
+        idx = torch.randint(0, len(self.train), (batch,), generator=self.gen).to(self.device)
+        tr = self.train
+        jitter = torch.rand(batch, generator=self.gen).to(self.device)
+        self.touched = ([], [])
+        if isinstance(self.model, GridField):
+            self.model.touched = self.touched
+        out = render_rays(self.model, tr.origins[idx], tr.directions[idx], tr.near_far[idx, 0], tr.near_far[idx, 1],
+                          self.background(), generator=self.gen, jitter=jitter)
+        target = tr.rgb[idx]
+        mse = torch.mean((out["rgb"] - target) ** 2)
+        loss = mse
+        if "rgb_coarse" in out:
+            loss = loss + torch.mean((out["rgb_coarse"] - target) ** 2)
+        if self.has_masks and cfg.opacity_weight > 0:
+            loss = loss + cfg.opacity_weight * torch.mean((out["opacity"] - tr.mask[idx]) ** 2)
+        grid = isinstance(self.model, GridField)
+        if grid and (cfg.tv_density > 0 or cfg.tv_colour > 0):
+            from .grid import total_variation
+
+            m = self.model
+            ids = torch.randint(0, m.density.shape[0], (min(cfg.tv_vertices, m.density.shape[0]),),
+                                generator=self.gen).to(self.device)
+            loss = loss + cfg.tv_density * total_variation(m.density, m.res, ids)
+            if cfg.tv_colour > 0:
+                loss = loss + cfg.tv_colour * total_variation(m.colour, m.res, ids)
+            strides = torch.tensor([m.res[1] * m.res[2], m.res[2], 1], device=ids.device)
+            near = (ids[:, None] + strides[None]).clamp(max=m.density.shape[0] - 1)
+            for lst in self.touched:
+                lst.extend([ids, near])
+        self.opt.zero_grad()
+        if self.aux_opt is not None:
+            self.aux_opt.zero_grad()
+        ok = bool(torch.isfinite(loss))
+        if ok:
+            loss.backward()
+            if grid:
+                ok = self.opt.step(list(self.touched))
+            else:
+                ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.model.parameters())
+                if ok:
+                    self.opt.step()
+            if ok and self.aux_opt is not None:
+                self.aux_opt.step()
+        if grid:
+            self.model.touched = None
+        if not ok:
+            self.events["nonfinite_steps"] += 1
+            self.events["lr_drops"] += 1
+            self.lr_scale *= 0.5
+            self.opt.zero_grad()
+            self.log(f"[nerf] step {self.step}: non-finite loss or gradient; step skipped, learning rate "
+                     f"lowered to {self.lr_scale:g} x")
+            if self.events["nonfinite_steps"] > self.cfg.max_nonfinite_steps:
+                raise TrainingError(f"training diverged: {self.events['nonfinite_steps']} non-finite steps; "
+                                    "lower nerf.lr_density / nerf.lr_colour (or nerf.vanilla_lr)")
+            return None
+        if grid:
+            with torch.no_grad():  # a finite but exploding value must not become inf in the next step
+                self.model.density.clamp_(-60.0, 60.0)
+        return float(mse.detach()), out["samples"] / batch
+
+    @torch.no_grad()
+    def holdout_psnr(self) -> float | None:
+        if self.val_idx is None:
+            return None
+        self.model.eval()
+        h = self.held
+        vals = []
+        for s in range(0, len(self.val_idx), 8192):
+            i = self.val_idx[s:s + 8192]
+            r = render_rays(self.model, h.origins[i], h.directions[i], h.near_far[i, 0], h.near_far[i, 1],
+                            self.background())
+            vals.append(((r["rgb"].clamp(0, 1) - h.rgb[i]) ** 2).sum())
+        self.model.train()
+        mse = float(sum(vals)) / (len(self.val_idx) * 3)
+        return -10 * math.log10(max(mse, 1e-12))
+
+    def state(self) -> dict:
+        return {"spec": json.dumps(self.model.spec()), "model": self.model.state_dict(),
+                "opt": self.opt.state_dict(),
+                "aux_opt": self.aux_opt.state_dict() if self.aux_opt is not None else {}, "step": self.step, "seconds": self.seconds, "level": self.level,
+                "sh_checks_done": self.sh_checks_done, "lr_scale": self.lr_scale, "bg_raw": self.bg_raw.detach(),
+                "gen": self.gen.get_state(), "curve": json.dumps(self.curve), "decisions": json.dumps(self.decisions),
+                "best": list(self.best), "events": json.dumps(self.events)}
+
+    def restore(self, st: dict) -> None:
+        spec = json.loads(st["spec"])
+        self.model = build_model(spec).to(self.device)
+        self.model.load_state_dict(st["model"])
+        self.step, self.seconds, self.level = int(st["step"]), float(st["seconds"]), int(st["level"])
+        self.sh_checks_done, self.lr_scale = int(st["sh_checks_done"]), float(st["lr_scale"])
+        with torch.no_grad():
+            self.bg_raw.copy_(st["bg_raw"])
+        self.gen.set_state(st["gen"])
+        self.curve, self.decisions = json.loads(st["curve"]), json.loads(st["decisions"])
+        self.best = (float(st["best"][0]), int(st["best"][1]))
+        self.events = json.loads(st["events"])
+        if isinstance(self.model, GridField):
+            self.seen, self.seen_info = self.visibility.cells(self.model)
+        self.make_optimizer()
+        self.opt.load_state_dict(st["opt"])
+        if self.aux_opt is not None and st.get("aux_opt"):
+            self.aux_opt.load_state_dict(st["aux_opt"])
+        self.decide(f"resumed from checkpoint at step {self.step} ({self.seconds:.1f} s of training)")
+
+    def fit(self) -> dict:
+        cfg = self.cfg
+        if self.checkpoint is not None:
+            st = load_checkpoint(self.checkpoint, self.device)
+            if st is not None:
+                self.restore(st)
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.max_steps, initial=self.step, desc="[nerf] training", unit="step", leave=False)
+        last_ckpt = time.perf_counter()
+        samples = []
+        try:
+            while True:
+                p = self.progress()
+                if p >= 1.0:
+                    self.stopped_by = "time budget" if self.seconds >= cfg.time_budget_s else "step cap"
+                    break
+                t0 = time.perf_counter()
+                if isinstance(self.model, GridField):
+                    self.maybe_grow(p)
+                    self.maybe_raise_sh(p)
+                    if self.step % cfg.occupancy_every == 0:
+                        self.update_occupancy()
+                self.set_lr(p)
+                r = self.train_step()
+                self.step += 1
+                if r is not None:
+                    samples.append(r[1])
+                self.seconds += time.perf_counter() - t0
+                bar.update(1)
+                if self.step % cfg.eval_every == 0:
+                    # evaluation time is not training time
+                    hp = self.holdout_psnr()
+                    train_psnr = -10 * math.log10(max(r[0], 1e-12)) if r else None
+                    self.curve.append({"step": self.step, "seconds": round(self.seconds, 3),
+                                       "train_psnr_db": train_psnr, "holdout_psnr_db": hp,
+                                       "samples_per_ray": float(np.mean(samples[-cfg.eval_every:])) if samples else 0})
+                    bar.set_postfix(holdout_db=f"{hp:.2f}" if hp else "-", train_db=f"{train_psnr or 0:.2f}")
+                    if hp is not None:
+                        if hp > self.best[0] + cfg.early_stop_min_delta_db:
+                            self.best = (hp, self.step)
+                        elif (p >= cfg.early_stop_after and
+                              self.step - self.best[1] >= cfg.early_stop_patience * cfg.eval_every):
+                            self.stopped_by = (f"held-out PSNR stopped improving (best {self.best[0]:.2f} dB at "
+                                               f"step {self.best[1]})")
+                            break
+                if self.checkpoint is not None and time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
+                    save_checkpoint(self.checkpoint, self.state())
+                    last_ckpt = time.perf_counter()
+        except KeyboardInterrupt:
+            if self.checkpoint is not None:
+                save_checkpoint(self.checkpoint, self.state())
+                self.log(f"[nerf] interrupted at step {self.step}: checkpoint saved, a rerun resumes from it")
+            raise
+        finally:
+            bar.close()
+        self.decide(f"stopped after {self.step} steps, {self.seconds:.1f} s: {self.stopped_by}")
+        return {"samples_per_ray": float(np.mean(samples[-200:])) if samples else 0.0}
+
+
+def evaluate_views(model, views: Views, background, out_dir: Path | None = None):
+    """Full-image PSNR and SSIM on ``views``; writes rendered | real side by side when out_dir is set."""
+    import cv2
+
+    rendered = render_views(model, views, background)
+    rows, start = [], 0
+    for name, (H, W), r in zip(views.names, views.sizes, rendered):
+        real = views.rgb[start:start + H * W].cpu().reshape(H, W, 3)
+        start += H * W
+        pred = r["rgb"].clamp(0, 1)
+        rows.append({"name": name, "psnr_db": psnr(pred, real), "ssim": ssim(pred, real)})
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            pair = torch.cat([pred, real], 1).numpy()
+            cv2.imwrite(str(out_dir / (Path(name).stem + ".png")), (pair[..., ::-1] * 255 + 0.5).astype(np.uint8))
+    return rows
