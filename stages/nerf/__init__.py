@@ -70,6 +70,10 @@ def run(ctx: StageContext) -> dict:
     t_load = time.perf_counter()
     train = load_views(rays_dir, cams, train_names, device, has_masks)
     held = load_views(rays_dir, cams, held_names, device, has_masks)
+    eval_names = held_names
+    if cfg.eval_max_views and len(held_names) > cfg.eval_max_views:
+        pick = np.linspace(0, len(held_names) - 1, cfg.eval_max_views).round().astype(int)
+        eval_names = [held_names[i] for i in sorted(set(pick.tolist()))]
     masks = None
     if has_masks:
         import cv2
@@ -91,11 +95,13 @@ def run(ctx: StageContext) -> dict:
     model = trainer.model.eval()
     bg = trainer.background().detach()
     t_eval = time.perf_counter()
-    rows = evaluate_views(model, held, bg, ctx.out_dir / "holdout") if held_names else []
+    held_eval = held if eval_names == held_names else load_views(rays_dir, cams, eval_names, device, has_masks)
+    rows = evaluate_views(model, held_eval, bg, ctx.out_dir / "holdout", cfg.render_chunk) if held_names else []
     eval_seconds = time.perf_counter() - t_eval
     # a few training views too, to show over-fitting next to the held-out figure
     probe = train_names[:: max(1, len(train_names) // 3)][:3]
-    train_rows = evaluate_views(model, load_views(rays_dir, cams, probe, device, has_masks), bg)
+    train_rows = evaluate_views(model, load_views(rays_dir, cams, probe, device, has_masks), bg,
+                                chunk=cfg.render_chunk)
 
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, ctx.out_dir / "model.pt")
     spec = dict(model.spec(), background=bg.cpu().tolist(), has_masks=has_masks)
@@ -111,6 +117,7 @@ def run(ctx: StageContext) -> dict:
         "param_mb": round(params * 4 / 2**20, 2),
         "samples_per_ray": round(fit["samples_per_ray"], 1),
         "train_views": len(train_names), "holdout_views": len(held_names),
+        "holdout_views_evaluated": len(rows),
         "holdout_psnr_db": float(np.mean([r["psnr_db"] for r in rows])) if rows else None,
         "holdout_ssim": float(np.mean([r["ssim"] for r in rows])) if rows else None,
         "train_psnr_db": float(np.mean([r["psnr_db"] for r in train_rows])),

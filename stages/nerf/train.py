@@ -225,6 +225,9 @@ def render_rays(model, rays_o, rays_d, near, far, background, generator=None, ji
     return render_vanilla(model, rays_o, rays_d, near, far, background, generator=generator, want_depth=want_depth)
 
 
+PER_RAY = ("rgb", "opacity", "depth_expected", "depth_median")
+
+
 @torch.no_grad()
 def render_views(model, views: Views, background, chunk: int = 8192, want_depth=False):
     """Render every view of ``views`` in chunks; returns a list of dicts of (H,W,...) CPU tensors."""
@@ -238,7 +241,7 @@ def render_views(model, views: Views, background, chunk: int = 8192, want_depth=
             e = min(s + chunk, start + H * W)
             r = render_rays(model, views.origins[s:e], views.directions[s:e], views.near_far[s:e, 0],
                             views.near_far[s:e, 1], background, want_depth=want_depth)
-            parts.append({k: v.cpu() for k, v in r.items() if torch.is_tensor(v) and v.shape[:1] == (e - s,)})
+            parts.append({k: r[k].cpu() for k in PER_RAY if k in r})
         outs.append({k: torch.cat([p[k] for p in parts]).reshape(H, W, *parts[0][k].shape[1:]) for k in parts[0]})
         start += H * W
     model.train(was)
@@ -580,11 +583,11 @@ class Trainer:
         return {"samples_per_ray": float(np.mean(samples[-200:])) if samples else 0.0}
 
 
-def evaluate_views(model, views: Views, background, out_dir: Path | None = None):
+def evaluate_views(model, views: Views, background, out_dir: Path | None = None, chunk: int = 8192):
     """Full-image PSNR and SSIM on ``views``; writes rendered | real side by side when out_dir is set."""
     import cv2
 
-    rendered = render_views(model, views, background)
+    rendered = render_views(model, views, background, chunk=chunk)
     rows, start = [], 0
     for name, (H, W), r in zip(views.names, views.sizes, rendered):
         real = views.rgb[start:start + H * W].cpu().reshape(H, W, 3)

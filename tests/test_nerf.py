@@ -1,0 +1,231 @@
+"""Stage `nerf` on the small synthetic turntable: held-out quality, true depth, repeatability, faults."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.config import load_config
+from pipeline.runner import RunInputs, StageError, reconstruct
+
+
+def _inputs(turntable, **kw):
+    return RunInputs(image_dir=turntable / "images", mask_dir=turntable / "masks",
+                     poses=turntable / "transforms.json", **kw)
+
+
+@pytest.fixture(scope="module")
+def nerf_run(turntable, turntable_posed_run, tmp_path_factory):
+    """The tiny preset through `nerf` (a copy of the posed `rays` workspace, so sfm and rays are cached)."""
+    ws0, _ = turntable_posed_run
+    ws = tmp_path_factory.mktemp("ws_nerf")
+    shutil.copytree(ws0, ws, dirs_exist_ok=True)
+    logs = []
+    report = reconstruct(_inputs(turntable), ws, load_config("tiny"), until="nerf", log=logs.append)
+    return ws, report, logs
+
+
+def test_short_training_reaches_the_held_out_psnr(nerf_run):
+    ws, report, logs = nerf_run
+    assert report["stages"]["sfm"]["cached"] and report["stages"]["rays"]["cached"]
+    f = report["nerf"]
+    # measured on this machine: 25.7-26.5 dB held out (train views 31-34 dB) after 400 steps, ~40 s
+    assert f["holdout_views"] == 2 and f["train_views"] == 14
+    assert f["holdout_psnr_db"] > 23.0, f
+    assert f["holdout_ssim"] > 0.85, f
+    assert f["train_psnr_db"] > f["holdout_psnr_db"] - 1.0
+    assert f["steps"] > 50 and f["params"] > 10_000 and 0 < f["samples_per_ray"] < 200
+    assert f["nonfinite_steps"] == 0
+    # every capacity decision is in the figures and was logged
+    assert any("grid resolution" in d for d in f["decisions"])
+    assert any("grid resolution" in line for line in logs)
+    assert f["capacity"]["resolution_limited_by"] in ("pixel footprint", "max_resolution", "memory budget")
+    for name in json.loads((ws / "nerf" / "split.json").read_text())["holdout"]:
+        png = ws / "nerf" / "holdout" / f"{name.rsplit('.', 1)[0]}.png"
+        assert png.is_file(), png
+    curve = json.loads((ws / "nerf" / "curve.json").read_text())
+    assert curve and all(np.isfinite(c["holdout_psnr_db"]) for c in curve)
+    assert curve[-1]["holdout_psnr_db"] > curve[0]["holdout_psnr_db"] + 2
+
+
+def test_rendered_depth_matches_the_true_depth(nerf_run, turntable):
+    import open3d as o3d
+
+    from pipeline.evaluate import raycast_depth
+    from stages.nerf import load_model
+    from stages.nerf.train import load_views, render_views
+
+    ws, report, _ = nerf_run
+    model, spec = load_model(ws / "nerf")
+    cams = json.loads((ws / "rays" / "cameras.json").read_text())
+    scene = json.loads((ws / "rays" / "scene.json").read_text())
+    held = json.loads((ws / "nerf" / "split.json").read_text())["holdout"]
+    views = load_views(ws / "rays", cams, held, "cpu", True)
+    out = render_views(model, views, torch.tensor(spec["background"]), want_depth=True)
+    gt = o3d.io.read_triangle_mesh(str(turntable / "ground_truth.ply"))
+    M = np.asarray(scene["norm_from_world"])
+    v = np.asarray(gt.vertices) @ M[:3, :3].T + M[:3, 3]
+    diag = float(np.linalg.norm(np.subtract(*scene["aabb_norm"])))
+    by_name = {c["name"]: c for c in cams}
+    for name, r in zip(held, out):
+        c = by_name[name]
+        truth = raycast_depth(v, np.asarray(gt.triangles), np.asarray(c["K"]), np.asarray(c["c2w"]),
+                              c["height"], c["width"])
+        opacity = r["opacity"].numpy()
+        both = np.isfinite(truth) & (opacity > 0.5)
+        # the object covers the view's centre; the field must see it where the truth does
+        assert both.sum() > 0.9 * np.isfinite(truth).sum()
+        for key in ("depth_median", "depth_expected"):
+            err = np.abs(r[key].numpy()[both] - truth[both])
+            # measured: median 0.8-1.3 %, 75th percentile 1.7-2.6 % of the box diagonal; the tail is the
+            # frame's hole, which 400 steps on 14 views do not carve out fully
+            assert np.median(err) < 0.02 * diag, (name, key, np.median(err) / diag)
+            assert np.percentile(err, 75) < 0.04 * diag, (name, key, np.percentile(err, 75) / diag)
+        # and it leaves empty space empty
+        assert np.mean(opacity[~np.isfinite(truth)] < 0.5) > 0.95
+
+
+# ------------------------------------------------------------------ trainer-level behaviour
+
+
+def _small_cfg(**kw):
+    base = dataclasses.replace(load_config("tiny").nerf, max_steps=40, time_budget_s=1e6, batch_rays=1024,
+                               coarse_to_fine_levels=1, upsample_at=[], sh_check_at=[], eval_every=20,
+                               eval_rays=2048, max_resolution=48)
+    return dataclasses.replace(base, **kw)
+
+
+@pytest.fixture(scope="module")
+def views(turntable_posed_run):
+    from stages.nerf.train import holdout_split, load_views
+
+    ws, _ = turntable_posed_run
+    cams = json.loads((ws / "rays" / "cameras.json").read_text())
+    scene = json.loads((ws / "rays" / "scene.json").read_text())
+    train_n, held_n = holdout_split([c["name"] for c in cams], 8)
+    by = {c["name"]: c for c in cams}
+    return (load_views(ws / "rays", cams, train_n, "cpu", True), load_views(ws / "rays", cams, held_n, "cpu", True),
+            [by[n] for n in train_n], np.asarray(scene["aabb_norm"]))
+
+
+def _trainer(views, cfg, log=None, checkpoint=None):
+    from stages.nerf.train import Trainer
+
+    train, held, cams, aabb = views
+    return Trainer(cfg, train, held, cams, aabb, True, torch.device("cpu"), log or (lambda s: None),
+                   checkpoint=checkpoint)
+
+
+def _params(trainer):
+    return {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
+
+
+def test_fixed_seed_gives_the_same_field_on_cpu(views):
+    runs = []
+    for _ in range(2):
+        t = _trainer(views, _small_cfg(max_steps=25))
+        t.fit()
+        runs.append(_params(t))
+    assert runs[0].keys() == runs[1].keys()
+    for k in runs[0]:
+        assert torch.equal(runs[0][k], runs[1][k]), k
+    other = _trainer(views, _small_cfg(max_steps=25, seed=1))
+    other.fit()
+    assert not torch.equal(_params(other)["density"], runs[0]["density"])
+
+
+def test_interrupted_training_resumes_to_the_uninterrupted_result(views, tmp_path):
+    cfg = _small_cfg(max_steps=30)
+    ref = _trainer(views, cfg)
+    ref.fit()
+
+    ckpt = tmp_path / "checkpoint.pt"
+    t = _trainer(views, cfg, checkpoint=ckpt)
+    step_fn = t.train_step
+
+    def interrupt_at_17():
+        if t.step == 17:
+            raise KeyboardInterrupt
+        return step_fn()
+
+    t.train_step = interrupt_at_17
+    with pytest.raises(KeyboardInterrupt):
+        t.fit()
+    assert ckpt.is_file() and t.step == 17
+    # the checkpoint is a plain tensor file: it loads without unpickling code
+    assert torch.load(ckpt, weights_only=True)["step"] == 17
+
+    logs = []
+    resumed = _trainer(views, cfg, log=logs.append, checkpoint=ckpt)
+    resumed.fit()
+    assert any("resumed from checkpoint at step 17" in s for s in logs)
+    assert resumed.step == ref.step == 30
+    a, b = _params(ref), _params(resumed)
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-6), k
+
+
+def test_non_finite_rays_skip_the_step_and_lower_the_learning_rate(views):
+    train, held, cams, aabb = views
+    poisoned = dataclasses.replace(train, rgb=train.rgb.clone())
+    poisoned.rgb[::50] = float("nan")  # every batch of 1024 holds some
+    logs = []
+    t = _trainer((poisoned, held, cams, aabb), _small_cfg(max_steps=5, max_nonfinite_steps=2), log=logs.append)
+    from stages.nerf.train import TrainingError
+
+    with pytest.raises(TrainingError, match="non-finite steps; lower nerf.lr_density"):
+        t.fit()
+    assert t.events["nonfinite_steps"] == 3
+    assert any("non-finite loss or gradient; step skipped, learning rate lowered to 0.5" in s for s in logs)
+    assert all(torch.isfinite(v).all() for v in _params(t).values())
+
+
+def test_a_too_high_learning_rate_recovers_or_stops_with_a_message(views):
+    from stages.nerf.train import TrainingError
+
+    t = _trainer(views, _small_cfg(max_steps=30, lr_density=1e4, lr_colour=1e4))
+    try:
+        t.fit()
+    except TrainingError as e:
+        assert "lower nerf.lr_density" in str(e)
+    assert all(torch.isfinite(v).all() for v in _params(t).values())
+
+
+def test_holdout_file_names_the_views(turntable, turntable_posed_run, tmp_path):
+    from stages.nerf.train import TrainingError, holdout_split
+
+    names = [f"v{i:02d}.png" for i in range(10)]
+    assert holdout_split(names, 8) == (names[1:8] + names[9:], [names[0], names[8]])
+    assert holdout_split(names, 0)[1] == []
+    assert holdout_split(names, 3, ["v04.png", "v02.png"])[1] == ["v02.png", "v04.png"]
+    with pytest.raises(TrainingError, match="not among the registered views: nope.png"):
+        holdout_split(names, 8, ["nope.png"])
+    with pytest.raises(TrainingError, match="only 1 training views"):
+        holdout_split(names[:3], 8, names[:2])
+    # and through the stage: a bad --holdout file is a clear stage error before any training
+    ws = tmp_path / "ws"
+    shutil.copytree(turntable_posed_run[0], ws)
+    bad = tmp_path / "holdout.txt"
+    bad.write_text("# views to hold out\nnot_a_view.png\n")
+    with pytest.raises(StageError, match="not_a_view.png"):
+        reconstruct(_inputs(turntable, holdout=bad), ws, load_config("tiny"), until="nerf", log=lambda s: None)
+    with pytest.raises(StageError, match="does not exist"):
+        reconstruct(_inputs(turntable, holdout=tmp_path / "missing.txt"), ws, load_config("tiny"), until="nerf",
+                    log=lambda s: None)
+
+
+def test_vanilla_model_trains_on_the_same_data_path(views):
+    from stages.nerf.train import evaluate_views
+
+    cfg = _small_cfg(model="vanilla", max_steps=6, eval_every=3, eval_rays=256, vanilla_batch_rays=128,
+                     vanilla_coarse_samples=16, vanilla_fine_samples=16, vanilla_width=64)
+    t = _trainer(views, cfg)
+    t.fit()
+    assert t.step == 6 and len(t.curve) == 2
+    assert all(np.isfinite(c["holdout_psnr_db"]) for c in t.curve)
+    assert all(torch.isfinite(v).all() for v in _params(t).values())
+    assert any("vanilla NeRF" in d for d in t.decisions)
