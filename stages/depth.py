@@ -1,0 +1,153 @@
+"""Stage `depth`: volume-rendered depth, confidence, colour and normals for every training view.
+
+Artifacts in OUT/depth/:
+  <name>.npz      z_depth (H,W) float32, camera z in normalised units, 0 where there is no valid depth;
+                  ray_depth_median / ray_depth_expected (H,W) float32 ray distances; confidence (H,W)
+                  float32 accumulated opacity; rgb (H,W,3) uint8; normals (H,W,3) float16 (scene frame)
+  preview/<name>.png   colour-mapped depth | confidence, for people
+  views.json      per view: name, valid pixel fraction, why pixels were dropped
+
+Open3D's TSDF compares camera z, not distance along the ray: z = t * (d . optical axis).
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from pipeline.runner import StageContext, StageError
+
+NAME = "depth"
+VERSION = 1
+REQUIRES = ("rays", "nerf")
+SECTION = "depth"
+
+
+def ray_distance_to_z(t: np.ndarray, directions: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """Camera-z depth of points at distance ``t`` along rays ``directions`` (N,3) from a camera ``c2w``."""
+    axis = np.asarray(c2w, np.float64)[:3, 2]
+    return np.asarray(t, np.float64) * (np.asarray(directions, np.float64) @ axis)
+
+
+def valid_depth(z: np.ndarray, confidence: np.ndarray, min_opacity: float, far_z: float,
+                mask: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Pixels whose depth may be fused, and how many were dropped for which reason."""
+    finite = np.isfinite(z)
+    zf = np.where(finite, z, 0.0)
+    reasons = {
+        "not_finite": ~finite,
+        "not_positive": finite & (zf <= 0),
+        "beyond_far": finite & (zf > far_z),
+        "low_opacity": ~(confidence >= min_opacity),
+    }
+    if mask is not None:
+        reasons["outside_mask"] = ~mask
+    bad = np.zeros(z.shape, bool)
+    for r in reasons.values():
+        bad |= r
+    return ~bad, {k: int(v.sum()) for k, v in reasons.items()}
+
+
+def colourise(values: np.ndarray, valid: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    import cv2
+
+    v = values[valid]
+    lo = float(v.min()) if lo is None and v.size else (lo or 0.0)
+    hi = float(v.max()) if hi is None and v.size else (hi or 1.0)
+    scaled = np.clip((values - lo) / max(hi - lo, 1e-12), 0, 1)
+    img = cv2.applyColorMap((255 * (1 - scaled)).astype(np.uint8), cv2.COLORMAP_TURBO)
+    img[~valid] = 0
+    return img
+
+
+def render_view(model, origins, directions, near_far, background, chunk: int, normals: bool):
+    """Per-pixel outputs of one view, rendered ``chunk`` rays at a time."""
+    import torch
+
+    from stages.nerf import render
+    from stages.nerf.field import GridField, render_grid
+    from stages.nerf.train import render_rays
+
+    parts = {k: [] for k in ("rgb", "opacity", "depth_median", "depth_expected", "normals")}
+    for s in range(0, len(origins), chunk):
+        o, d, nf = origins[s:s + chunk], directions[s:s + chunk], near_far[s:s + chunk]
+        with torch.no_grad():
+            if isinstance(model, GridField):
+                r = render_grid(model, o, d, nf[:, 0], nf[:, 1], background, want_depth=True,
+                                colour_weight_threshold=1e-5)
+            else:
+                r = render_rays(model, o, d, nf[:, 0], nf[:, 1], background, want_depth=True)
+        for k in ("rgb", "opacity", "depth_median", "depth_expected"):
+            parts[k].append(r[k].float().cpu())
+        if normals and isinstance(model, GridField):
+            w = r["weights"].reshape(-1)[r["pos"]]
+            keep = w > 1e-3
+            ids = r["ray_ids"][keep]
+            pts = o[ids] + r["ts"][keep, None] * d[ids]
+            n = render.density_normals(model.sigma, pts).detach()
+            acc = torch.zeros(len(o), 3).index_add(0, ids.cpu(), (w[keep, None] * n).cpu())
+            parts["normals"].append(acc / acc.norm(dim=1, keepdim=True).clamp_min(1e-12))
+    return {k: torch.cat(v).numpy() for k, v in parts.items() if v}
+
+
+def run(ctx: StageContext) -> dict:
+    import cv2
+    import torch
+    from tqdm import tqdm
+
+    from stages.nerf import load_model
+
+    cfg = ctx.config
+    if cfg.fused_depth not in ("median", "expected"):
+        raise StageError(f"depth.fused_depth must be 'median' or 'expected', not {cfg.fused_depth!r}")
+    rays_dir, nerf_dir = ctx.inputs["rays"], ctx.inputs["nerf"]
+    cams = json.loads((rays_dir / "cameras.json").read_text())
+    split = json.loads((nerf_dir / "split.json").read_text())
+    names = split["train"] + (split["holdout"] if cfg.include_holdout else [])
+    device = torch.device(ctx.device)
+    model, spec = load_model(nerf_dir, device)
+    background = torch.tensor(spec["background"], dtype=torch.float32, device=device)
+    o_all = np.load(rays_dir / "rays_o.npy", mmap_mode="r")
+    d_all = np.load(rays_dir / "rays_d.npy", mmap_mode="r")
+    by_name = {c["name"]: c for c in cams}
+    (ctx.out_dir / "preview").mkdir()
+    rows, total_valid, total_px = [], 0, 0
+    for name in tqdm(names, desc="[depth] rendering", unit="view", leave=False):
+        c = by_name[name]
+        H, W = c["height"], c["width"]
+        sl = slice(c["offset"], c["offset"] + H * W)
+        o = torch.from_numpy(np.ascontiguousarray(o_all[sl])).to(device)
+        d = torch.from_numpy(np.ascontiguousarray(d_all[sl])).to(device)
+        nf = torch.tensor(c["near_far"], dtype=torch.float32, device=device).expand(H * W, 2)
+        out = render_view(model, o, d, nf, background, cfg.chunk_rays, cfg.normals)
+        t = out["depth_median" if cfg.fused_depth == "median" else "depth_expected"]
+        t = np.where(t > 0, t, np.nan)  # 0 is "no crossing" from the renderer
+        z = ray_distance_to_z(t, np.asarray(d.cpu()), np.asarray(c["c2w"])).reshape(H, W)
+        conf = out["opacity"].reshape(H, W)
+        mask = None
+        if c.get("has_mask"):
+            m = cv2.imread(str(rays_dir / "masks" / (name + ".png")), cv2.IMREAD_GRAYSCALE)
+            mask = None if m is None else m > 127
+        far_z = c["near_far"][1]
+        ok, dropped = valid_depth(z, conf, cfg.min_opacity, far_z, mask)
+        z_out = np.where(ok, z, 0.0).astype(np.float32)
+        arrays = {"z_depth": z_out, "confidence": conf.astype(np.float32),
+                  "ray_depth_median": out["depth_median"].reshape(H, W).astype(np.float32),
+                  "ray_depth_expected": out["depth_expected"].reshape(H, W).astype(np.float32),
+                  "rgb": (np.clip(out["rgb"].reshape(H, W, 3), 0, 1) * 255 + 0.5).astype(np.uint8)}
+        if "normals" in out:
+            arrays["normals"] = out["normals"].reshape(H, W, 3).astype(np.float16)
+        np.savez_compressed(ctx.out_dir / f"{name}.npz", **arrays)
+        preview = np.concatenate([colourise(z_out, ok), colourise(conf, np.ones_like(ok), 0.0, 1.0)], 1)
+        cv2.imwrite(str(ctx.out_dir / "preview" / f"{name}.png"), preview)
+        n_ok = int(ok.sum())
+        if n_ok == 0:
+            ctx.log(f"[depth] warning: view {name} has no valid depth pixel ({dropped}); fusion will skip it")
+        rows.append({"name": name, "valid_fraction": round(n_ok / (H * W), 4), "dropped": dropped})
+        total_valid += n_ok
+        total_px += H * W
+    (ctx.out_dir / "views.json").write_text(json.dumps({"fused_depth": cfg.fused_depth, "views": rows}, indent=1))
+    empty = [r["name"] for r in rows if r["valid_fraction"] == 0]
+    ctx.log(f"[depth] {len(rows)} views, {100 * total_valid / max(total_px, 1):.1f} % of pixels with valid depth")
+    return {"views": len(rows), "valid_fraction": round(total_valid / max(total_px, 1), 4),
+            "fused_depth": cfg.fused_depth, "empty_views": empty, "normals": bool(cfg.normals)}

@@ -1,0 +1,126 @@
+"""TSDF fusion and the depth stage's conversions, on ideal depth maps with known surfaces."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.geometry import look_at, pixel_centers, pixels_to_rays
+from stages.depth import ray_distance_to_z, valid_depth
+from stages.fuse import auto_voxel_size, fuse_depth_maps
+
+H, W = 120, 160
+K = np.array([[150.0, 0, W / 2], [0, 150.0, H / 2], [0, 0, 1]])
+
+
+def _ring(n=12, radius=2.0):
+    return [look_at([radius * np.cos(a), radius * np.sin(a), 0.5 * (i % 3 - 1)], [0, 0, 0])
+            for i, a in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False))]
+
+
+def _z_of_hits(t, o, d, c2w):
+    """Camera z of the hit points, computed from the points themselves (not from ray_distance_to_z)."""
+    p = o + t[:, None] * d
+    return ((p - c2w[:3, 3]) @ c2w[:3, 2]).reshape(H, W)
+
+
+def sphere_views(radius=0.5, centre=(0.0, 0.0, 0.0)):
+    views = []
+    for c2w in _ring():
+        c2w = c2w.copy()
+        c2w[:3, 3] += centre
+        o, d = pixels_to_rays(pixel_centers(H, W), K, c2w)
+        oc = o - np.asarray(centre)
+        a = (d * d).sum(1)
+        b = (oc * d).sum(1)
+        disc = b * b - a * ((oc * oc).sum(1) - radius ** 2)
+        t = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.nan)
+        z = np.nan_to_num(_z_of_hits(t, o, d, c2w), nan=0.0)
+        views.append({"z_depth": z, "K": K, "c2w": c2w, "depth_max": 4.0, "rgb": np.full((H, W, 3), 200, np.uint8),
+                      "t": t, "dirs": d})
+    return views
+
+
+def test_ray_distance_to_z_is_the_projection_on_the_optical_axis():
+    v = sphere_views()[0]
+    z = ray_distance_to_z(v["t"], v["dirs"], v["c2w"]).reshape(H, W)
+    ok = np.isfinite(z)
+    assert ok.sum() > 1000
+    np.testing.assert_allclose(z[ok], v["z_depth"][ok], rtol=1e-12)
+    # off-axis the ray distance is longer than z: fusing t instead would inflate the surface
+    assert np.max(v["t"].reshape(H, W)[ok] - z[ok]) > 0.01
+
+
+@pytest.mark.parametrize("centre", [(0.0, 0.0, 0.0), (1e5, -2e5, 3e4)], ids=["origin", "far-from-origin"])
+def test_ideal_sphere_depths_fuse_within_half_a_voxel(centre):
+    voxel = 0.01
+    views = sphere_views(0.5, centre)
+    # fusion happens in a frame centred on the object (as the pipeline's normalised frame is)
+    for v in views:
+        v["c2w"] = v["c2w"].copy()
+        v["c2w"][:3, 3] -= centre
+    verts, tris, cols, info = fuse_depth_maps(views, voxel, 4.0, 1.0, 16, np.array([[-1, -1, -1], [1, 1, 1.0]]))
+    assert info["views_used"] == 12 and len(tris) > 10_000
+    err = np.abs(np.linalg.norm(verts, axis=1) - 0.5)
+    # measured: mean 0.13, 99th percentile ~0.45 voxel (with a half-pixel shift of K: mean 0.30)
+    assert err.mean() < 0.2 * voxel, err.mean() / voxel
+    assert np.percentile(err, 99) < 0.5 * voxel, np.percentile(err, 99) / voxel
+    np.testing.assert_allclose(cols.mean(0), 200 / 255, atol=0.01)
+
+
+def test_ideal_plane_depths_fuse_within_half_a_voxel():
+    # plane z = 0.1 x + 0.2 seen from above by tilted cameras
+    voxel = 0.01
+    normal = np.array([-0.1, 0.0, 1.0]) / np.linalg.norm([-0.1, 0.0, 1.0])
+    views = []
+    for i in range(6):
+        c2w = look_at([0.4 * np.cos(i), 0.4 * np.sin(i), 1.5], [0, 0, 0.2], up=(0, 1, 0))
+        o, d = pixels_to_rays(pixel_centers(H, W), K, c2w)
+        t = (0.2 + 0.1 * o[:, 0] - o[:, 2]) / (d[:, 2] - 0.1 * d[:, 0])
+        views.append({"z_depth": _z_of_hits(t, o, d, c2w), "K": K, "c2w": c2w, "depth_max": 3.0})
+    verts, tris, _, _ = fuse_depth_maps(views, voxel, 4.0, 1.0, 16, np.array([[-1, -1, -0.5], [1, 1, 1.0]]))
+    assert len(tris) > 1000
+    dist = np.abs((verts - [0, 0, 0.2]) @ normal)
+    assert dist.mean() < 0.2 * voxel and np.percentile(dist, 99) < 0.5 * voxel, (dist.mean(), dist.max())
+
+
+def test_invalid_depths_are_never_fused_and_empty_views_are_skipped():
+    voxel = 0.01
+    clean = sphere_views()
+    box = np.array([[-1, -1, -1], [1, 1, 1.0]])
+    ref, ref_t, _, _ = fuse_depth_maps(clean, voxel, 4.0, 1.0, 16, box)
+    dirty = []
+    rng = np.random.default_rng(0)
+    for v in sphere_views():
+        z = v["z_depth"].copy()
+        bg = z == 0
+        junk = rng.choice([np.nan, np.inf, -np.inf, -1.0, 0.0, 100.0], size=int(bg.sum()))
+        z[bg] = junk  # background filled with every kind of garbage, 100 beyond depth_max
+        dirty.append(dict(v, z_depth=z))
+    dirty.append({"name": "empty", "z_depth": np.full((H, W), np.nan), "K": K, "c2w": _ring()[0], "depth_max": 4.0,
+                  "rgb": np.zeros((H, W, 3), np.uint8)})
+    logs = []
+    verts, tris, _, info = fuse_depth_maps(dirty, voxel, 4.0, 1.0, 16, box, logs.append)
+    assert info["views_skipped"] == ["empty"] and any("empty has no valid depth" in s for s in logs)
+    assert len(tris) == len(ref_t)
+    np.testing.assert_allclose(np.sort(verts, 0), np.sort(ref, 0), atol=1e-6)
+
+
+def test_no_valid_view_gives_an_empty_mesh_not_an_error():
+    v = {"z_depth": np.zeros((H, W)), "K": K, "c2w": np.eye(4), "depth_max": 1.0}
+    verts, tris, cols, info = fuse_depth_maps([v], 0.01)
+    assert len(verts) == 0 and len(tris) == 0 and info["views_used"] == 0
+
+
+def test_valid_depth_names_every_reason():
+    z = np.array([[1.0, np.nan, 0.0, -2.0], [5.0, 1.0, 1.0, np.inf]])
+    conf = np.array([[0.9, 0.9, 0.9, 0.9], [0.9, 0.1, 0.9, 0.9]])
+    mask = np.array([[True, True, True, True], [True, True, False, True]])
+    ok, dropped = valid_depth(z, conf, 0.5, 4.0, mask)
+    assert ok.tolist() == [[True, False, False, False], [False, False, False, False]]
+    assert dropped == {"not_finite": 2, "not_positive": 2, "beyond_far": 1, "low_opacity": 1, "outside_mask": 1}
+
+
+def test_auto_voxel_size():
+    box = np.array([[-1, -1, -1], [1, 1, 1.0]])
+    assert auto_voxel_size(box, 0.02, 1.0, 320) == (0.02, "pixel footprint")
+    assert auto_voxel_size(box, 0.001, 1.0, 200) == (0.01, "max_voxels_per_axis")
