@@ -26,8 +26,14 @@ def photo_inputs(photos: Path) -> tuple[Path, Path | None]:
 
 
 def cmd_reconstruct(args) -> int:
-    cfg = load_config(args.preset, args.config or [], args.set or [])
+    sets = list(args.set or [])
+    if args.marker_size_mm:
+        sets.append(f"mesh.marker_size_mm={args.marker_size_mm}")
+    if args.known_distance:
+        a, b, mm = args.known_distance
+        sets += [f"mesh.known_distance_ids=[{int(a)}, {int(b)}]", f"mesh.known_distance_mm={mm}"]
     truth = Path(args.truth) if args.truth else None
+    truth_mesh = Path(args.truth_mesh) if args.truth_mesh else None
     if args.photos is None:
         from .synth import SynthOptions, render_scene
 
@@ -37,14 +43,18 @@ def cmd_reconstruct(args) -> int:
             print(f"rendering the built-in sample scene into {photos}")
             render_scene(SAMPLE_SCENE, photos, SynthOptions())
         truth = truth or photos / "transforms.json"
+        truth_mesh = truth_mesh or photos / "ground_truth.ply"
+        if not args.marker_size_mm and not any(x.startswith("mesh.marker_size_mm") for x in sets):
+            sets.append(f"mesh.marker_size_mm={SynthOptions().marker_size_m * 1000:g}")  # the sample carries ArUco markers
     else:
         photos = Path(args.photos)
         resolved = photos.resolve()
         # "scan/images" is named after "scan", not after "images"
         name = resolved.parent.name if resolved.name.lower() == "images" else resolved.name
         out = Path(args.out or Path("runs") / name)
+    cfg = load_config(args.preset, args.config or [], sets)
     image_dir, mask_dir = photo_inputs(photos)
-    run = RunInputs(image_dir=image_dir, mask_dir=mask_dir, poses=Path(args.poses) if args.poses else None,
+    run = RunInputs(truth_mesh=truth_mesh, image_dir=image_dir, mask_dir=mask_dir, poses=Path(args.poses) if args.poses else None,
                     truth=truth, holdout=Path(args.holdout) if args.holdout else None)
     report = reconstruct(run, out, cfg, force=tuple(args.force or ()), from_stage=args.from_stage,
                          until=args.until)
@@ -62,6 +72,32 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def cmd_evaluate_mesh(args) -> int:
+    import json
+
+    import numpy as np
+
+    from .evaluate import icp_refine, load_geometry, mesh_errors, sample_surface
+
+    v, f = load_geometry(Path(args.mesh))
+    if f is None:
+        raise ValueError(f"{args.mesh} has no triangles: give a mesh to evaluate")
+    ref_v, ref_f = load_geometry(Path(args.reference))
+    if args.transform:
+        T = np.loadtxt(args.transform).reshape(4, 4)
+        v = v @ T[:3, :3].T + T[:3, 3]
+    out = {}
+    if args.icp:
+        diag = float(np.linalg.norm(ref_v.max(0) - ref_v.min(0)))
+        ref_pts = sample_surface(ref_v, ref_f, 100_000) if ref_f is not None else ref_v
+        T = icp_refine(sample_surface(v, f, 100_000), ref_pts, args.icp_distance or 0.05 * diag)
+        v = v @ T[:3, :3].T + T[:3, 3]
+        out["icp_transform"] = T.tolist()
+    out.update(mesh_errors(v, f, ref_v, ref_f, args.threshold))
+    print(json.dumps(out, indent=1))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -74,6 +110,10 @@ def main(argv=None) -> int:
     r.add_argument("--poses", help="known cameras: transforms.json or a COLMAP model folder")
     r.add_argument("--holdout", help="text file naming the photos held out from NeRF training, one per line")
     r.add_argument("--truth", help="ground-truth transforms.json, for error figures in the report")
+    r.add_argument("--truth-mesh", help="ground-truth mesh or point cloud in the frame of --truth (mesh error)")
+    r.add_argument("--marker-size-mm", type=float, help="side of the printed ArUco markers, for metric scale")
+    r.add_argument("--known-distance", nargs=3, metavar=("ID_A", "ID_B", "MM"),
+                   help="distance in mm between the centres of two ArUco markers, for metric scale")
     r.add_argument("--force", action="append", choices=STAGE_ORDER, help="recompute this stage (repeatable)")
     r.add_argument("--from", dest="from_stage", choices=STAGE_ORDER, help="recompute from this stage on")
     r.add_argument("--until", choices=STAGE_ORDER, help="stop after this stage")
@@ -88,6 +128,14 @@ def main(argv=None) -> int:
     s.add_argument("--format", choices=["jpg", "png"], default="jpg")
     s.add_argument("--no-marker", action="store_true")
     s.set_defaults(func=cmd_synth)
+    e = sub.add_parser("evaluate-mesh", help="accuracy, completeness, Chamfer, F-score of a mesh (JSON)")
+    e.add_argument("mesh")
+    e.add_argument("reference", help="reference mesh or point cloud, same frame and units")
+    e.add_argument("--threshold", type=float, help="F-score distance (default 1 %% of the reference diagonal)")
+    e.add_argument("--transform", help="text file with a 4x4 matrix applied to the mesh first")
+    e.add_argument("--icp", action="store_true", help="refine the alignment with rigid ICP first")
+    e.add_argument("--icp-distance", type=float, help="ICP correspondence distance (default 5 %% of the diagonal)")
+    e.set_defaults(func=cmd_evaluate_mesh)
     args = p.parse_args(argv)
     try:
         return args.func(args)

@@ -154,6 +154,67 @@ class NerfConfig:
 
 
 @dataclass
+class DepthConfig:
+    fused_depth: str = "median"
+    """Which rendered depth the `fuse` stage integrates: 'median' (where the accumulated weight
+    crosses 0.5; sharp on bounded objects) or 'expected' (the weight-averaged distance)."""
+    min_opacity: float = 0.5
+    """Pixels whose accumulated opacity (the confidence) is below this get no depth."""
+    include_holdout: bool = False
+    """Also render depth for the views held out from NeRF training."""
+    normals: bool = True
+    """Also render normals (from the density gradient); about doubles the rendering time."""
+    chunk_rays: int = 8192
+    """Rays rendered at once: bounds memory at any image size."""
+
+
+@dataclass
+class FuseConfig:
+    voxel_size: float = 0.0
+    """TSDF voxel in normalised units (0: from the object size and the pixel footprint)."""
+    voxels_per_pixel: float = 1.0
+    """Auto voxel = pixel footprint at the object's distance / this ..."""
+    max_voxels_per_axis: int = 320
+    """... but no finer than the object's longest side / this."""
+    truncation_voxels: float = 4.0
+    """TSDF truncation distance, in voxels."""
+    weight_threshold: float = 1.0
+    """Voxels integrated by fewer views than this are left out of the mesh (open3d's default is 3,
+    which drops surfaces seen by only one or two views)."""
+    block_resolution: int = 16
+    """Voxels per side of one hash block."""
+    use_colour: bool = True
+    """Integrate the photos' colours (the mesh gets vertex colours)."""
+
+
+@dataclass
+class MeshConfig:
+    units: str = "mm"
+    """Units of the exported mesh when a metric scale is known: 'm', 'cm' or 'mm'."""
+    min_component_fraction: float = 0.02
+    """Disconnected pieces with fewer faces than this fraction of the largest piece are removed."""
+    max_hole_edges: int = 60
+    """Holes bounded by at most this many edges are closed."""
+    smooth_steps: int = 0
+    """Taubin smoothing iterations (0: none)."""
+    max_faces: int = 200000
+    """Decimate (quadric edge collapse) to at most this many faces (0: never)."""
+    level: bool = True
+    """Level the mesh: the marker/ground plane (when found) becomes z = 0, else principal axes."""
+    marker_dictionary: str = "DICT_4X4_50"
+    """ArUco dictionary of the scale markers (cv2.aruco name)."""
+    marker_size_mm: float = 0.0
+    """Side of the printed ArUco markers in mm (0: do not use markers for scale)."""
+    marker_min_views: int = 2
+    """A marker must be detected in this many views to be triangulated."""
+    known_distance_mm: float = 0.0
+    """A known distance between the two markers named in ``known_distance_ids`` (0: unused)."""
+    known_distance_ids: list[int] = field(default_factory=list)
+    evaluation_threshold: float = 0.0
+    """F-score threshold in the reference's units (0: 1 % of the reference's bounding-box diagonal)."""
+
+
+@dataclass
 class Config:
     seed: int = 0
     """Global random seed."""
@@ -162,6 +223,9 @@ class Config:
     sfm: SfmConfig = field(default_factory=SfmConfig)
     rays: RaysConfig = field(default_factory=RaysConfig)
     nerf: NerfConfig = field(default_factory=NerfConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    fuse: FuseConfig = field(default_factory=FuseConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
 
 
 def _check_type(value, tp, where: str):

@@ -133,3 +133,56 @@ def robust_bounds(points: np.ndarray, percentile: float):
     lo = np.percentile(points, percentile, axis=0)
     hi = np.percentile(points, 100.0 - percentile, axis=0)
     return lo, hi
+
+
+def triangulate(uv: np.ndarray, K: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of one point seen at pixels ``uv`` (N,2) by N >= 2 cameras.
+
+    K (N,3,3) with pixel centres at +0.5, c2w (N,4,4) OpenCV. Solved in normalised image coordinates
+    and about the cameras' mean centre, so the system stays well conditioned at any scale or offset.
+    """
+    uv = np.asarray(uv, np.float64)
+    K = np.asarray(K, np.float64)
+    c2w = np.asarray(c2w, np.float64)
+    origin = c2w[:, :3, 3].mean(0)
+    rows = []
+    for (u, v), k, m in zip(uv, K, c2w):
+        x = np.linalg.solve(k, [u, v, 1.0])
+        R = m[:3, :3].T
+        t = -R @ (m[:3, 3] - origin)
+        P = np.concatenate([R, t[:, None]], 1)
+        rows.append(x[0] * P[2] - P[0])
+        rows.append(x[1] * P[2] - P[1])
+    _, _, Vt = np.linalg.svd(np.stack(rows))
+    X = Vt[-1]
+    return X[:3] / X[3] + origin
+
+
+def fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares plane of (N,3) points -> (centroid, unit normal, RMS distance)."""
+    p = np.asarray(points, np.float64)
+    c = p.mean(0)
+    _, S, Vt = np.linalg.svd(p - c, full_matrices=False)
+    return c, Vt[-1], float(S[-1] / np.sqrt(len(p)))
+
+
+def frame_from_axes(origin: np.ndarray, z_axis: np.ndarray, x_hint: np.ndarray) -> np.ndarray:
+    """4x4 rigid transform into a frame with the given origin, z axis and x axis (x_hint made
+    orthogonal to z); maps world points to that frame."""
+    z = np.asarray(z_axis, np.float64)
+    z = z / np.linalg.norm(z)
+    x = np.asarray(x_hint, np.float64) - z * np.dot(x_hint, z)
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, [1.0, 0, 0] if abs(z[0]) < 0.9 else [0, 1.0, 0])
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ np.asarray(origin, np.float64)
+    return T
+
+
+def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, np.float64)
+    return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]

@@ -39,6 +39,8 @@ class RunInputs:
     """Ground-truth transforms.json (synthetic scenes, benchmarks); used for evaluation only."""
     holdout: Path | None = None
     """Text file naming the images held out from NeRF training (one per line)."""
+    truth_mesh: Path | None = None
+    """Ground-truth mesh or point cloud in the frame of ``truth`` (evaluation only)."""
 
 
 @dataclass
@@ -229,6 +231,15 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
                     log(f"[sfm] pose error against truth: median rotation {pe['rotation_error_deg_median']:.3f} deg, "
                         f"median centre {100 * pe['center_error_rel_median']:.3f} % of extent "
                         f"({pe['images_compared']} images)")
+            if run.truth_mesh is not None and run.truth is not None and "mesh" in keys:
+                from .evaluate import mesh_error_against_truth
+
+                err = mesh_error_against_truth(workspace, run.truth_mesh, run.truth, cfg.mesh.evaluation_threshold)
+                report["mesh"]["error"] = err
+                if "chamfer" in err:
+                    log(f"[mesh] error against truth: Chamfer {err['chamfer']:.5g} "
+                        f"({100 * err['chamfer_rel_diagonal']:.3f} % of the diagonal), F-score "
+                        f"{err['fscore']:.3f} at {err['threshold']:.4g}")
             report["status"] = "ok"
             report["seconds_total"] = round(time.perf_counter() - t_run, 3)
             write_report(report_path, report)
