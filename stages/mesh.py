@@ -40,7 +40,9 @@ def detect_markers(image_bgr: np.ndarray, dictionary: str) -> dict[int, np.ndarr
         raise StageError(f"mesh.marker_dictionary {dictionary!r} is not a cv2.aruco dictionary "
                          "(e.g. DICT_4X4_50, DICT_5X5_100, DICT_APRILTAG_36h11)")
     params = aruco.DetectorParameters()
-    params.cornerRefinementMethod = aruco.CORNER_REFINE_SUBPIX
+    # measured on the synthetic sample (true cameras, 320x240): side length -2.8 % with SUBPIX refinement,
+    # -3.3 % with none, -0.24 % with the AprilTag refinement
+    params.cornerRefinementMethod = aruco.CORNER_REFINE_APRILTAG
     detector = aruco.ArucoDetector(aruco.getPredefinedDictionary(getattr(aruco, dictionary)), params)
     grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY) if image_bgr.ndim == 3 else image_bgr
     corners, ids, _ = detector.detectMarkers(grey)

@@ -1,0 +1,181 @@
+"""Mesh cleanup, export, metric scale and the geometry error measures, on meshes with known answers."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from pipeline.evaluate import mesh_errors, sample_surface, visible_from_cameras
+from pipeline.geometry import fit_plane, frame_from_axes, look_at, apply_transform, triangulate, umeyama_sim3
+from stages.mesh import clean_mesh, export_mesh, marker_scale, mesh_measures, triangulate_markers
+
+
+def sphere(radius=1.0, resolution=30, centre=(0, 0, 0)):
+    m = o3d.geometry.TriangleMesh.create_sphere(radius, resolution)
+    return np.asarray(m.vertices) + centre, np.asarray(m.triangles)
+
+
+def plane(size=10.0, n=40, z=0.0):
+    m = o3d.geometry.TriangleMesh.create_box(size, size, 1e-9)
+    xs = np.linspace(-size / 2, size / 2, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    v = np.stack([X.ravel(), Y.ravel(), np.full(X.size, z)], 1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    del m
+    return v, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+# -------------------------------------------------------------------- error measures, known answers
+
+
+def test_a_mesh_against_itself_has_zero_error():
+    v, f = sphere(0.3, 40, (1e4, 2e4, -3e3))  # far from the origin as well
+    e = mesh_errors(v, f, v, f, samples=50_000)
+    assert e["chamfer"] < 1e-5 * 0.6 and e["fscore"] == 1.0, e
+
+
+def test_concentric_spheres_have_chamfer_equal_to_the_gap():
+    d = 0.02
+    v, f = sphere(1.0, 80)
+    e = mesh_errors(v * (1 + d), f, v, f, samples=50_000, threshold=0.05)
+    assert abs(e["chamfer"] - d) < 0.05 * d, e
+    assert e["fscore"] == 1.0
+    e = mesh_errors(v * (1 + d), f, v, f, samples=50_000, threshold=0.01)
+    assert e["fscore"] == 0.0
+
+
+def test_a_plane_shifted_by_d_has_accuracy_d_and_a_point_reference_works():
+    v, f = plane()
+    d = 0.05
+    e = mesh_errors(v + [0, 0, d], f, v, f, samples=50_000, threshold=0.1)
+    assert abs(e["accuracy_median"] - d) < 1e-4 and abs(e["chamfer"] - d) < 0.02 * d, e
+    cloud = sample_surface(v, f, 200_000, seed=3)  # a reference given as points, like reference.ply
+    e = mesh_errors(v + [0, 0, d], f, cloud, None, samples=50_000, threshold=0.1)
+    assert abs(e["accuracy_median"] - d) < 0.01, e
+
+
+def test_only_the_observed_part_of_a_reference_counts_for_completeness():
+    v, f = sphere(0.5, 40)
+    cam = look_at([0, 0, 3.0], [0, 0, 0], up=(0, 1, 0))
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    pts = sample_surface(v, f, 20_000)
+    seen = visible_from_cameras(pts, v, f, [{"K": K, "c2w": cam, "width": 320, "height": 240}])
+    # a camera at distance 3 sees a sphere of radius 0.5 down to its limb at z = r^2 / 3
+    limb = 0.5 ** 2 / 3
+    assert np.all(pts[seen][:, 2] > limb - 0.02) and np.all(pts[~seen][:, 2] < limb + 0.02)
+    assert abs(seen.mean() - (1 - 0.5 / 3) / 2) < 0.01
+
+
+def test_sim3_alignment_of_poses_recovers_a_random_similarity():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(20, 3))
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    s, R, t = umeyama_sim3(pts, 2.5 * pts @ q.T + [1e5, 3, -2])
+    assert abs(s - 2.5) < 1e-9 and np.allclose(R, q) and np.allclose(t, [1e5, 3, -2])
+
+
+# -------------------------------------------------------------------- triangulation and levelling
+
+
+def test_triangulation_is_exact_far_from_the_origin():
+    K = np.array([[800.0, 0, 320], [0, 800.0, 240], [0, 0, 1]])
+    X = np.array([1e5 + 0.3, -2e5 + 0.1, 50.2])
+    c2ws = [look_at(X + [3 * np.cos(a), 3 * np.sin(a), 1.0], X) for a in (0.0, 0.7, 1.9)]
+    uv = []
+    for c in c2ws:
+        pc = (X - c[:3, 3]) @ c[:3, :3]
+        uv.append(K[:2, :2] @ (pc[:2] / pc[2]) + K[:2, 2])
+    np.testing.assert_allclose(triangulate(np.array(uv), np.stack([K] * 3), np.stack(c2ws)), X, atol=1e-6)
+
+
+def test_levelling_frame_puts_the_plane_at_z_zero():
+    rng = np.random.default_rng(1)
+    n = np.array([0.2, -0.3, 0.9])
+    n /= np.linalg.norm(n)
+    u = np.cross(n, [1, 0, 0])
+    u /= np.linalg.norm(u)
+    w = np.cross(n, u)
+    pts = 5 + rng.normal(size=(50, 1)) * u + rng.normal(size=(50, 1)) * w
+    c, normal, rms = fit_plane(pts)
+    T = frame_from_axes(c, normal, u)
+    assert rms < 1e-9 and np.abs(apply_transform(T, pts)[:, 2]).max() < 1e-9
+    assert np.allclose(np.linalg.det(T[:3, :3]), 1.0)
+
+
+# -------------------------------------------------------------------- cleanup and export
+
+
+def test_cleanup_removes_junk_and_closes_small_holes():
+    v, f = sphere(1.0, 30)
+    hole = np.nonzero((f == np.argmax(v[:, 2])).any(1))[0]  # the fan around the north pole
+    f_holed = np.delete(f, hole, 0)
+    speck_v, speck_f = sphere(0.01, 4, (3, 0, 0))  # a floater
+    verts = np.concatenate([v, speck_v])
+    faces = np.concatenate([f_holed, f_holed[:10], speck_f + len(v)])  # with duplicate faces
+    assert not mesh_measures(verts, faces)["watertight"]
+
+    class Cfg:
+        min_component_fraction, max_hole_edges, smooth_steps, max_faces = 0.02, 100, 0, 0
+
+    cv, cf, cc, steps = clean_mesh(verts, faces, np.full_like(verts, 0.5), Cfg)
+    m = mesh_measures(cv, cf)
+    assert m["watertight"] and m["components"] == 1 and m["edge_manifold"], m
+    assert steps["faces_added_closing_holes"] > 0
+    assert m["volume"] == pytest.approx(4 / 3 * np.pi, rel=0.03)
+
+    class Small(Cfg):
+        max_faces = 500
+
+    dv, df, _, steps = clean_mesh(verts, faces, np.full_like(verts, 0.5), Small)
+    assert len(df) <= 500 and mesh_measures(dv, df)["watertight"]  # decimation ran after hole closing
+
+
+def test_export_round_trip_keeps_counts_and_states_units(tmp_path):
+    import pymeshlab as ml
+
+    v, f = sphere(20.0, 20)
+    col = (v - v.min(0)) / np.ptp(v, 0)
+    files = export_mesh(tmp_path, v, f, col, "mm")
+    assert files == {"ply": "mesh.ply", "obj": "mesh.obj", "stl": "mesh.stl"}
+    for name in files.values():
+        path = tmp_path / name
+        m = o3d.io.read_triangle_mesh(str(path))
+        ms = ml.MeshSet()
+        ms.load_new_mesh(str(path))
+        assert len(m.triangles) == len(f) == ms.current_mesh().face_number(), name
+        if name != "mesh.stl":  # STL stores each triangle's corners: the readers merge or keep them
+            assert len(m.vertices) == len(v) == ms.current_mesh().vertex_number(), name
+    assert b"comment units: mm" in (tmp_path / "mesh.ply").read_bytes()[:400]
+    assert (tmp_path / "mesh.obj").read_text().startswith("# units: mm")
+    head = (tmp_path / "mesh.stl").read_bytes()[:80]
+    assert b"units: mm" in head and not head.startswith(b"solid")
+    ply = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
+    np.testing.assert_allclose(np.asarray(ply.vertex_colors), col, atol=1 / 255)
+
+
+# -------------------------------------------------------------------- ArUco scale on the synthetic sample
+
+
+def test_aruco_markers_give_the_metric_scale(turntable_run, turntable):
+    """SfM without poses: the markers' triangulated side gives metres per SfM unit within 2 %."""
+    from pipeline.cameras import load_transforms_json
+
+    ws, _ = turntable_run
+    cams = json.loads((ws / "rays" / "cameras.json").read_text())
+    markers = triangulate_markers(cams, ws / "rays" / "images", "DICT_4X4_50", 2)
+    assert sorted(markers) == [7, 23]
+    metres_per_unit, info = marker_scale(markers, 0.05)
+    truth = {Path(fr.name).name: fr.c2w[:3, 3] for fr in load_transforms_json(turntable / "transforms.json")}
+    names = [c["name"] for c in cams if c["name"] in truth]
+    s, _, _ = umeyama_sim3(np.stack([np.asarray(c["c2w_world"])[:3, 3] for c in cams if c["name"] in truth]),
+                           np.stack([truth[n] for n in names]))
+    assert abs(metres_per_unit / s - 1) < 0.02, (metres_per_unit, s)
+    assert info["side_cv"] < 0.02
+    # both markers lie in one plane (the ground, z = 0 in the truth)
+    _, _, rms = fit_plane(np.concatenate([m["corners"] for m in markers.values()]))
+    assert rms * s < 0.0005
