@@ -193,8 +193,9 @@ class MeshConfig:
     """Units of the exported mesh when a metric scale is known: 'm', 'cm' or 'mm'."""
     min_component_fraction: float = 0.02
     """Disconnected pieces with fewer faces than this fraction of the largest piece are removed."""
-    max_hole_edges: int = 60
-    """Holes bounded by at most this many edges are closed."""
+    max_hole_edges: int = 5000
+    """Holes bounded by at most this many edges are closed (the default closes the unseen underside
+    of an object on a table, so that the mesh is watertight; lower it for open scenes)."""
     smooth_steps: int = 0
     """Taubin smoothing iterations (0: none)."""
     max_faces: int = 200000

@@ -55,3 +55,26 @@ def load_middlebury(folder: Path) -> list[Frame]:
             w, h = im.size
         frames.append(Frame(name=t[0], K=K, width=w, height=h, c2w=np.linalg.inv(w2c)))
     return frames
+
+
+def load_robovision(folder: Path) -> list[Frame]:
+    """Robovision MVS rig: HALCON intrinsics (Focus, Sx, Sy, Cx, Cy; pixel centres at integers, so +0.5
+    here) and extrinsics as one row-major 3x4 camera-to-world [R | C] line, metres."""
+    import re
+
+    folder = Path(folder) / "undistorted_images" if (Path(folder) / "undistorted_images").is_dir() else Path(folder)
+    frames = []
+    for img in sorted(folder.glob("image_camera*.png")):
+        nn = img.stem[len("image_camera"):]
+        text = (folder / f"intrinsics_camera{nn}.txt").read_text()
+
+        def par(name):
+            return float(re.search(rf"^{name}:\w+:\s*([-0-9.eE+]+);", text, re.M).group(1))
+
+        K = np.array([[par("Focus") / par("Sx"), 0, par("Cx") + 0.5],
+                      [0, par("Focus") / par("Sy"), par("Cy") + 0.5], [0, 0, 1.0]])
+        m = np.array((folder / f"extrinsics_camera{nn}.txt").read_text().split(), dtype=np.float64).reshape(3, 4)
+        c2w = np.eye(4)
+        c2w[:3, :4] = m
+        frames.append(Frame(name=img.name, K=K, width=int(par("ImageWidth")), height=int(par("ImageHeight")), c2w=c2w))
+    return frames

@@ -243,6 +243,12 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
             report["status"] = "ok"
             report["seconds_total"] = round(time.perf_counter() - t_run, 3)
             write_report(report_path, report)
+            try:
+                from .report_html import write_report_html
+
+                log(f"report page: {write_report_html(workspace)}")
+            except Exception as e:  # the page is a view of report.json: never fail a finished run for it
+                log(f"warning: report.html not written ({type(e).__name__}: {e})")
             _print_summary(report, log)
             return report
     finally:

@@ -21,7 +21,7 @@ from pipeline.geometry import apply_transform, fit_plane, frame_from_axes, trian
 from pipeline.runner import StageContext, StageError
 
 NAME = "mesh"
-VERSION = 1
+VERSION = 2
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -110,12 +110,17 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None):
     ms.meshing_repair_non_manifold_vertices()
     if cfg.max_hole_edges > 0:
         before = ms.current_mesh().face_number()
-        try:
-            # new faces must not stay selected, or a later quadric decimation silently does nothing
-            ms.meshing_close_holes(maxholesize=int(cfg.max_hole_edges), newfaceselected=False)
-        except ml.PyMeshLabException as e:  # a non-manifold rim: keep the holes, say so
-            if log:
-                log(f"[mesh] warning: holes not closed ({e})")
+        # new faces must not stay selected, or a later quadric decimation silently does nothing; a
+        # second pass without the self-intersection test closes the few tiny holes the first refuses
+        for self_check in (True, False):
+            try:
+                ms.meshing_close_holes(maxholesize=int(cfg.max_hole_edges), newfaceselected=False,
+                                       selfintersection=self_check)
+            except ml.PyMeshLabException as e:  # a non-manifold rim: keep the holes, say so
+                if log:
+                    log(f"[mesh] warning: holes not closed ({e})")
+            if ms.get_topological_measures()["boundary_edges"] == 0:
+                break
         steps["faces_added_closing_holes"] = ms.current_mesh().face_number() - before
     if cfg.smooth_steps > 0:
         ms.apply_coord_taubin_smoothing(stepsmoothnum=int(cfg.smooth_steps))
@@ -212,7 +217,7 @@ def nerfstudio_transforms(cams: list, output_from_world: np.ndarray, image_prefi
         out[:3, 3] = apply_transform(output_from_world, c2w[:3, 3])
         K = np.asarray(c["K"])
         frames.append({"file_path": f"{image_prefix}{c['name']}.png", "transform_matrix": c2w_cv_to_gl(out).tolist(),
-                       "fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2] - 0.5, "cy": K[1, 2] - 0.5,
+                       "fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
                        "w": c["width"], "h": c["height"]})
     return {"camera_model": "OPENCV", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames}
 

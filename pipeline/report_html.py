@@ -1,0 +1,196 @@
+"""OUT/report.html: one self-contained page (images inlined) built from report.json and the artifacts."""
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _png_uri(data: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
+
+
+def _file_uri(path: Path, max_side: int = 480) -> str | None:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        return None
+    s = max_side / max(img.shape[:2])
+    if s < 1:
+        img = cv2.resize(img, (int(img.shape[1] * s), int(img.shape[0] * s)), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".png", img)
+    return _png_uri(buf.tobytes()) if ok else None
+
+
+def _figure_uri(fig) -> str:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return _png_uri(buf.getvalue())
+
+
+def render_mesh_views(vertices: np.ndarray, triangles: np.ndarray, size: int = 320, views: int = 3) -> list[bytes]:
+    """Shaded renderings of a mesh from a few viewpoints by ray casting (works headless, no OpenGL)."""
+    import cv2
+    import open3d as o3d
+
+    from .geometry import look_at, pixel_centers, pixels_to_rays
+
+    v = np.asarray(vertices, np.float64)
+    centre = 0.5 * (v.min(0) + v.max(0))
+    radius = 0.5 * float(np.linalg.norm(v.max(0) - v.min(0)))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor((v - centre).astype(np.float32)), o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    f = 0.5 * size / np.tan(np.radians(20))
+    K = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
+    out = []
+    for i in range(views):
+        az = 2 * np.pi * i / views + 0.6
+        eye = 3.2 * radius * np.array([np.cos(az), np.sin(az), 0.7])
+        c2w = look_at(eye, np.zeros(3))
+        o, d = pixels_to_rays(pixel_centers(size, size), K, c2w)
+        hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], 1).astype(np.float32)))
+        t = hit["t_hit"].numpy()
+        n = hit["primitive_normals"].numpy()
+        light = -d + np.array([0, 0, 0.5])
+        light /= np.linalg.norm(light, axis=1, keepdims=True)
+        shade = np.abs((n * light).sum(1))
+        img = np.where(np.isfinite(t), 40 + 200 * shade, 255).reshape(size, size).astype(np.uint8)
+        ok, buf = cv2.imencode(".png", cv2.applyColorMap(img, cv2.COLORMAP_BONE))
+        out.append(buf.tobytes())
+    return out
+
+
+def _table(rows: list[tuple], head: tuple | None = None) -> str:
+    h = "".join(f"<th>{html.escape(str(c))}</th>" for c in head) if head else ""
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(c))}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table>{'<tr>' + h + '</tr>' if h else ''}{body}</table>"
+
+
+def _fmt(x) -> str:
+    if isinstance(x, float):
+        return f"{x:.4g}"
+    if isinstance(x, (list, tuple)) and x and isinstance(x[0], float):
+        return "[" + ", ".join(f"{v:.4g}" for v in x) + "]"
+    return str(x)
+
+
+def write_report_html(workspace: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ws = Path(workspace)
+    report = json.loads((ws / "report.json").read_text())
+    parts = [f"<h1>Reconstruction report</h1><p>{html.escape(str(report.get('photos')))} &rarr; "
+             f"{html.escape(str(report.get('workspace')))} &middot; status <b>{html.escape(report.get('status', '?'))}</b>"
+             f" &middot; device {html.escape(str(report.get('device')))} &middot; {report.get('seconds_total', 0):.1f} s</p>"]
+
+    # stage table
+    rows = [(name, e.get("seconds"), "yes" if e.get("cached") else "no", e.get("peak_rss_mb") or "-")
+            for name, e in report.get("stages", {}).items()]
+    parts.append("<h2>Stages</h2>" + _table(rows, ("stage", "seconds", "cached", "peak MB")))
+
+    # photos: registered / rejected
+    sfm = report.get("sfm", {})
+    if (ws / "sfm" / "images").is_dir():
+        unreg = set(sfm.get("unregistered", []))
+        thumbs = []
+        for p in sorted((ws / "sfm" / "images").iterdir())[:48]:
+            uri = _file_uri(p, 160)
+            if uri:
+                mark = "rejected" if p.name in unreg else "registered"
+                thumbs.append(f'<figure class="{mark}"><img src="{uri}" alt="{html.escape(p.name)}">'
+                              f"<figcaption>{html.escape(p.name)}: {mark}</figcaption></figure>")
+        for s in sfm.get("skipped", []):
+            thumbs.append(f'<figure class="rejected"><figcaption>{html.escape(str(s))}</figcaption></figure>')
+        parts.append("<h2>Photos</h2><div class=grid>" + "".join(thumbs) + "</div>")
+        keys = ("images_registered", "images_total", "reprojection_error_px", "points", "pose_source")
+        parts.append(_table([(k, sfm.get(k)) for k in keys if k in sfm]))
+        if "pose_error" in sfm:
+            parts.append("<h3>Pose error against the truth</h3>" + _table(list(sfm["pose_error"].items())))
+
+    # cameras and sparse points
+    cams_path = ws / "rays" / "cameras.json"
+    if cams_path.is_file():
+        cams = json.loads(cams_path.read_text())
+        fig = plt.figure(figsize=(5, 4))
+        ax = fig.add_subplot(projection="3d")
+        if (ws / "rays" / "points.npy").is_file():
+            pts = np.load(ws / "rays" / "points.npy")
+            pts = pts[:: max(1, len(pts) // 4000)]
+            ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=1, c="0.5")
+        c = np.array([np.asarray(x["c2w"])[:3, 3] for x in cams])
+        ax.scatter(c[:, 0], c[:, 1], c[:, 2], c="tab:red", s=12)
+        for x in cams:
+            m = np.asarray(x["c2w"])
+            e = m[:3, 3] + 0.3 * m[:3, 2]
+            ax.plot([m[0, 3], e[0]], [m[1, 3], e[1]], [m[2, 3], e[2]], c="tab:red", lw=0.8)
+        ax.set_title("cameras (red) and sparse points, normalised frame")
+        parts.append(f'<h2>Cameras</h2><img src="{_figure_uri(fig)}" alt="cameras">')
+
+    # NeRF
+    nerf = report.get("nerf")
+    if nerf:
+        keys = ("model", "steps", "train_seconds", "stopped_by", "params", "param_mb", "samples_per_ray", "resolution",
+                "sh_degree", "holdout_psnr_db", "holdout_ssim", "train_psnr_db", "device")
+        parts.append("<h2>Radiance field</h2>" + _table([(k, nerf.get(k)) for k in keys if k in nerf]))
+        parts.append("<ul>" + "".join(f"<li>{html.escape(d)}</li>" for d in nerf.get("decisions", [])) + "</ul>")
+        curve_path = ws / "nerf" / "curve.json"
+        if curve_path.is_file():
+            curve = json.loads(curve_path.read_text())
+            if curve:
+                fig, ax = plt.subplots(figsize=(5, 3))
+                ax.plot([c["seconds"] for c in curve], [c["holdout_psnr_db"] for c in curve], label="held out")
+                ax.plot([c["seconds"] for c in curve], [c["train_psnr_db"] for c in curve], label="training batch")
+                ax.set_xlabel("training seconds")
+                ax.set_ylabel("PSNR (dB)")
+                ax.legend()
+                parts.append(f'<img src="{_figure_uri(fig)}" alt="training curve">')
+        held = sorted((ws / "nerf" / "holdout").glob("*.png")) if (ws / "nerf" / "holdout").is_dir() else []
+        if held:
+            parts.append("<h3>Held-out views: rendered | photo</h3><div class=grid>" + "".join(
+                f'<figure><img src="{_file_uri(p, 480)}" alt="{html.escape(p.name)}"><figcaption>'
+                f"{html.escape(p.name)}</figcaption></figure>" for p in held[:8]) + "</div>")
+
+    # depth previews
+    prev = sorted((ws / "depth" / "preview").glob("*.png")) if (ws / "depth" / "preview").is_dir() else []
+    if prev:
+        parts.append("<h2>Depth | confidence</h2><div class=grid>" + "".join(
+            f'<figure><img src="{_file_uri(p, 480)}" alt="{html.escape(p.name)}"><figcaption>{html.escape(p.name)}'
+            "</figcaption></figure>" for p in prev[:6]) + "</div>")
+
+    # mesh
+    mesh = report.get("mesh")
+    if mesh and (ws / "mesh" / "mesh.ply").is_file():
+        from .evaluate import load_geometry
+
+        v, f = load_geometry(ws / "mesh" / "mesh.ply")
+        if f is not None:
+            imgs = "".join(f'<img src="{_png_uri(b)}" alt="mesh view {i}">'
+                           for i, b in enumerate(render_mesh_views(v, f)))
+            parts.append(f"<h2>Mesh</h2><div class=grid>{imgs}</div>")
+        keys = ("units", "scale_source", "vertices", "faces", "watertight", "edge_manifold", "vertex_manifold",
+                "components", "boundary_loops", "area", "volume", "bbox_size", "levelled_by")
+        parts.append(_table([(k, mesh.get(k)) for k in keys if k in mesh]))
+        if "error" in mesh:
+            parts.append("<h3>Mesh error against the truth</h3>" + _table(list(mesh["error"].items())))
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}table{border-collapse:collapse;"
+             "margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;text-align:left}.grid{display:flex;"
+             "flex-wrap:wrap;gap:6px}figure{margin:0;font-size:11px}.rejected{outline:3px solid #d33}"
+             ".registered{outline:2px solid #3a3}")
+    page = (f"<!doctype html><html><head><meta charset=utf-8><title>report</title><style>{style}</style></head>"
+            f"<body>{''.join(parts)}</body></html>")
+    out = ws / "report.html"
+    tmp = out.with_suffix(".html.tmp")
+    tmp.write_text(page)
+    tmp.replace(out)
+    return out
