@@ -116,8 +116,8 @@ def run(ctx: StageContext) -> dict:
         c = by_name[name]
         H, W = c["height"], c["width"]
         sl = slice(c["offset"], c["offset"] + H * W)
-        o = torch.from_numpy(np.ascontiguousarray(o_all[sl])).to(device)
-        d = torch.from_numpy(np.ascontiguousarray(d_all[sl])).to(device)
+        o = torch.from_numpy(np.array(o_all[sl], np.float32)).to(device)
+        d = torch.from_numpy(np.array(d_all[sl], np.float32)).to(device)
         nf = torch.tensor(c["near_far"], dtype=torch.float32, device=device).expand(H * W, 2)
         out = render_view(model, o, d, nf, background, cfg.chunk_rays, cfg.normals)
         t = out["depth_median" if cfg.fused_depth == "median" else "depth_expected"]

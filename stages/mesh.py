@@ -112,7 +112,10 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None):
         before = ms.current_mesh().face_number()
         # new faces must not stay selected, or a later quadric decimation silently does nothing; a
         # second pass without the self-intersection test closes the few tiny holes the first refuses
-        for self_check in (True, False):
+        for self_check in (True, False, False, False):
+            if not self_check:  # what is left is usually a non-manifold rim: repair it, then retry
+                ms.meshing_repair_non_manifold_edges()
+                ms.meshing_repair_non_manifold_vertices()
             try:
                 ms.meshing_close_holes(maxholesize=int(cfg.max_hole_edges), newfaceselected=False,
                                        selfintersection=self_check)
@@ -128,10 +131,15 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None):
         ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(cfg.max_faces), preservenormal=True,
                                                     optimalplacement=True, autoclean=True)
         steps["decimated_to"] = ms.current_mesh().face_number()
+    ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
     m = ms.current_mesh()
     col = m.vertex_color_matrix()[:, :3] if m.has_vertex_color() else np.full((m.vertex_number(), 3), 0.7)
-    return m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64), col, steps
+    v, f = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
+    if cfg.max_hole_edges > 0:
+        v, f, col, added = fill_small_loops(v, f, col, int(cfg.max_hole_edges))
+        steps["faces_added_fan_fill"] = added
+    return v, f, col, steps
 
 
 def _largest_component_faces(ms) -> int:
@@ -142,6 +150,41 @@ def _largest_component_faces(ms) -> int:
                                      o3d.utility.Vector3iVector(m.face_matrix()))
     _, counts, _ = mesh.cluster_connected_triangles()
     return int(np.max(counts)) if len(counts) else 0
+
+
+def fill_small_loops(vertices, triangles, colours, max_edges: int):
+    """Close the boundary loops pymeshlab left (it refuses some rims) with a fan around each loop's
+    centroid, oriented against the loop's own faces. Loops longer than ``max_edges`` stay open."""
+    f = np.asarray(triangles, np.int64)
+    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = half[:, 0] * (len(vertices) + 1) + half[:, 1]
+    twin = half[:, 1] * (len(vertices) + 1) + half[:, 0]
+    border = half[~np.isin(key, twin)]
+    if len(border) == 0:
+        return vertices, triangles, colours, 0
+    nxt = {}
+    for a, b in border:
+        if a in nxt:  # a non-manifold rim vertex: leave this mesh as it is
+            return vertices, triangles, colours, 0
+        nxt[int(a)] = int(b)
+    v, c, new_faces, done = list(np.asarray(vertices)), list(np.asarray(colours)), [], set()
+    for start in list(nxt):
+        if start in done:
+            continue
+        loop, cur = [], start
+        while cur not in done and cur in nxt and len(loop) <= max_edges:
+            done.add(cur)
+            loop.append(cur)
+            cur = nxt[cur]
+        if cur != start or len(loop) < 3 or len(loop) > max_edges:
+            continue
+        centre = len(v)
+        v.append(np.mean([vertices[i] for i in loop], 0))
+        c.append(np.mean([colours[i] for i in loop], 0))
+        new_faces += [[loop[(i + 1) % len(loop)], loop[i], centre] for i in range(len(loop))]
+    if not new_faces:
+        return vertices, triangles, colours, 0
+    return np.array(v), np.concatenate([f, np.array(new_faces)]), np.array(c), len(new_faces)
 
 
 def mesh_measures(vertices, triangles) -> dict:

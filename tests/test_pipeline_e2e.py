@@ -1,0 +1,158 @@
+"""The whole pipeline on the small synthetic sample: a CAD-ready mesh of the right size and shape."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from pipeline.config import load_config
+from pipeline.runner import RunInputs, reconstruct
+
+
+@pytest.fixture(scope="module")
+def posed_full_run(turntable, turntable_posed_run, tmp_path_factory):
+    ws = tmp_path_factory.mktemp("ws_e2e")
+    shutil.copytree(turntable_posed_run[0], ws, dirs_exist_ok=True)
+    run = RunInputs(image_dir=turntable / "images", mask_dir=turntable / "masks", poses=turntable / "transforms.json",
+                    truth=turntable / "transforms.json", truth_mesh=turntable / "ground_truth.ply")
+    cfg = load_config("tiny", overrides=["mesh.marker_size_mm=50"])
+    report = reconstruct(run, ws, cfg, log=lambda s: None)
+    return ws, run, report
+
+
+def test_sample_ends_with_a_watertight_metric_mesh_close_to_the_truth(posed_full_run):
+    ws, _, report = posed_full_run
+    assert report["status"] == "ok" and list(report["stages"]) == ["sfm", "rays", "nerf", "depth", "fuse", "mesh"]
+    m = report["mesh"]
+    for name in ("mesh.ply", "mesh.obj", "mesh.stl", "transforms.json"):
+        assert (ws / "mesh" / name).is_file(), name
+    assert m["units"] == "mm" and m["scale_source"] == "poses" and m["levelled_by"] == "marker plane"
+    assert m["watertight"] and m["components"] == 1
+    err = m["error"]
+    # measured (tiny preset, 14 training views of 320x240): Chamfer 1.34 % of the diagonal, F-score 0.76 at 1 %;
+    # the balanced preset on 25 views of 200x200 gives 0.96 % and 0.75 (see BENCHMARKS.md)
+    assert err["chamfer_rel_diagonal"] < 0.02, err
+    assert err["fscore"] > 0.65, err
+    assert err["metric_scale_error_rel"] < 0.01
+    # the object is 120 x 90 x 45 mm; levelled on the marker plane its box is axis-aligned. Measured:
+    # 127 x 98 x 52-53 mm (the short training leaves a few mm of fuzz on the top and the sides)
+    size = np.sort(m["bbox_size"])[::-1] / [120, 90, 45]
+    assert np.all(size > 0.97) and np.all(size < 1.25), size
+    assert m["bbox_min"][2] > -3.0  # the base sits on z = 0 (mm)
+
+
+def test_exported_files_reload_with_the_same_counts(posed_full_run):
+    import pymeshlab as ml
+
+    ws, _, report = posed_full_run
+    faces = report["mesh"]["faces"]
+    for name in ("mesh.ply", "mesh.obj", "mesh.stl"):
+        mesh = o3d.io.read_triangle_mesh(str(ws / "mesh" / name))
+        ms = ml.MeshSet()
+        ms.load_new_mesh(str(ws / "mesh" / name))
+        if name == "mesh.stl":
+            # STL has float32 corners and no shared vertices: MeshLab's reader merges equal corners
+            # and drops the (measured: 2 in 60k) sliver faces that collapse at that precision
+            assert len(mesh.triangles) == faces
+            assert faces - 10 <= ms.current_mesh().face_number() <= faces
+        else:
+            assert len(mesh.triangles) == faces == ms.current_mesh().face_number(), name
+    ply = o3d.io.read_triangle_mesh(str(ws / "mesh" / "mesh.ply"))
+    assert len(ply.vertices) == report["mesh"]["vertices"] and ply.has_vertex_colors()
+    frames = json.loads((ws / "mesh" / "transforms.json").read_text())["frames"]
+    assert len(frames) == 16 and all((ws / "mesh" / f["file_path"]).is_file() for f in frames)
+
+
+def test_depth_maps_and_previews_are_written(posed_full_run):
+    ws, _, report = posed_full_run
+    views = json.loads((ws / "depth" / "views.json").read_text())["views"]
+    assert len(views) == report["nerf"]["train_views"]
+    with np.load(ws / "depth" / f"{views[0]['name']}.npz") as z:
+        d = z["z_depth"]
+        assert d.dtype == np.float32 and np.isfinite(d).all() and (d > 0).mean() > 0.05
+        assert set(z.files) >= {"z_depth", "confidence", "ray_depth_median", "ray_depth_expected", "rgb"}
+    assert (ws / "depth" / "preview" / f"{views[0]['name']}.png").is_file()
+
+
+def test_a_changed_fusion_setting_reruns_only_fuse_and_mesh(posed_full_run):
+    ws, run, _ = posed_full_run
+    cfg = load_config("tiny", overrides=["mesh.marker_size_mm=50", "fuse.truncation_voxels=5"])
+    report = reconstruct(run, ws, cfg, log=lambda s: None)
+    cached = {k: v["cached"] for k, v in report["stages"].items()}
+    assert cached == {"sfm": True, "rays": True, "nerf": True, "depth": True, "fuse": False, "mesh": False}
+    assert report["fuse"]["truncation_voxels"] == 5.0
+
+
+@pytest.mark.slow
+def test_aruco_scale_without_poses(turntable, turntable_run, tmp_path):
+    """SfM poses (arbitrary scale): the markers make the mesh metric within 2 %."""
+    ws = tmp_path / "ws"
+    shutil.copytree(turntable_run[0], ws)
+    run = RunInputs(image_dir=turntable / "images", mask_dir=turntable / "masks", truth=turntable / "transforms.json",
+                    truth_mesh=turntable / "ground_truth.ply")
+    report = reconstruct(run, ws, load_config("tiny", overrides=["mesh.marker_size_mm=50"]), log=lambda s: None)
+    m = report["mesh"]
+    assert m["scale_source"] == "aruco" and m["units"] == "mm"
+    assert m["error"]["metric_scale_error_rel"] < 0.02, m["error"]
+    size = np.sort(m["bbox_size"])[::-1] / [120, 90, 45]
+    assert np.all(size > 0.95) and np.all(size < 1.3), size
+
+
+def _finite(obj, where=""):
+    import math
+
+    if isinstance(obj, float):
+        assert math.isfinite(obj), where
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            _finite(v, f"{where}.{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _finite(v, f"{where}[{i}]")
+
+
+def test_report_schema_every_stage_has_finite_figures(posed_full_run):
+    ws, _, _ = posed_full_run
+    report = json.loads((ws / "report.json").read_text())
+    assert report["status"] == "ok"
+    for name, entry in report["stages"].items():
+        assert {"seconds", "cached", "peak_rss_mb"} <= set(entry), name
+        assert name in report and isinstance(report[name], dict), name
+    _finite(report)
+    for key in ("holdout_psnr_db", "holdout_ssim", "steps", "params", "train_seconds"):
+        assert key in report["nerf"], key
+    for key in ("vertices", "faces", "watertight", "units", "scale_source"):
+        assert key in report["mesh"], key
+
+
+def test_report_page_has_every_section_and_no_missing_image(posed_full_run, tmp_path):
+    import base64
+    import re
+    import shutil as sh
+    import subprocess
+
+    ws, _, _ = posed_full_run
+    page = (ws / "report.html").read_text()
+    for section in ("Stages", "Photos", "Cameras", "Radiance field", "Held-out views", "Depth", "Mesh"):
+        assert f"<h2>{section}" in page or f"<h3>{section}" in page, section
+    srcs = re.findall(r'<img src="([^"]+)"', page)
+    assert len(srcs) >= 16 + 5
+    for s in srcs:  # inline PNGs only: the page is one self-contained file
+        assert s.startswith("data:image/png;base64,")
+        assert base64.b64decode(s.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
+    browser = sh.which("chromium") or sh.which("chromium-browser")
+    if browser is None:
+        pytest.skip("headless Chromium not installed (Debian package chromium); the inline images were checked")
+    probe = tmp_path / "probe.html"
+    probe.write_text(page.replace("</body>", "<script>window.addEventListener('load',()=>{document.title='broken:'+"
+                                  "[...document.images].filter(i=>!i.complete||i.naturalWidth==0).length+'/'+"
+                                  "document.images.length})</script></body>"))
+    out = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                          "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                          f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000", "--dump-dom",
+                          probe.as_uri()], capture_output=True, text=True, timeout=120)
+    title = re.search(r"<title>(.*?)</title>", out.stdout)
+    assert title and title.group(1) == f"broken:0/{len(srcs)}", (title and title.group(1), out.stderr[-500:])
