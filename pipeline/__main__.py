@@ -145,6 +145,10 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("interrupted: finished stages are kept; rerun the same command to continue", file=sys.stderr)
         return 130
+    except OSError as e:  # disk full or unwritable --out outside a stage: no traceback, say what to do
+        print(f"error: {e.strerror or e} ({e.filename or 'the workspace'}); finished stages are kept: fix "
+              "this (free space, permissions) and rerun the same command", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

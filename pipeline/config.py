@@ -46,6 +46,12 @@ class SfmConfig:
     """Fewest verified matches for an image pair to count."""
     min_registered_fraction: float = 0.5
     """Fail the stage if fewer than this fraction of photos register."""
+    min_baseline_ratio: float = 0.03
+    """Fail the stage when the camera centres span less than this fraction of the median distance to
+    the sparse points (pure rotation, tiny baseline: depth is not recoverable, any mesh would be wrong)."""
+    planar_thickness_ratio: float = 0.01
+    """Warn when the sparse points' thinnest principal spread is below this fraction of their widest
+    (everything on one plane: intrinsics and scale are weakly constrained)."""
     seed: int = 0
     """Random seed for COLMAP's RANSAC and mapper (deterministic results on the CPU)."""
     num_threads: int = -1

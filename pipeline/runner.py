@@ -1,6 +1,7 @@
 """Runs the stages in order, each cached by its key, and writes OUT/report.json."""
 from __future__ import annotations
 
+import errno
 import importlib
 import json
 import math
@@ -207,10 +208,25 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
                     except BaseException as e:
                         report["status"] = "interrupted" if isinstance(e, KeyboardInterrupt) else "failed"
                         report["failed_stage"] = name
-                        report["error"] = str(e) or type(e).__name__
                         report["stages"][name] = {"seconds": round(time.perf_counter() - t0, 3),
                                                   "cached": False, "peak_rss_mb": None, "failed": True}
-                        write_report(report_path, report)
+                        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+                            shutil.rmtree(tmp, ignore_errors=True)  # give the space back before reporting
+                            err = StageError(
+                                f"[{name}] the disk is full while writing into {workspace} ({e}). Finished "
+                                f"stages are kept ({', '.join(keys) or 'none yet'}); free some space (or pass "
+                                "another --out) and run the same command again: it resumes here.")
+                            report["error"] = str(err)
+                            try:
+                                write_report(report_path, report)
+                            except OSError:
+                                pass
+                            raise err from e
+                        report["error"] = str(e) or type(e).__name__
+                        try:
+                            write_report(report_path, report)
+                        except OSError:  # a report that cannot be written must not hide the real error
+                            pass
                         raise
                     finally:
                         if not committed:

@@ -19,7 +19,7 @@ import numpy as np
 from .cameras import Frame, write_transforms_json
 from .geometry import look_at, pixel_centers
 
-SCENES = ("turntable", "thin", "textureless", "far")
+SCENES = ("turntable", "thin", "textureless", "far", "flat")
 
 
 @dataclass
@@ -39,6 +39,15 @@ class SynthOptions:
     seed: int = 0
     offset_m: tuple = (0.0, 0.0, 0.0)
     """World translation of the whole scene (the far-from-origin scene uses ~1e5 m)."""
+    scale: float = 1.0
+    """World units per rendered metre: the photos do not change, the written cameras, mesh and markers
+    are scaled (1e-2: a 1.2 mm object; 1e4: a 1.2 km one), to test that nothing depends on units."""
+    texture: str = "noise"
+    """'noise' (unique everywhere) or 'stripes' (one pattern repeated every 1 cm: hard for matching)."""
+    rig: str = "ring"
+    """'ring' (cameras around the object) or 'rotation' (all cameras within ``baseline_m`` of one
+    point, panning across the object: no depth from motion when the baseline is 0)."""
+    baseline_m: float = 0.0
 
 
 # ----------------------------------------------------------------------------------- meshes
@@ -134,6 +143,12 @@ def value_noise(p: np.ndarray, cell: float, seed: int) -> np.ndarray:
     return out
 
 
+def stripe_texture(p: np.ndarray, palette: np.ndarray, period: float = 0.01) -> np.ndarray:
+    """A checker of ``period`` repeated over the whole surface: every patch looks like every other."""
+    t = ((np.floor(p[:, 0] / (period / 2)) + np.floor(p[:, 1] / (period / 2)) + np.floor(p[:, 2] / (period / 2))) % 2)
+    return palette[0] * (1 - t)[:, None] + palette[1] * t[:, None]
+
+
 def solid_texture(p: np.ndarray, seed: int, palette: np.ndarray) -> np.ndarray:
     """(N,3) points -> (N,3) RGB in [0,1]: multi-octave noise, sharpened into blobs and edges."""
     n = np.zeros(len(p))
@@ -170,6 +185,9 @@ def scene_spec(name: str) -> SceneSpec:
     if name == "textureless":
         v, t = frame_with_hole()
         return SceneSpec(name, v, t, textured=False, ground=False)
+    if name == "flat":  # a 1 mm plate on the ground: all structure in one plane
+        v, t = frame_with_hole(height=0.001)
+        return SceneSpec(name, v, t, target_z=0.0)
     raise ValueError(f"unknown synthetic scene '{name}' (known: {', '.join(SCENES)})")
 
 
@@ -204,6 +222,19 @@ def camera_ring(opts: SynthOptions, target_z: float):
     frames = []
     f = 0.5 * opts.width / math.tan(math.radians(opts.fov_deg) / 2)
     K = np.array([[f, 0, opts.width / 2], [0, f, opts.height / 2], [0, 0, 1.0]])
+    if opts.rig == "rotation":
+        el = math.radians(opts.elevations_deg[0])
+        centre = np.array([opts.radius_m * math.cos(el), 0.0, opts.radius_m * math.sin(el) + target_z])
+        for i in range(opts.views):
+            # pan across the object and the ground around it; the eye stays within baseline_m
+            a = 2 * math.pi * i / opts.views
+            eye = centre + opts.baseline_m * np.array([0.0, math.cos(a), math.sin(a)]) * 0.5
+            target = np.array([0.0, 0.0, target_z]) + 0.09 * np.array([math.cos(a), math.sin(a), 0.0])
+            frames.append(Frame(name=f"{i:04d}.{opts.image_format}", K=K.copy(), width=opts.width,
+                                height=opts.height, c2w=look_at(eye, target)))
+        return frames
+    if opts.rig != "ring":
+        raise ValueError(f"unknown camera rig '{opts.rig}' (ring or rotation)")
     n_el = len(opts.elevations_deg)
     for i in range(opts.views):
         az = 2 * math.pi * i / opts.views + rng.uniform(-0.05, 0.05)
@@ -245,12 +276,16 @@ def render_view(scene, spec: SceneSpec, frame: Frame, opts: SynthOptions, marker
     obj = valid & (gid == 0)
     gnd = valid & (gid == 1)
     albedo = np.zeros((len(d), 3))
-    if spec.textured:
+    if spec.textured and opts.texture == "stripes":
+        albedo[obj] = stripe_texture(p[obj], np.array([[0.75, 0.35, 0.15], [0.95, 0.9, 0.7]]))
+    elif spec.textured:
         albedo[obj] = solid_texture(p[obj], opts.seed + 1, np.array([[0.75, 0.35, 0.15], [0.95, 0.9, 0.7]]))
     else:
         albedo[obj] = np.array([0.7, 0.7, 0.72])
     if gnd.any():
-        albedo[gnd] = solid_texture(p[gnd], opts.seed + 2, np.array([[0.2, 0.25, 0.3], [0.75, 0.8, 0.8]]))
+        gnd_palette = np.array([[0.2, 0.25, 0.3], [0.75, 0.8, 0.8]])
+        albedo[gnd] = stripe_texture(p[gnd], gnd_palette) if opts.texture == "stripes" else \
+            solid_texture(p[gnd], opts.seed + 2, gnd_palette)
         for mid, corners in markers:
             # map ground point into the marker's unit square
             u_ax = corners[1] - corners[0]
@@ -340,19 +375,19 @@ def render_scene(name: str, out_dir: Path, opts: SynthOptions | None = None, pro
         cv2.imwrite(str(out_dir / "masks" / (Path(fr.name).stem + ".png")),
                     (alpha * 255 + 0.5).astype(np.uint8))
         c2w = fr.c2w.copy()
-        c2w[:3, 3] += offset
+        c2w[:3, 3] = c2w[:3, 3] * opts.scale + offset
         written.append(Frame(fr.name, fr.K, fr.width, fr.height, c2w))
 
     write_transforms_json(out_dir / "transforms.json", written)
-    verts = spec.vertices.astype(np.float64) + offset
+    verts = spec.vertices.astype(np.float64) * opts.scale + offset
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts),
                                      o3d.utility.Vector3iVector(spec.triangles))
     o3d.io.write_triangle_mesh(str(out_dir / "ground_truth.ply"), mesh, write_ascii=False)
     info = {
         "scene": name, "units": "m", "options": asdict(opts),
         "object_bounds_m": [(verts.min(0)).tolist(), (verts.max(0)).tolist()],
-        "markers": [{"id": int(mid), "dictionary": "DICT_4X4_50", "size_m": opts.marker_size_m,
-                     "corners_m": (c + offset).tolist()} for mid, c in markers],
+        "markers": [{"id": int(mid), "dictionary": "DICT_4X4_50", "size_m": opts.marker_size_m * opts.scale,
+                     "corners_m": (c * opts.scale + offset).tolist()} for mid, c in markers],
         "ground_plane_z_m": float(offset[2]) if spec.ground else None,
         "expected_sfm": "fail" if name == "textureless" else "success",
     }

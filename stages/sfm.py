@@ -393,6 +393,26 @@ def _known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_
     return rec, matcher
 
 
+def scene_geometry(centres: np.ndarray, points: np.ndarray) -> dict:
+    """How well the cameras and points constrain depth: the span of the camera centres over the median
+    camera-to-point distance (0 for pure rotation), and the sparse points' thinnest principal spread
+    over their widest (0 when all lie on one plane). Robust to a few stray points (5-95 % trim)."""
+    out = {"baseline_ratio": None, "planar_ratio": None}
+    centres, points = np.asarray(centres, np.float64), np.asarray(points, np.float64)
+    if len(centres) >= 2 and len(points) >= 10:
+        span = float(np.max(np.linalg.norm(centres[:, None] - centres[None], axis=-1)))
+        sub = points[:: max(1, len(points) // 2000)]
+        dist = float(np.median(np.linalg.norm(sub[None] - centres[:, None], axis=-1)))
+        out["baseline_ratio"] = span / dist if dist > 0 else None
+    if len(points) >= 10:
+        lo, hi = np.percentile(points, [5, 95], axis=0)
+        core = points[np.all((points >= lo) & (points <= hi), axis=1)]
+        if len(core) >= 10:
+            sv = np.linalg.svd(core - core.mean(0), compute_uv=False)
+            out["planar_ratio"] = float(sv[2] / sv[0]) if sv[0] > 0 else None
+    return out
+
+
 def run(ctx: StageContext) -> dict:
     import pycolmap
 
@@ -471,6 +491,27 @@ def run(ctx: StageContext) -> dict:
     registered = {rec.image(i).name for i in rec.reg_image_ids()}
     unregistered = [k["source"] for k in kept if k["name"] not in registered]
     n_reg = len(registered)
+    pts = np.array([p.xyz for p in rec.points3D.values()]) if rec.num_points3D() else np.zeros((0, 3))
+    centres = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()])
+    geometry = scene_geometry(centres, pts)
+    if n_reg >= 2 and len(pts) < max(50, 5 * n_reg):
+        # COLMAP's answer to a camera turning in place: a few images "registered" around almost no points
+        raise StageError(
+            f"SfM registered {n_reg} of {len(kept)} photos but triangulated only {len(pts)} points: the photos "
+            "have too little baseline (the camera rotated in place or barely moved) or too little overlap, so "
+            "depth cannot be recovered. Take the photos while walking around the object, moving the camera by "
+            "at least a tenth of its distance between neighbouring shots, or give known poses with --poses.")
+    if geometry["baseline_ratio"] is not None and geometry["baseline_ratio"] < cfg.min_baseline_ratio:
+        raise StageError(
+            f"the camera centres span only {100 * geometry['baseline_ratio']:.2f} % of the distance to the scene "
+            f"({n_reg} registered photos): the camera rotated in place (or barely moved), so depth cannot be "
+            "triangulated and any mesh would be wrong. Take the photos while walking around the object, "
+            "moving the camera by at least a tenth of its distance between neighbouring shots.")
+    if geometry["planar_ratio"] is not None and geometry["planar_ratio"] < cfg.planar_thickness_ratio:
+        notes.append(f"degenerate geometry: the sparse points lie on one plane (thickness "
+                     f"{100 * geometry['planar_ratio']:.2f} % of their extent); the focal length and the "
+                     "scene's depth are weakly constrained: check the result, or give known poses with --poses.")
+        ctx.log(f"[sfm] warning: {notes[-1]}")
     if n_reg < max(3, math.ceil(cfg.min_registered_fraction * len(kept))):
         raise StageError(
             f"SfM registered only {n_reg} of {len(kept)} photos (unregistered: "
@@ -478,7 +519,6 @@ def run(ctx: StageContext) -> dict:
             "between photos, fewer blurred photos, or known poses with --poses.")
     if unregistered:
         ctx.log(f"[sfm] warning: {len(unregistered)} photos not registered: {', '.join(unregistered)}")
-    pts = np.array([p.xyz for p in rec.points3D.values()]) if rec.num_points3D() else np.zeros((0, 3))
     (ctx.out_dir / "photos.json").write_text(json.dumps({"kept": kept, "skipped": skipped}, indent=2, default=str))
     cams = {cid: c for cid, c in rec.cameras.items()}
     return {
@@ -497,6 +537,7 @@ def run(ctx: StageContext) -> dict:
         "mapper": cfg.mapper if pose_source == "sfm" else "triangulation of given poses",
         "pose_source": pose_source,
         "points_bounds": [pts.min(0).tolist(), pts.max(0).tolist()] if len(pts) else None,
+        "baseline_ratio": geometry["baseline_ratio"], "planar_ratio": geometry["planar_ratio"],
         "notes": notes,
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
     }
