@@ -9,7 +9,7 @@ OUT    ?=
 PRESET ?= balanced
 POSES  ?=
 
-.PHONY: reconstruct test test-all venv clean-runs
+.PHONY: reconstruct test test-all venv clean-runs bench bench-quick bench-peer
 
 $(STAMP): requirements.txt scripts/system-deps.sh
 	bash scripts/system-deps.sh
@@ -32,3 +32,17 @@ test-all: $(STAMP)
 
 clean-runs:
 	rm -rf runs
+
+# Speed against error, ours beside the baselines, on this machine; regenerates BENCHMARKS.md and bench/plots/.
+# The nerfstudio peer gets its own venv (bench/.venv-ns), never the project's dependencies; when it cannot
+# be installed the other methods still run and BENCHMARKS.md says why.
+bench/.venv-ns/.installed: bench/setup_nerfstudio.sh bench/ns_sitecustomize.py
+	bash bench/setup_nerfstudio.sh || echo "nerfstudio baseline unavailable: see BENCHMARKS.md"
+
+bench-peer: bench/.venv-ns/.installed
+
+bench: $(STAMP) bench-peer
+	$(PY) -m bench.run --list standard --fresh
+
+bench-quick: $(STAMP)
+	$(PY) -m bench.run --list quick --fresh

@@ -7,7 +7,7 @@ rays:
   downscale: 1
   visual_hull_resolution: 32
 nerf:
-  time_budget_s: 300  # step-capped: the same result on any machine speed
+  time_budget_s: 1500  # step-capped: the same result on any machine speed, even a loaded one
   max_steps: 400
   coarse_to_fine_levels: 2
   upsample_at: [0.3]

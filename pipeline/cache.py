@@ -15,7 +15,9 @@ import shutil
 from pathlib import Path
 
 MANIFEST = "manifest.json"
-HASH_LIMIT_BYTES = 8 << 20
+HASH_LIMIT_BYTES = 1 << 30
+"""Artifacts up to this size are hashed whole (about 1 s per GB here); larger ones by sampled blocks."""
+SAMPLED_BLOCKS = 64
 
 
 class LockError(RuntimeError):
@@ -39,6 +41,18 @@ def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def file_sampled_sha256(path: Path, blocks: int = SAMPLED_BLOCKS, block: int = 1 << 20) -> str:
+    """sha256 of ``blocks`` evenly spaced 1 MB blocks (first and last included) and the size: catches
+    truncation, overwrites and most corruption of a multi-GB ray file without reading all of it."""
+    size = Path(path).stat().st_size
+    h = hashlib.sha256(str(size).encode())
+    with open(path, "rb") as f:
+        for k in range(blocks):
+            f.seek(max(0, (size - block) * k // max(blocks - 1, 1)))
+            h.update(f.read(block))
+    return h.hexdigest()
+
+
 def stage_key(name: str, version: int, section: dict, upstream: dict[str, str], extra: dict | None = None) -> str:
     return stable_hash({"stage": name, "version": version, "config": section,
                         "upstream": upstream, "extra": extra or {}})
@@ -53,6 +67,8 @@ def _inventory(folder: Path) -> dict:
             entry = {"size": size}
             if size <= HASH_LIMIT_BYTES:
                 entry["sha256"] = file_sha256(p)
+            else:
+                entry["sampled_sha256"] = file_sampled_sha256(p)
             files[rel] = entry
     return files
 
@@ -67,6 +83,8 @@ def read_manifest(folder: Path) -> dict | None:
             if not p.is_file() or p.stat().st_size != entry["size"]:
                 return None
             if "sha256" in entry and file_sha256(p) != entry["sha256"]:
+                return None
+            if "sampled_sha256" in entry and file_sampled_sha256(p) != entry["sampled_sha256"]:
                 return None
         return manifest
     except (OSError, ValueError, KeyError, TypeError):

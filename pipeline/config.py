@@ -147,6 +147,8 @@ class NerfConfig:
     """Give up after this many skipped non-finite steps."""
     checkpoint_every_s: float = 30.0
     """Seconds between checkpoints (an interrupted run resumes from the last)."""
+    train_probe_views: int = 3
+    """Training views also rendered at the end, to show over-fitting beside the held-out figure."""
     eval_max_views: int = 0
     """Full-image evaluation on at most this many held-out views, evenly spread (0: all of them);
     the vanilla model renders a 200x200 view in about two minutes on 2 CPU cores."""

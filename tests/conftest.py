@@ -56,6 +56,31 @@ def turntable_posed_run(turntable, tmp_path_factory):
                         mask_dir=turntable / "masks", poses=turntable / "transforms.json")
 
 
+@pytest.fixture(scope="session")
+def posed_full_run(turntable, turntable_posed_run, tmp_path_factory):
+    """The whole tiny pipeline on the turntable with the true cameras (shared, read-only for tests)."""
+    import shutil
+
+    from pipeline.config import load_config
+    from pipeline.runner import RunInputs, reconstruct
+
+    ws = tmp_path_factory.mktemp("ws_e2e")
+    shutil.copytree(turntable_posed_run[0], ws, dirs_exist_ok=True)
+    run = posed_full_inputs(turntable)
+    report = reconstruct(run, ws, load_config("tiny", overrides=POSED_FULL_SETS), log=lambda s: None)
+    return ws, run, report
+
+
+POSED_FULL_SETS = ["mesh.marker_size_mm=50"]
+
+
+def posed_full_inputs(turntable):
+    from pipeline.runner import RunInputs
+
+    return RunInputs(image_dir=turntable / "images", mask_dir=turntable / "masks", poses=turntable / "transforms.json",
+                     truth=turntable / "transforms.json", truth_mesh=turntable / "ground_truth.ply")
+
+
 def shared_set(name: str) -> Path:
     path = SHARED_DATA / name
     if not path.is_dir():

@@ -12,17 +12,6 @@ from pipeline.config import load_config
 from pipeline.runner import RunInputs, reconstruct
 
 
-@pytest.fixture(scope="module")
-def posed_full_run(turntable, turntable_posed_run, tmp_path_factory):
-    ws = tmp_path_factory.mktemp("ws_e2e")
-    shutil.copytree(turntable_posed_run[0], ws, dirs_exist_ok=True)
-    run = RunInputs(image_dir=turntable / "images", mask_dir=turntable / "masks", poses=turntable / "transforms.json",
-                    truth=turntable / "transforms.json", truth_mesh=turntable / "ground_truth.ply")
-    cfg = load_config("tiny", overrides=["mesh.marker_size_mm=50"])
-    report = reconstruct(run, ws, cfg, log=lambda s: None)
-    return ws, run, report
-
-
 def test_sample_ends_with_a_watertight_metric_mesh_close_to_the_truth(posed_full_run):
     ws, _, report = posed_full_run
     assert report["status"] == "ok" and list(report["stages"]) == ["sfm", "rays", "nerf", "depth", "fuse", "mesh"]

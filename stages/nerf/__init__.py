@@ -99,9 +99,10 @@ def run(ctx: StageContext) -> dict:
     rows = evaluate_views(model, held_eval, bg, ctx.out_dir / "holdout", cfg.render_chunk) if held_names else []
     eval_seconds = time.perf_counter() - t_eval
     # a few training views too, to show over-fitting next to the held-out figure
-    probe = train_names[:: max(1, len(train_names) // 3)][:3]
+    n_probe = max(0, cfg.train_probe_views)
+    probe = train_names[:: max(1, len(train_names) // max(n_probe, 1))][:n_probe]
     train_rows = evaluate_views(model, load_views(rays_dir, cams, probe, device, has_masks), bg,
-                                chunk=cfg.render_chunk)
+                                chunk=cfg.render_chunk) if probe else []
 
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, ctx.out_dir / "model.pt")
     spec = dict(model.spec(), background=bg.cpu().tolist(), has_masks=has_masks)
@@ -120,7 +121,7 @@ def run(ctx: StageContext) -> dict:
         "holdout_views_evaluated": len(rows),
         "holdout_psnr_db": float(np.mean([r["psnr_db"] for r in rows])) if rows else None,
         "holdout_ssim": float(np.mean([r["ssim"] for r in rows])) if rows else None,
-        "train_psnr_db": float(np.mean([r["psnr_db"] for r in train_rows])),
+        "train_psnr_db": float(np.mean([r["psnr_db"] for r in train_rows])) if train_rows else None,
         "holdout": rows, "eval_seconds": round(eval_seconds, 2),
         "decisions": trainer.decisions, "nonfinite_steps": trainer.events["nonfinite_steps"],
         "device": str(device),

@@ -251,6 +251,41 @@ def render_views(model, views: Views, background, chunk: int = 8192, want_depth=
 # ---------------------------------------------------------------------------------- checkpoints
 
 
+class _DeferredInterrupt:
+    """Holds Ctrl-C / SIGTERM until the training loop reaches a step boundary.
+
+    An interrupt raised in the middle of a step (random batch drawn, half the parameters updated)
+    would leave a checkpoint that does not resume to the uninterrupted result. A second signal while
+    one is pending interrupts at once, for a user who really means it."""
+
+    def __init__(self):
+        import signal
+        import threading
+
+        self.requested = None
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.getsignal(sig)
+                signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.requested is not None:
+            raise KeyboardInterrupt(f"signal {signum} (second)")
+        self.requested = signum
+
+    def check(self):
+        if self.requested is not None:
+            raise KeyboardInterrupt(f"signal {self.requested}")
+
+    def restore(self):
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -534,8 +569,10 @@ class Trainer:
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="[nerf] training", unit="step", leave=False)
         last_ckpt = time.perf_counter()
         samples = []
+        stop = _DeferredInterrupt()
         try:
             while True:
+                stop.check()  # Ctrl-C / SIGTERM take effect here, between steps, so the checkpoint is whole
                 p = self.progress()
                 if p >= 1.0:
                     self.stopped_by = "time budget" if self.seconds >= cfg.time_budget_s else "step cap"
@@ -573,11 +610,12 @@ class Trainer:
                     save_checkpoint(self.checkpoint, self.state())
                     last_ckpt = time.perf_counter()
         except KeyboardInterrupt:
-            if self.checkpoint is not None:
+            if self.checkpoint is not None and stop.requested:
                 save_checkpoint(self.checkpoint, self.state())
                 self.log(f"[nerf] interrupted at step {self.step}: checkpoint saved, a rerun resumes from it")
             raise
         finally:
+            stop.restore()
             bar.close()
         self.decide(f"stopped after {self.step} steps, {self.seconds:.1f} s: {self.stopped_by}")
         return {"samples_per_ray": float(np.mean(samples[-200:])) if samples else 0.0}

@@ -1,0 +1,183 @@
+"""BENCHMARKS.md and the speed-against-error plots, written from bench/results.json only."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PLOTS = ROOT / "bench" / "plots"
+
+METHOD_ORDER = ["ours", "ours-sfm", "fixed", "vanilla", "sgbm", "nerfacto"]
+BASELINES = ["fixed", "vanilla", "sgbm", "nerfacto"]
+
+
+def pareto_front(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the points no other point beats on both axes (lower seconds, lower error)."""
+    out = []
+    for i, (s, e) in enumerate(points):
+        if s is None or e is None or not (math.isfinite(s) and math.isfinite(e)):
+            continue
+        dominated = any(j != i and s2 is not None and e2 is not None and s2 <= s and e2 <= e and (s2 < s or e2 < e)
+                        for j, (s2, e2) in enumerate(points))
+        if not dominated:
+            out.append(i)
+    return out
+
+
+def _f(x, fmt="{:.2f}", none="–"):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return none
+    return fmt.format(x)
+
+
+def _label(r):
+    m = r["method"] if r["preset"] == "balanced" else f"{r['method']} ({r['preset']})"
+    return m
+
+
+def _rows(res, scene):
+    rows = [r for r in res["runs"] if r["scene"] == scene and r.get("list") == res.get("list")]
+    return sorted(rows, key=lambda r: (METHOD_ORDER.index(r["method"]) if r["method"] in METHOD_ORDER else 99,
+                                       r["preset"], r["budget_s"]))
+
+
+def plot_scene(res, scene, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in _rows(res, scene) if r.get("status") == "ok"]
+    written = []
+    for metric, label, fname, lower_better in (
+            ("psnr_heldout_db", "held-out PSNR (dB)", "psnr", False),
+            ("chamfer_rel_diagonal", "Chamfer (% of bbox diagonal)", "chamfer", True)):
+        pts = [(r.get("seconds_to_mesh_after_rays") if metric != "psnr_heldout_db" else r.get("nerf_train_seconds")
+                or r.get("seconds_to_mesh_after_rays"), r.get(metric)) for r in rows]
+        keep = [i for i, (s, v) in enumerate(pts) if s is not None and v is not None]
+        if not keep:
+            continue
+        fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+        by_method: dict[str, list] = {}
+        for i in keep:
+            by_method.setdefault(_label(rows[i]), []).append(i)
+        for m, idx in by_method.items():
+            idx = sorted(idx, key=lambda i: pts[i][0])
+            ys = [pts[i][1] * (100 if metric == "chamfer_rel_diagonal" else 1) for i in idx]
+            ax.plot([pts[i][0] for i in idx], ys, "o-", label=m)
+        # the front is over "lower time, better error" for every method together
+        err = [(pts[i][0], (pts[i][1] if lower_better else -pts[i][1])) for i in keep]
+        front = sorted((keep[k] for k in pareto_front(err)), key=lambda i: pts[i][0])
+        ax.plot([pts[i][0] for i in front], [pts[i][1] * (100 if metric == "chamfer_rel_diagonal" else 1) for i in front],
+                "k--", lw=1, alpha=0.6, label="Pareto front")
+        ax.scatter([pts[i][0] for i in front], [pts[i][1] * (100 if metric == "chamfer_rel_diagonal" else 1)
+                                                for i in front], s=120, facecolors="none", edgecolors="k")
+        ax.set_xscale("log")
+        ax.set_xlabel("seconds (NeRF training for PSNR; nerf+depth+fuse+mesh for Chamfer)")
+        ax.set_ylabel(label)
+        ax.set_title(f"{scene}: {label} against seconds")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / f"{scene}_{fname}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def _ratios(rows) -> list[str]:
+    """Ours against each baseline within this run: same scene, nearest budget."""
+    ours = [r for r in rows if r["method"] == "ours" and r["preset"] == "balanced" and r.get("status") == "ok"]
+    lines = []
+    for r in rows:
+        if r["method"] not in BASELINES or r.get("status") != "ok" or not ours:
+            continue
+        o = min(ours, key=lambda x: abs(math.log((x["budget_s"] or 1) / (r["budget_s"] or 60))))
+        parts = []
+        if r.get("psnr_heldout_db") is not None and o.get("psnr_heldout_db") is not None:
+            parts.append(f"PSNR {o['psnr_heldout_db'] - r['psnr_heldout_db']:+.2f} dB")
+        if r.get("chamfer") and o.get("chamfer"):
+            parts.append(f"Chamfer ×{o['chamfer'] / r['chamfer']:.2f}")
+        if r.get("fscore") is not None and o.get("fscore") is not None:
+            parts.append(f"F {o['fscore'] - r['fscore']:+.3f}")
+        to, tb = o.get("seconds_to_mesh_after_rays"), r.get("seconds_to_mesh_after_rays")
+        if r["method"] in ("vanilla", "nerfacto"):
+            to, tb = o.get("nerf_train_seconds"), r.get("nerf_train_seconds")
+        if to and tb:
+            parts.append(f"time ×{to / tb:.2f}")
+        if r.get("nerf_param_mb") and o.get("nerf_param_mb"):
+            parts.append(f"parameters ×{o['nerf_param_mb'] / r['nerf_param_mb']:.2f}")
+        if r.get("peak_rss_mb") and o.get("peak_rss_mb"):
+            parts.append(f"peak memory ×{o['peak_rss_mb'] / r['peak_rss_mb']:.2f}")
+        lines.append(f"- ours {o['budget_s']} s vs {_label(r)} {r['budget_s']} s: " + ", ".join(parts))
+    return lines
+
+
+def write_benchmarks(res: dict, path: Path | None = None) -> Path:
+    path = path or ROOT / "BENCHMARKS.md"
+    m = res.get("machine", {})
+    w = res.get("warmup", {})
+    L = ["# Benchmarks", "",
+         "Generated by `bench/report.py` from `bench/results.json`; do not edit by hand. Reproduce with "
+         f"`{res.get('command', 'make bench')}` (list `{res.get('list')}`; `make bench-quick` runs the short list).", "",
+         f"Machine: {m.get('cpu')}, {m.get('cores')} cores, {m.get('memory_gb')} GiB; Python {m.get('python')}, "
+         f"torch {m.get('torch')} ({m.get('torch_threads')} threads), device **{m.get('device')}**; {m.get('os')}. "
+         f"Run {res.get('started')} → {res.get('finished')}.", "",
+         f"Warm-up, measured apart and charged to no job: imports {w.get('imports_s')} s, first torch kernels "
+         f"{w.get('first_kernels_s')} s.", "",
+         "How to read: every job is one scene, one method, one preset and one NeRF time budget, run once in this "
+         "process (single runs: a median of repeats would multiply the sweep's hours; stage times of cached sfm/rays "
+         "are their compute time). `nerf s` is training time; `to mesh` is nerf + depth + fuse + mesh. PSNR/SSIM are "
+         "on held-out views the method never trained on. Chamfer and F-score (at 1 % of the reference's diagonal) "
+         "are against the ground-truth mesh (synthetic) or reference cloud (robovision), after mapping the exported "
+         "mesh back through its stored transform; cameras were the true ones except for `ours-sfm`. Depth error is "
+         "the median |rendered − true| ray distance on confident pixels, relative to the box diagonal.", ""]
+    scenes = []
+    for r in res.get("runs", []):
+        if r.get("list") == res.get("list") and r["scene"] not in scenes:
+            scenes.append(r["scene"])
+    from bench.run import SCENES
+
+    for scene in scenes:
+        rows = _rows(res, scene)
+        L += [f"## {scene}", "", SCENES[scene].description if scene in SCENES else "", ""]
+        L += ["| method | budget s | sfm s | rays s | nerf s | depth s | fuse s | mesh s | to mesh s | peak MB | "
+              "params M | PSNR dB | SSIM | depth err % | Chamfer % diag | F@1% | watertight |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+        for r in rows:
+            if r.get("status") != "ok":
+                L.append(f"| {_label(r)} | {r['budget_s']} | failed: {r.get('error', '')[:300]} |" + " |" * 14)
+                continue
+            s = r.get("stage_seconds", {})
+            L.append("| " + " | ".join([
+                _label(r), str(r["budget_s"] or "–"), _f(s.get("sfm"), "{:.1f}"), _f(s.get("rays"), "{:.1f}"),
+                _f(r.get("nerf_train_seconds") or s.get("nerf"), "{:.1f}"), _f(s.get("depth"), "{:.1f}"),
+                _f(s.get("fuse"), "{:.1f}"), _f(s.get("mesh"), "{:.1f}"), _f(r.get("seconds_to_mesh_after_rays"), "{:.1f}"),
+                _f(r.get("peak_rss_mb"), "{:.0f}"),
+                _f(r["nerf_params"] / 1e6 if r.get("nerf_params") else None, "{:.2f}"),
+                _f(r.get("psnr_heldout_db")), _f(r.get("ssim_heldout"), "{:.3f}"),
+                _f(100 * r["depth_error_median_rel"] if r.get("depth_error_median_rel") is not None else None, "{:.2f}"),
+                _f(100 * r["chamfer_rel_diagonal"] if r.get("chamfer_rel_diagonal") is not None else None, "{:.2f}"),
+                _f(r.get("fscore"), "{:.3f}"), {True: "yes", False: "no"}.get(r.get("watertight"), "–")]) + " |")
+        extra = [r for r in rows if r.get("pose_rotation_error_deg_median") is not None]
+        for r in extra:
+            L.append(f"\nPose error of `ours-sfm` against the true cameras (Sim(3)-aligned): median rotation "
+                     f"{r['pose_rotation_error_deg_median']:.3f}°, median centre "
+                     f"{100 * r['pose_centre_error_rel_median']:.3f} % of the camera extent.")
+        ratios = _ratios(rows)
+        if ratios:
+            L += ["", "Ratios within this run (ours, balanced, at the nearest budget, over the baseline; time × < 1 "
+                  "means ours is faster, Chamfer × < 1 more accurate):", ""] + ratios
+        notes = sorted({r["note"] for r in rows if r.get("note")})
+        if notes:
+            L += [""] + [f"Note: {n}" for n in notes]
+        for p in plot_scene(res, scene, PLOTS):
+            L += ["", f"![{p.stem}](bench/plots/{p.name})"]
+        L.append("")
+    notes_md = ROOT / "bench" / "NOTES.md"
+    if notes_md.exists():
+        L += [notes_md.read_text()]
+    path.write_text("\n".join(L) + "\n")
+    return path

@@ -1,0 +1,415 @@
+"""`make bench`: speed against error on a fixed list of scenes, ours beside the baselines, on this machine.
+
+    python -m bench.run [--list quick|standard|full] [--only SCENE ...] [--fresh]
+
+Each job is (scene, method, preset, NeRF time budget). Jobs of one scene and method share a workspace,
+so SfM and rays are computed once and every later budget reruns only nerf → mesh (their cached time
+is still reported, as the time it took when computed). Results are appended to bench/results.json as
+each job ends (a crash keeps the finished jobs), then bench/report.py writes BENCHMARKS.md and the plots.
+
+Methods
+  ours      the grid field, capacity sized from the scene (the product)
+  ours-sfm  the same with poses recovered by SfM instead of given (pose error measured)
+  fixed     the same field with capacity not sized by the scene: the whole box at nerf.max_resolution
+  vanilla   the seed's positional-encoding MLP NeRF, same pipeline otherwise
+  sgbm      no NeRF: OpenCV StereoSGBM depth on rectified neighbouring pairs, same TSDF and mesh stages
+  nerfacto  nerfstudio 1.1.5 in its own venv (bench/.venv-ns), PSNR computed by our code on its renders
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pipeline.datasets import SHARED_DATA, load_middlebury, load_robovision, load_strecha  # noqa: E402
+
+BENCH = ROOT / "bench"
+RESULTS = BENCH / "results.json"
+WORK = BENCH / "runs"
+
+FIXED_CAPACITY = ["nerf.voxel_size=0.0001", "nerf.shrink_box=false", "nerf.max_resolution=192",
+                  "nerf.memory_budget_mb=8192"]
+"""The field with its capacity not chosen from the scene: a 192³ grid over the whole normalised box
+(what a fixed-size Plenoxels/DVGO-style grid would use), no box shrinking."""
+
+
+@dataclass
+class Scene:
+    name: str
+    kind: str  # synthetic | strecha | middlebury | robovision
+    folder: str = ""
+    overrides: list = field(default_factory=list)
+    description: str = ""
+
+
+SCENES = {
+    "synthetic": Scene("synthetic", "synthetic", description="built-in turntable (frame with a hole, 120x90x45 mm), "
+                       "32 views 200x200, true metric poses, ground-truth mesh"),
+    "synthetic-quick": Scene("synthetic-quick", "synthetic", description="the same at 20 views 120x120"),
+    "fountain": Scene("fountain", "strecha", "strecha_fountain-P11_x4", ["rays.downscale=2"],
+                      "EPFL fountain-P11, 11 photos 768x512 (used at 384x256), ground-truth cameras"),
+    "temple": Scene("temple", "middlebury", "middlebury_templeRing_subset", [],
+                    "Middlebury templeRing subset, 19 photos 640x480, ground-truth cameras"),
+    "robovision": Scene("robovision", "robovision", "robovision_mvs_2016_10_25__12_12_50",
+                        ["rays.downscale=4", "nerf.max_resolution=128"],
+                        "Robovision MVS object, 12 photos 1280x1024 (used at 320x256), calibrated cameras, "
+                        "PMVS reference cloud (metres)"),
+}
+
+
+def J(scene, method, budget, preset="balanced"):
+    return {"scene": scene, "method": method, "budget_s": budget, "preset": preset}
+
+
+LISTS = {
+    "quick": [J("synthetic-quick", "ours", 10), J("synthetic-quick", "ours", 30),
+              J("synthetic-quick", "fixed", 30), J("synthetic-quick", "vanilla", 30),
+              J("synthetic-quick", "sgbm", 0)],
+    "standard": [
+        J("synthetic", "ours", 15), J("synthetic", "ours", 30), J("synthetic", "ours", 60), J("synthetic", "ours", 120),
+        J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
+        J("synthetic", "fixed", 15), J("synthetic", "fixed", 60),
+        J("synthetic", "vanilla", 60), J("synthetic", "sgbm", 0), J("synthetic", "nerfacto", 60),
+        J("fountain", "ours", 30), J("fountain", "ours", 120), J("fountain", "fixed", 30), J("fountain", "sgbm", 0),
+        J("robovision", "ours", 30), J("robovision", "ours", 120), J("robovision", "fixed", 30),
+        J("robovision", "sgbm", 0),
+    ],
+}
+LISTS["full"] = LISTS["standard"] + [
+    J(s, m, b, p) for s in ("synthetic", "fountain", "temple", "robovision") for m in ("ours", "fixed")
+    for b in (15, 30, 60, 120, 300) for p in ("fast", "balanced", "quality")]
+
+
+# ------------------------------------------------------------------------------------------ scenes
+
+
+def prepare_scene(scene: Scene) -> dict:
+    """Photos, true cameras (transforms.json) and the reference geometry for one scene."""
+    from pipeline.cameras import write_transforms_json
+    from pipeline.synth import SynthOptions, render_scene
+
+    data = WORK / "data" / scene.name
+    if scene.kind == "synthetic":
+        opts = SynthOptions(views=32, width=200, height=200) if scene.name == "synthetic" else \
+            SynthOptions(views=20, width=120, height=120)
+        if not (data / "transforms.json").exists():
+            render_scene("turntable", data, opts, progress=False)
+        return {"image_dir": data / "images", "mask_dir": data / "masks", "poses": data / "transforms.json",
+                "truth_mesh": data / "ground_truth.ply"}
+    folder = SHARED_DATA / scene.folder
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder} is absent (../shared/data not on this machine)")
+    data.mkdir(parents=True, exist_ok=True)
+    if scene.kind == "strecha":
+        frames, image_dir, ref = load_strecha(folder), folder / "images", None
+    elif scene.kind == "middlebury":
+        frames, image_dir, ref = load_middlebury(folder), folder, None
+    else:
+        frames, image_dir = load_robovision(folder), folder / "undistorted_images"
+        ref = folder / "reference.ply"
+    tj = data / "transforms.json"
+    write_transforms_json(tj, frames, prefix="")
+    return {"image_dir": image_dir, "mask_dir": None, "poses": tj, "truth_mesh": ref}
+
+
+# ---------------------------------------------------------------------------------------- figures
+
+
+def depth_error(workspace: Path, truth_mesh: Path) -> dict | None:
+    """Median |rendered median depth - true ray distance| over confident pixels, relative to the box
+    diagonal, on the fused (training) views; None without a reference mesh."""
+    from pipeline.evaluate import load_geometry, raycast_depth
+    from pipeline.geometry import apply_transform
+
+    v, f = load_geometry(truth_mesh)
+    if f is None or not len(f):
+        return None
+    scene = json.loads((workspace / "rays" / "scene.json").read_text())
+    v_norm = apply_transform(np.asarray(scene["norm_from_world"]), v)
+    cams = {c["name"]: c for c in json.loads((workspace / "rays" / "cameras.json").read_text())}
+    listing = json.loads((workspace / "depth" / "views.json").read_text())
+    aabb = np.asarray(scene["aabb_norm"])
+    diag = float(np.linalg.norm(aabb[1] - aabb[0]))
+    errs = []
+    for row in listing["views"][:8]:
+        c = cams[row["name"]]
+        with np.load(workspace / "depth" / f"{row['name']}.npz") as z:
+            pred, conf = z["ray_depth_median"], z["confidence"]
+        true = raycast_depth(v_norm, f, np.asarray(c["K"]), np.asarray(c["c2w"]), c["height"], c["width"])
+        ok = np.isfinite(true) & (conf > 0.5) & (pred > 0)
+        errs.append(np.abs(pred[ok] - true[ok]))
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    return {"depth_error_median_rel": float(np.median(e) / diag) if len(e) else None, "pixels": int(len(e))}
+
+
+def _stage_seconds(report: dict) -> dict:
+    out = {}
+    for name, s in report.get("stages", {}).items():
+        out[name] = s.get("compute_seconds") if s.get("cached") else s.get("seconds")
+    return out
+
+
+def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
+    nerf, mesh = report.get("nerf", {}), report.get("mesh", {})
+    err = mesh.get("error", {}) if isinstance(mesh, dict) else {}
+    stage_s = _stage_seconds(report)
+    row = {
+        "stage_seconds": stage_s,
+        "seconds_total": round(sum(v for v in stage_s.values() if v), 2),
+        "seconds_to_mesh_after_rays": round(sum(stage_s.get(k) or 0 for k in ("nerf", "depth", "fuse", "mesh")), 2),
+        "peak_rss_mb": max([s.get("peak_rss_mb") or 0 for s in report.get("stages", {}).values()] or [0]),
+        "psnr_heldout_db": nerf.get("holdout_psnr_db"), "ssim_heldout": nerf.get("holdout_ssim"),
+        "nerf_steps": nerf.get("steps"), "nerf_params": nerf.get("params"), "nerf_param_mb": nerf.get("param_mb"),
+        "nerf_train_seconds": nerf.get("train_seconds"), "nerf_stopped_by": nerf.get("stopped_by"),
+        "samples_per_ray": nerf.get("samples_per_ray"),
+        "chamfer": err.get("chamfer"), "chamfer_rel_diagonal": err.get("chamfer_rel_diagonal"),
+        "fscore": err.get("fscore"), "precision": err.get("precision"), "recall": err.get("recall"),
+        "threshold": err.get("threshold"), "watertight": mesh.get("watertight"), "faces": mesh.get("faces"),
+        "units": mesh.get("units"), "scale_source": mesh.get("scale_source"),
+    }
+    pe = report.get("sfm", {}).get("pose_error", {})
+    if job["method"] == "ours-sfm" and pe:
+        row["pose_rotation_error_deg_median"] = pe.get("rotation_error_deg_median")
+        row["pose_centre_error_rel_median"] = pe.get("center_error_rel_median")
+    if prep.get("truth_mesh") and (workspace / "depth" / "views.json").exists():
+        try:
+            row.update(depth_error(workspace, prep["truth_mesh"]) or {})
+        except Exception as e:  # a figure that cannot be computed is reported, not fatal
+            row["depth_error_note"] = f"{type(e).__name__}: {e}"
+    return row
+
+
+# ------------------------------------------------------------------------------------------- jobs
+
+
+def _config(scene: Scene, job: dict, extra: list[str]):
+    from pipeline.config import load_config
+
+    sets = list(scene.overrides) + list(extra)
+    if job["budget_s"]:
+        sets += [f"nerf.time_budget_s={job['budget_s']}", "nerf.max_steps=1000000"]
+    return load_config(job["preset"], overrides=sets), sets
+
+
+def run_pipeline_job(scene: Scene, prep: dict, job: dict) -> dict:
+    from pipeline.runner import RunInputs, reconstruct
+
+    method = job["method"]
+    extra = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY,
+             "vanilla": ["nerf.model=vanilla", "nerf.eval_max_views=1",
+                         "nerf.train_probe_views=0"]}[method]
+    cfg, sets = _config(scene, job, extra)
+    ws = WORK / scene.name / f"{method}-{job['preset']}"
+    posed = method != "ours-sfm"
+    run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"] if posed else None,
+                    truth=prep["poses"], truth_mesh=prep["truth_mesh"])
+    until = "nerf" if method == "vanilla" else None  # see VANILLA_NOTE
+    report = reconstruct(run, ws, cfg, until=until, log=lambda s: None)
+    row = _summarise(report, ws, prep, job)
+    row["overrides"] = sets
+    if method == "vanilla":
+        row["note"] = VANILLA_NOTE
+        row["seconds_to_mesh_after_rays"] = None
+        row["eval_seconds"] = report["nerf"].get("eval_seconds")
+    return row
+
+
+VANILLA_NOTE = ("vanilla runs nerf only: rendering its depth for every training view (~1M rays x 192 MLP "
+                "samples) takes longer on 2 CPU cores than the whole budget sweep, so it has no mesh row")
+
+
+def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
+    """Shares sfm + rays with the `ours` workspace (same keys), then stereo depth → fuse → mesh."""
+    from pipeline.evaluate import mesh_error_against_truth
+    from pipeline.runner import RunInputs, StageContext, reconstruct
+    from stages import fuse as fuse_stage
+    from stages import mesh as mesh_stage
+    from stages.nerf.train import holdout_split
+
+    from bench.classical import stereo_depth_maps
+
+    cfg, sets = _config(scene, job, [])
+    ws = WORK / scene.name / "sgbm"
+    run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"],
+                    truth=prep["poses"], truth_mesh=prep["truth_mesh"])
+    report = reconstruct(run, ws, cfg, until="rays", log=lambda s: None)
+    stage_s = _stage_seconds(report)
+    cams = json.loads((ws / "rays" / "cameras.json").read_text())
+    train, _ = holdout_split([c["name"] for c in cams], cfg.nerf.holdout_every, None)
+    timings = {}
+    for name in ("depth", "fuse", "mesh"):
+        shutil.rmtree(ws / name, ignore_errors=True)
+    t = time.perf_counter()
+    info = stereo_depth_maps(ws / "rays", ws / "depth", train, log=lambda s: None)
+    timings["depth"] = time.perf_counter() - t
+    for name, mod, section in (("fuse", fuse_stage, cfg.fuse), ("mesh", mesh_stage, cfg.mesh)):
+        out = ws / name
+        out.mkdir()
+        ctx = StageContext(name=name, config=section, inputs={r: ws / r for r in mod.REQUIRES}, out_dir=out,
+                           run=run, device="cpu", log=lambda s: None, workspace=ws, resume_dir=ws / ".resume")
+        t = time.perf_counter()
+        figures = mod.run(ctx)
+        timings[name] = time.perf_counter() - t
+        if name == "mesh":
+            mesh_fig = figures
+    stage_s.update({k: round(v, 3) for k, v in timings.items()})
+    err = mesh_error_against_truth(ws, prep["truth_mesh"], prep["poses"], cfg.mesh.evaluation_threshold) \
+        if prep["truth_mesh"] else {}
+    return {"stage_seconds": stage_s, "seconds_total": round(sum(v for v in stage_s.values() if v), 2),
+            "seconds_to_mesh_after_rays": round(sum(timings.values()), 2),
+            "peak_rss_mb": None, "psnr_heldout_db": None, "stereo_valid_fraction": round(info["valid_fraction"], 4),
+            "chamfer": err.get("chamfer"), "chamfer_rel_diagonal": err.get("chamfer_rel_diagonal"),
+            "fscore": err.get("fscore"), "precision": err.get("precision"), "recall": err.get("recall"),
+            "threshold": err.get("threshold"), "watertight": mesh_fig.get("watertight"),
+            "faces": mesh_fig.get("faces"), "units": mesh_fig.get("units"), "overrides": sets}
+
+
+def run_job_isolated(job: dict, timeout_s: float = 7200) -> dict:
+    """One job in a fresh Python process: its peak memory is its own, a crash or a leak stays there."""
+    p = subprocess.run([sys.executable, "-m", "bench.run", "--job", json.dumps(job)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=timeout_s)
+    lines = [ln for ln in p.stdout.strip().splitlines() if ln.startswith("{")]
+    if p.returncode != 0 or not lines:
+        tail = " | ".join((p.stderr or p.stdout).strip().splitlines()[-6:])
+        raise RuntimeError(f"job exited {p.returncode}: {tail[-1500:]}")
+    return json.loads(lines[-1])
+
+
+def run_job(job: dict) -> dict:
+    scene = SCENES[job["scene"]]
+    prep = prepare_scene(scene)
+    t0 = time.perf_counter()
+    if job["method"] == "sgbm":
+        row = run_sgbm_job(scene, prep, job)
+    elif job["method"] == "nerfacto":
+        from bench.nerfstudio_peer import run_nerfacto_job
+
+        row = run_nerfacto_job(scene, prep, job, WORK)
+    else:
+        row = run_pipeline_job(scene, prep, job)
+    row["wall_seconds"] = round(time.perf_counter() - t0, 2)
+    return row
+
+
+# ------------------------------------------------------------------------------------------ machine
+
+
+def machine() -> dict:
+    import torch
+
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem_gb = None
+    try:
+        mem_gb = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
+    except (ValueError, OSError):
+        pass
+    return {"cpu": cpu, "cores": len(os.sched_getaffinity(0)), "memory_gb": mem_gb, "python": platform.python_version(),
+            "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+            "device": "cuda" if torch.cuda.is_available() else "cpu", "os": platform.platform()}
+
+
+def warmup() -> dict:
+    """First-call costs, measured apart so no job pays them: imports, torch's first kernels, open3d."""
+    t = time.perf_counter()
+    import open3d  # noqa: F401
+    import pycolmap  # noqa: F401
+    import pymeshlab  # noqa: F401
+    import torch
+
+    t_import = time.perf_counter() - t
+    t = time.perf_counter()
+    from stages.nerf.render import render_weights  # noqa: F401
+
+    x = torch.randn(4096, 64, requires_grad=True)
+    (torch.nn.functional.softplus(x).cumsum(-1).sum()).backward()
+    return {"imports_s": round(t_import, 2), "first_kernels_s": round(time.perf_counter() - t, 3)}
+
+
+def load_results() -> dict:
+    if RESULTS.exists():
+        return json.loads(RESULTS.read_text())
+    return {"runs": []}
+
+
+def save_results(res: dict) -> None:
+    tmp = RESULTS.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(res, indent=1, default=str))
+    os.replace(tmp, RESULTS)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--list", default="standard", choices=sorted(LISTS))
+    ap.add_argument("--only", nargs="*", help="run only these scenes")
+    ap.add_argument("--fresh", action="store_true", help="drop earlier results and workspaces first")
+    ap.add_argument("--report-only", action="store_true", help="rewrite BENCHMARKS.md from results.json")
+    ap.add_argument("--job", help=argparse.SUPPRESS)  # internal: run one job (JSON) and print its row
+    args = ap.parse_args(argv)
+    if args.job:
+        print(json.dumps(run_job(json.loads(args.job)), default=str))
+        return 0
+    from bench.report import write_benchmarks
+
+    if args.report_only:
+        write_benchmarks(load_results())
+        return 0
+    if args.fresh:
+        shutil.rmtree(WORK, ignore_errors=True)
+        RESULTS.unlink(missing_ok=True)
+    WORK.mkdir(parents=True, exist_ok=True)
+    res = load_results()
+    res.update({"machine": machine(), "warmup": warmup(), "list": args.list,
+                "command": f"make bench{'-quick' if args.list == 'quick' else ''}",
+                "started": time.strftime("%Y-%m-%d %H:%M:%S")})
+    jobs = [j for j in LISTS[args.list] if not args.only or j["scene"] in args.only]
+    key = lambda j: (j["scene"], j["method"], j["preset"], j["budget_s"])  # noqa: E731
+    done = {key(r) for r in res["runs"] if r.get("list") == args.list}
+    try:
+        from tqdm import tqdm
+
+        bar = tqdm(jobs, desc="bench", unit="job")
+        for job in bar:
+            if key(job) in done:
+                continue
+            bar.set_postfix_str(f"{job['scene']} {job['method']} {job['preset']} {job['budget_s']} s")
+            try:
+                row = run_job_isolated(job)
+                row["status"] = "ok"
+            except KeyboardInterrupt:
+                raise
+            except Exception as e:  # one failed baseline must not stop the others; the error is recorded
+                row = {"status": "failed", "error": f"{type(e).__name__}: {e}"}
+                print(f"\n[bench] {key(job)} failed: {row['error']}", file=sys.stderr)
+            row.update(job, list=args.list)
+            res["runs"] = [r for r in res["runs"] if not (key(r) == key(job) and r.get("list") == args.list)]
+            res["runs"].append(row)
+            save_results(res)
+    finally:
+        res["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+        save_results(res)
+        write_benchmarks(res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
