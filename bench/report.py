@@ -115,8 +115,11 @@ def _ratios(rows) -> list[str]:
     return lines
 
 
-def write_benchmarks(res: dict, path: Path | None = None) -> Path:
-    path = path or ROOT / "BENCHMARKS.md"
+def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
+    import os
+
+    path = Path(path or ROOT / "BENCHMARKS.md")
+    plots_dir = Path(plots_dir or (PLOTS if path == ROOT / "BENCHMARKS.md" else path.parent / "plots"))
     m = res.get("machine", {})
     w = res.get("warmup", {})
     L = ["# Benchmarks", "",
@@ -173,8 +176,8 @@ def write_benchmarks(res: dict, path: Path | None = None) -> Path:
         notes = sorted({r["note"] for r in rows if r.get("note")})
         if notes:
             L += [""] + [f"Note: {n}" for n in notes]
-        for p in plot_scene(res, scene, PLOTS):
-            L += ["", f"![{p.stem}](bench/plots/{p.name})"]
+        for p in plot_scene(res, scene, plots_dir):
+            L += ["", f"![{p.stem}]({os.path.relpath(p, path.parent)})"]
         L.append("")
     notes_md = ROOT / "bench" / "NOTES.md"
     if notes_md.exists():

@@ -42,6 +42,9 @@ class SfmConfig:
     point and the rotation trade off). 'always' or 'never' force it."""
     pp_refine_min_fov_deg: float = 40.0
     """Narrowest horizontal field of view at which 'auto' refines the principal point."""
+    pp_max_shift: float = 0.03
+    """'auto' keeps a refined principal point only if it moved less than this fraction of the image's
+    longer side; farther, it is trading off against the poses and is put back."""
     min_num_matches: int = 15
     """Fewest verified matches for an image pair to count."""
     min_registered_fraction: float = 0.5
@@ -291,6 +294,19 @@ def parse_override(text: str) -> dict:
     return out
 
 
+def _read_yaml(path: Path) -> dict:
+    """A config file as plain data: yaml.safe_load builds no Python objects, whatever the file says."""
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not a plain YAML config ({str(e).splitlines()[0]}); fix or remove it") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot be read ({e.strerror})") from None
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config must be a mapping of sections, not {type(data).__name__}")
+    return data or {}
+
+
 def load_config(preset: str | None = "balanced", files: typing.Sequence[Path] = (),
                 overrides: typing.Sequence[str] = ()) -> Config:
     """Defaults, then the preset (a name in configs/ or a path), then extra files, then overrides."""
@@ -303,9 +319,9 @@ def load_config(preset: str | None = "balanced", files: typing.Sequence[Path] = 
         if not path.exists():
             known = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.yaml")))
             raise ConfigError(f"preset '{preset}' not found (known presets: {known})")
-        sources.append((str(path), yaml.safe_load(path.read_text()) or {}))
+        sources.append((str(path), _read_yaml(path)))
     for f in files:
-        sources.append((str(f), yaml.safe_load(Path(f).read_text()) or {}))
+        sources.append((str(f), _read_yaml(Path(f))))
     for o in overrides:
         sources.append((f"--set {o}", parse_override(o)))
     for name, data in sources:

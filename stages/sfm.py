@@ -326,8 +326,23 @@ def _refine_principal_point(rec, cfg, notes: list) -> float:
     opts.refine_principal_point = True
     opts.print_summary = False
     opts.ceres.solver_options.num_threads = cfg.num_threads
+    before = {cid: (float(c.principal_point_x), float(c.principal_point_y)) for cid, c in rec.cameras.items()}
     pycolmap.bundle_adjustment(rec, opts)
-    notes.append(f"principal point refined in a final bundle adjustment (field of view {min(fovs):.0f} deg)")
+    shifts = {cid: math.hypot(c.principal_point_x - before[cid][0], c.principal_point_y - before[cid][1])
+              / max(c.width, c.height) for cid, c in rec.cameras.items()}
+    worst = max(shifts.values())
+    if worst > cfg.pp_max_shift:
+        # real lenses sit within ~1-2 % of the centre; a larger move is the principal point trading off
+        # against the poses (measured: two 8-photo cameras, 0.13 -> 1.4 deg): put it back, re-adjust
+        for cid, c in rec.cameras.items():
+            c.principal_point_x, c.principal_point_y = before[cid]
+        opts.refine_principal_point = False
+        pycolmap.bundle_adjustment(rec, opts)
+        notes.append(f"principal point kept fixed: refining it moved it by {100 * worst:.1f} % of the image "
+                     f"(more than {100 * cfg.pp_max_shift:.0f} %), a sign it was trading off against the poses")
+    else:
+        notes.append(f"principal point refined in a final bundle adjustment (field of view {min(fovs):.0f} deg, "
+                     f"moved by up to {100 * worst:.2f} % of the image)")
     return time.perf_counter() - t
 
 

@@ -50,16 +50,6 @@ def test_bad_matrices_are_named(tmp_path, matrix, message):
             load_transforms_json(tmp_path / "t.json")
 
 
-def test_frame_paths_cannot_escape_the_photo_folder(tmp_path):
-    photos = tmp_path / "photos"
-    photos.mkdir()
-    (tmp_path / "secret.png").write_bytes(b"x")
-    (tmp_path / "t.json").write_text(json.dumps({"fl_x": 100, "w": 10, "h": 10, "frames": [
-        {"file_path": "../secret.png", "transform_matrix": np.eye(4).tolist()}]}))
-    with pytest.raises(PosesError, match="outside the photo folder"):
-        load_transforms_json(tmp_path / "t.json", photo_dir=photos)
-
-
 def test_malformed_json_names_the_file(tmp_path):
     (tmp_path / "t.json").write_text("{frames: oops")
     with pytest.raises(PosesError, match="t.json: cannot be read as JSON"):

@@ -1,4 +1,7 @@
-"""Bad photo folders get an error that names the folder or file and says what to do."""
+"""Bad input gets an error that names the folder or file and says what to do; junk among good photos is
+skipped and listed. (Also: test_ingest.py for grey / 16-bit / RGBA / CMYK, EXIF orientations 1/3/6/8
+mixed in one folder, a 12000x9000 photo and unreadable files; test_cameras.py for malformed, NaN and
+non-rigid poses; test_cli* in test_cache.py for the exit codes.)"""
 import shutil
 
 import pytest
@@ -61,3 +64,29 @@ def test_mask_of_wrong_size_names_the_file(tmp_path, turntable):
     cv2.imwrite(str(masks / "0002.png"), np.zeros((10, 10), np.uint8))
     with pytest.raises(StageError, match=r"mask .*0002.png is 10x10 but photo 0002.jpg is 320x240"):
         _run(turntable / "images", tmp_path / "ws", mask_dir=masks)
+
+
+def test_photos_of_different_sizes_and_cameras_in_one_folder(tmp_path, turntable):
+    """Half the photos from a second camera with a smaller sensor (other size, other EXIF model): each
+    camera gets its own intrinsics and every photo registers at the right pose."""
+    import cv2
+    from PIL import Image
+
+    photos = tmp_path / "two cameras"
+    photos.mkdir()
+    for i, f in enumerate(sorted((turntable / "images").iterdir())):
+        if i % 2:
+            img = cv2.imread(str(f))
+            small = cv2.resize(img, (240, 180), interpolation=cv2.INTER_AREA)
+            exif = Image.Exif()
+            exif[0x010F], exif[0x0110] = "OtherMaker", "Pocket 2"
+            Image.fromarray(small[..., ::-1]).save(photos / f.name, quality=95, exif=exif)
+        else:
+            shutil.copy(f, photos / f.name)
+    report = _run(photos, tmp_path / "ws", truth=turntable / "transforms.json")
+    s = report["sfm"]
+    assert s["images_registered"] == 16
+    assert sorted((c["width"], c["height"]) for c in s["cameras"]) == [(240, 180), (320, 240)]
+    pe = s["pose_error"]
+    # measured 0.13 deg; 1.4 deg when the principal points were left free to trade off against the poses
+    assert pe["rotation_error_deg_median"] < 0.5 and pe["center_error_rel_median"] < 0.01
