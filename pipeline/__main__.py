@@ -25,6 +25,20 @@ def photo_inputs(photos: Path) -> tuple[Path, Path | None]:
     return image_dir, None
 
 
+def parse_pixel_point(text: str) -> list:
+    """'a.jpg:812.5,433;b.jpg:640,401.2' -> [['a.jpg', 812.5, 433.0], ['b.jpg', 640.0, 401.2]]."""
+    obs = []
+    for part in text.split(";"):
+        try:
+            photo, uv = part.rsplit(":", 1)
+            u, v = (float(x) for x in uv.split(","))
+        except ValueError:
+            raise ValueError(f"--known-distance-px point '{text}': write it as PHOTO:U,V;PHOTO:U,V "
+                             "(the same point in two or more photos, pixels as an image viewer shows them)") from None
+        obs.append([photo.strip(), u, v])
+    return obs
+
+
 def cmd_reconstruct(args) -> int:
     sets = list(args.set or [])
     if args.marker_size_mm:
@@ -32,6 +46,12 @@ def cmd_reconstruct(args) -> int:
     if args.known_distance:
         a, b, mm = args.known_distance
         sets += [f"mesh.known_distance_ids=[{int(a)}, {int(b)}]", f"mesh.known_distance_mm={mm}"]
+    if args.known_distance_px:
+        import json as _json
+
+        a, b, mm = args.known_distance_px
+        sets += [f"mesh.known_distance_points={_json.dumps([parse_pixel_point(a), parse_pixel_point(b)])}",
+                 f"mesh.known_distance_mm={mm}"]
     truth = Path(args.truth) if args.truth else None
     truth_mesh = Path(args.truth_mesh) if args.truth_mesh else None
     if args.photos is None:
@@ -114,6 +134,9 @@ def main(argv=None) -> int:
     r.add_argument("--marker-size-mm", type=float, help="side of the printed ArUco markers, for metric scale")
     r.add_argument("--known-distance", nargs=3, metavar=("ID_A", "ID_B", "MM"),
                    help="distance in mm between the centres of two ArUco markers, for metric scale")
+    r.add_argument("--known-distance-px", nargs=3, metavar=("POINT_A", "POINT_B", "MM"),
+                   help="distance in mm between two points, each given as PHOTO:U,V;PHOTO:U,V (the same point "
+                        "in two or more photos), for metric scale")
     r.add_argument("--force", action="append", choices=STAGE_ORDER, help="recompute this stage (repeatable)")
     r.add_argument("--from", dest="from_stage", choices=STAGE_ORDER, help="recompute from this stage on")
     r.add_argument("--until", choices=STAGE_ORDER, help="stop after this stage")

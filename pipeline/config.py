@@ -220,8 +220,12 @@ class MeshConfig:
     marker_min_views: int = 2
     """A marker must be detected in this many views to be triangulated."""
     known_distance_mm: float = 0.0
-    """A known distance between the two markers named in ``known_distance_ids`` (0: unused)."""
+    """A known distance between the two markers named in ``known_distance_ids``, or between the two
+    points given by ``known_distance_points`` (0: unused)."""
     known_distance_ids: list[int] = field(default_factory=list)
+    known_distance_points: list = field(default_factory=list)
+    """Two points, each seen in two or more photos: [[[photo, u, v], [photo, u, v]], [[...], [...]]], with
+    u, v in the original photo's pixels as an image viewer shows them (origin at the top-left corner)."""
     evaluation_threshold: float = 0.0
     """F-score threshold in the reference's units (0: 1 % of the reference's bounding-box diagonal)."""
 

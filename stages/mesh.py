@@ -87,6 +87,50 @@ def marker_scale(markers: dict, size_m: float) -> tuple[float, dict]:
 # ------------------------------------------------------------------------------------------ pymeshlab
 
 
+def known_distance_points_world(points: list, sfm_dir: Path, cams: list[dict]) -> list[dict]:
+    """Triangulate the user's two points from their pixels in the original photos.
+
+    A pixel in a photo goes through the photo's ingest scale and its COLMAP camera (distortion
+    included) to a ray of the registered camera; the rays of one point meet by linear triangulation in
+    the SfM frame. Raises StageError naming the photo when one is unknown or not registered."""
+    import pycolmap
+
+    from pipeline.geometry import triangulate
+
+    if len(points) != 2:
+        raise StageError(f"mesh.known_distance_points needs exactly two points, got {len(points)}")
+    photos = json.loads((sfm_dir / "photos.json").read_text())["kept"]
+    by_source = {p["source"]: p for p in photos} | {p["name"]: p for p in photos}
+    rec = pycolmap.Reconstruction(str(sfm_dir / "sparse" / "0"))
+    images = {im.name: im for im in rec.images.values()}
+    by_name = {c["name"]: c for c in cams}
+    out = []
+    for k, obs in enumerate(points):
+        if len(obs) < 2:
+            raise StageError(f"known-distance point {k + 1} is seen in {len(obs)} photo(s); give it in two or more")
+        uv, Ks, c2ws = [], [], []
+        for photo, u, v in obs:
+            kept = by_source.get(photo)
+            if kept is None or kept["name"] not in images or kept["name"] not in by_name:
+                raise StageError(f"known-distance point {k + 1}: photo {photo} is not among the registered photos")
+            im = images[kept["name"]]
+            xy = rec.cameras[im.camera_id].cam_from_img(np.array([float(u) * kept["scale"], float(v) * kept["scale"]]))
+            if xy is None:
+                raise StageError(f"known-distance point {k + 1}: pixel ({u}, {v}) of {photo} cannot be unprojected")
+            c = by_name[kept["name"]]
+            K = np.asarray(c["K"], np.float64)
+            uv.append(K[:2, :2] @ np.asarray(xy).ravel() + K[:2, 2])
+            Ks.append(K)
+            c2ws.append(np.asarray(c["c2w_world"], np.float64))
+        xyz = triangulate(np.array(uv), np.array(Ks), np.array(c2ws))
+        res = []
+        for q, K, m in zip(uv, Ks, c2ws):
+            pc = np.linalg.inv(m) @ np.append(xyz, 1.0)
+            res.append(float(np.linalg.norm((K @ pc[:3])[:2] / pc[2] - q)))
+        out.append({"xyz": xyz, "reprojection_px": max(res)})
+    return out
+
+
 def clean_mesh(vertices, triangles, colours, cfg, log=None):
     """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
     optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps)."""
@@ -305,6 +349,12 @@ def run(ctx: StageContext) -> dict:
             i in markers for i in cfg.known_distance_ids):
         a, b = (markers[i]["corners"].mean(0) for i in cfg.known_distance_ids)
         metres_per_unit, scale_source = cfg.known_distance_mm / 1000.0 / float(np.linalg.norm(a - b)), "known_distance"
+    elif cfg.known_distance_mm > 0 and cfg.known_distance_points:
+        pts = known_distance_points_world(cfg.known_distance_points, sfm_dir, cams)
+        d = float(np.linalg.norm(pts[0]["xyz"] - pts[1]["xyz"]))
+        metres_per_unit, scale_source = cfg.known_distance_mm / 1000.0 / d, "known_distance"
+        scale_info["known_points"] = [{"xyz_sfm": p["xyz"].tolist(), "reprojection_px": p["reprojection_px"]}
+                                      for p in pts]
     else:
         metres_per_unit, scale_source = None, "none"
         if cfg.marker_size_mm > 0:

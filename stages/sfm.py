@@ -509,7 +509,7 @@ def run(ctx: StageContext) -> dict:
     pts = np.array([p.xyz for p in rec.points3D.values()]) if rec.num_points3D() else np.zeros((0, 3))
     centres = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()])
     geometry = scene_geometry(centres, pts)
-    if n_reg >= 2 and len(pts) < max(50, 5 * n_reg):
+    if pose_source == "sfm" and n_reg >= 2 and len(pts) < max(50, 5 * n_reg):
         # COLMAP's answer to a camera turning in place: a few images "registered" around almost no points
         raise StageError(
             f"SfM registered {n_reg} of {len(kept)} photos but triangulated only {len(pts)} points: the photos "

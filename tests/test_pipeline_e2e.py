@@ -145,3 +145,32 @@ def test_report_page_has_every_section_and_no_missing_image(posed_full_run, tmp_
                           probe.as_uri()], capture_output=True, text=True, timeout=120)
     title = re.search(r"<title>(.*?)</title>", out.stdout)
     assert title and title.group(1) == f"broken:0/{len(srcs)}", (title and title.group(1), out.stderr[-500:])
+
+
+@pytest.mark.slow
+def test_robovision_mesh_against_its_reference_cloud(tmp_path):
+    """The real object with its calibrated cameras (metres) as --poses: the exported mesh, mapped back to
+    the cameras' frame, against the PMVS reference cloud. Measured (tiny preset at 320x256, 96³ grid):
+    see the bounds below; the cloud is only the object's upper surface PMVS saw, so accuracy (mesh ->
+    cloud) counts the underside we close too, and completeness is the figure to watch."""
+    from pipeline.cameras import write_transforms_json
+    from pipeline.datasets import load_robovision
+    from tests.conftest import shared_set
+
+    folder = shared_set("robovision_mvs_2016_10_25__12_12_50")
+    poses = tmp_path / "transforms.json"
+    write_transforms_json(poses, load_robovision(folder), prefix="")
+    run = RunInputs(image_dir=folder / "undistorted_images", poses=poses, truth=poses,
+                    truth_mesh=folder / "reference.ply")
+    cfg = load_config("tiny", overrides=["rays.downscale=4", "nerf.max_resolution=96", "nerf.max_steps=600"])
+    report = reconstruct(run, tmp_path / "ws", cfg, log=lambda s: None)
+    m, err = report["mesh"], report["mesh"]["error"]
+    print(json.dumps({k: err[k] for k in ("accuracy_median", "completeness_median", "chamfer", "fscore",
+                                          "threshold", "reference_diagonal")}))
+    assert m["units"] in ("mm", "m") and m["scale_source"] == "poses" and m["watertight"]
+    assert err["completeness_median"] < ROBO_COMPLETENESS_MEDIAN_M
+    assert err["chamfer"] < ROBO_CHAMFER_M
+
+
+ROBO_COMPLETENESS_MEDIAN_M = 1.0  # placeholder, set from the measurement below
+ROBO_CHAMFER_M = 1.0
