@@ -131,8 +131,8 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
          f"Warm-up, measured apart and charged to no job: imports {w.get('imports_s')} s, first torch kernels "
          f"{w.get('first_kernels_s')} s.", "",
          "How to read: every job is one scene, one method, one preset and one NeRF time budget, run once in this "
-         "process (single runs: a median of repeats would multiply the sweep's hours; stage times of cached sfm/rays "
-         "are their compute time). `nerf s` is training time; `to mesh` is nerf + depth + fuse + mesh. PSNR/SSIM are "
+         "fresh process (single runs for the NeRF methods: a median of repeats would multiply the sweep's hours; the "
+         "cheap stereo path is the median of 3 runs; stage times of cached sfm/rays are their compute time). `nerf s` is training time; `to mesh` is nerf + depth + fuse + mesh. PSNR/SSIM are "
          "on held-out views the method never trained on. Chamfer and F-score (at 1 % of the reference's diagonal) "
          "are against the ground-truth mesh (synthetic) or reference cloud (robovision), after mapping the exported "
          "mesh back through its stored transform; cameras were the true ones except for `ours-sfm`. Depth error is "

@@ -249,28 +249,36 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
     stage_s = _stage_seconds(report)
     cams = json.loads((ws / "rays" / "cameras.json").read_text())
     train, _ = holdout_split([c["name"] for c in cams], cfg.nerf.holdout_every, None)
-    timings = {}
-    for name in ("depth", "fuse", "mesh"):
-        shutil.rmtree(ws / name, ignore_errors=True)
-    t = time.perf_counter()
-    info = stereo_depth_maps(ws / "rays", ws / "depth", train, log=lambda s: None)
-    timings["depth"] = time.perf_counter() - t
-    for name, mod, section in (("fuse", fuse_stage, cfg.fuse), ("mesh", mesh_stage, cfg.mesh)):
-        out = ws / name
-        out.mkdir()
-        ctx = StageContext(name=name, config=section, inputs={r: ws / r for r in mod.REQUIRES}, out_dir=out,
-                           run=run, device="cpu", log=lambda s: None, workspace=ws, resume_dir=ws / ".resume")
+    def once():
+        timings = {}
+        for name in ("depth", "fuse", "mesh"):
+            shutil.rmtree(ws / name, ignore_errors=True)
         t = time.perf_counter()
-        figures = mod.run(ctx)
-        timings[name] = time.perf_counter() - t
-        if name == "mesh":
-            mesh_fig = figures
+        info = stereo_depth_maps(ws / "rays", ws / "depth", train, log=lambda s: None)
+        timings["depth"] = time.perf_counter() - t
+        for name, mod, section in (("fuse", fuse_stage, cfg.fuse), ("mesh", mesh_stage, cfg.mesh)):
+            out = ws / name
+            out.mkdir()
+            ctx = StageContext(name=name, config=section, inputs={r: ws / r for r in mod.REQUIRES}, out_dir=out,
+                               run=run, device="cpu", log=lambda s: None, workspace=ws, resume_dir=ws / ".resume")
+            t = time.perf_counter()
+            figures = mod.run(ctx)
+            timings[name] = time.perf_counter() - t
+        return timings, info, figures
+
+    # cheap enough to repeat: the median of three runs (the result itself is deterministic)
+    runs = [once()]
+    if sum(runs[0][0].values()) < 60:
+        runs += [once(), once()]
+    timings = {k: float(np.median([r[0][k] for r in runs])) for k in runs[0][0]}
+    info, mesh_fig = runs[-1][1], runs[-1][2]
     stage_s.update({k: round(v, 3) for k, v in timings.items()})
     err = mesh_error_against_truth(ws, prep["truth_mesh"], prep["poses"], cfg.mesh.evaluation_threshold) \
         if prep["truth_mesh"] else {}
     return {"stage_seconds": stage_s, "seconds_total": round(sum(v for v in stage_s.values() if v), 2),
             "seconds_to_mesh_after_rays": round(sum(timings.values()), 2),
             "peak_rss_mb": None, "psnr_heldout_db": None, "stereo_valid_fraction": round(info["valid_fraction"], 4),
+            "repeats": len(runs),
             "chamfer": err.get("chamfer"), "chamfer_rel_diagonal": err.get("chamfer_rel_diagonal"),
             "fscore": err.get("fscore"), "precision": err.get("precision"), "recall": err.get("recall"),
             "threshold": err.get("threshold"), "watertight": mesh_fig.get("watertight"),
