@@ -148,11 +148,14 @@ def test_report_page_has_every_section_and_no_missing_image(posed_full_run, tmp_
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "not reached yet: measured completeness median 11.6 mm, Chamfer 16.4 mm, F 0.0 on a 60 mm reference "
+    "(held-out 16.5 dB, mesh bbox 94x101x58 mm for a ~40 mm object, 4 components, not watertight): ten "
+    "grey training views 30 deg apart on one ring are too sparse for the tiny preset's field"))
 def test_robovision_mesh_against_its_reference_cloud(tmp_path):
     """The real object with its calibrated cameras (metres) as --poses: the exported mesh, mapped back to
-    the cameras' frame, against the PMVS reference cloud. Measured (tiny preset at 320x256, 96³ grid):
-    see the bounds below; the cloud is only the object's upper surface PMVS saw, so accuracy (mesh ->
-    cloud) counts the underside we close too, and completeness is the figure to watch."""
+    the cameras' frame, against the PMVS reference cloud (metres). The bounds are the target (1 mm
+    completeness on a ~40 mm object); the xfail says what is measured today."""
     from pipeline.cameras import write_transforms_json
     from pipeline.datasets import load_robovision
     from tests.conftest import shared_set
@@ -172,5 +175,5 @@ def test_robovision_mesh_against_its_reference_cloud(tmp_path):
     assert err["chamfer"] < ROBO_CHAMFER_M
 
 
-ROBO_COMPLETENESS_MEDIAN_M = 1.0  # placeholder, set from the measurement below
-ROBO_CHAMFER_M = 1.0
+ROBO_COMPLETENESS_MEDIAN_M = 0.001  # 1 mm on a ~40 mm object: the target, not reached (see the xfail)
+ROBO_CHAMFER_M = 0.002

@@ -131,6 +131,7 @@ def run(ctx: StageContext) -> dict:
                         "occupied_fraction": round(float(model.occupancy.float().mean()), 4),
                         "capacity": trainer.capacity, "seen_cells": trainer.seen_info})
     if rows:
+        train_db = f"{figures['train_psnr_db']:.2f} dB" if figures["train_psnr_db"] is not None else "not rendered"
         ctx.log(f"[nerf] held-out PSNR {figures['holdout_psnr_db']:.2f} dB, SSIM {figures['holdout_ssim']:.3f} "
-                f"({len(rows)} views); training views {figures['train_psnr_db']:.2f} dB")
+                f"({len(rows)} views); training views {train_db}")
     return figures
