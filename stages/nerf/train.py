@@ -263,6 +263,7 @@ class _DeferredInterrupt:
         import threading
 
         self.requested = None
+        self.forced = False
         self._old = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -271,6 +272,7 @@ class _DeferredInterrupt:
 
     def _handle(self, signum, frame):
         if self.requested is not None:
+            self.forced = True
             raise KeyboardInterrupt(f"signal {signum} (second)")
         self.requested = signum
 
@@ -610,7 +612,9 @@ class Trainer:
                     save_checkpoint(self.checkpoint, self.state())
                     last_ckpt = time.perf_counter()
         except KeyboardInterrupt:
-            if self.checkpoint is not None and stop.requested:
+            # not after a second signal: that one may land mid-step, and a torn checkpoint would not
+            # resume to the uninterrupted result (the one from the last boundary stays)
+            if self.checkpoint is not None and not stop.forced:
                 save_checkpoint(self.checkpoint, self.state())
                 self.log(f"[nerf] interrupted at step {self.step}: checkpoint saved, a rerun resumes from it")
             raise
