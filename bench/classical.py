@@ -81,6 +81,12 @@ def stereo_z_depth(img_i: np.ndarray, img_j: np.ndarray, K_i, K_j, c2w_i, c2w_j,
     min_disp = int(math.floor(d_min))
     num_disp = int(16 * math.ceil(max(d_max - min_disp, 16) / 16))
     num_disp = min(num_disp, 16 * 24)
+    width = ri.shape[1]
+    if min_disp + num_disp > width - 2 * block:
+        # a close, wide-baseline pair: the search range must still fit in the rectified image
+        num_disp = 16 * ((width - 2 * block - min_disp) // 16)
+        if num_disp < 16:
+            return np.zeros((H, W), np.float32)
     sgbm = cv2.StereoSGBM_create(minDisparity=min_disp, numDisparities=num_disp, blockSize=block,
                                  P1=8 * block * block, P2=32 * block * block, disp12MaxDiff=1,
                                  uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,

@@ -179,6 +179,17 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
         for p in plot_scene(res, scene, plots_dir):
             L += ["", f"![{p.stem}]({os.path.relpath(p, path.parent)})"]
         L.append("")
+    from bench.run import LISTS
+
+    done = {(r["scene"], r["method"], r["preset"], r["budget_s"]) for r in res.get("runs", [])
+            if r.get("list") == res.get("list")}
+    missing = [j for j in LISTS.get(res.get("list"), [])
+               if (j["scene"], j["method"], j["preset"], j["budget_s"]) not in done]
+    if missing:
+        L += ["## Not measured in this run", "",
+              "These jobs of the list did not run (the run was stopped before them); rerun the same command to "
+              "add them (finished jobs are kept):", ""]
+        L += [f"- {j['scene']} {j['method']} ({j['preset']}) {j['budget_s']} s" for j in missing] + [""]
     notes_md = ROOT / "bench" / "NOTES.md"
     if notes_md.exists():
         L += [notes_md.read_text()]

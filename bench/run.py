@@ -83,9 +83,9 @@ LISTS = {
         J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
         J("synthetic", "fixed", 15), J("synthetic", "fixed", 60),
         J("synthetic", "vanilla", 60), J("synthetic", "sgbm", 0), J("synthetic", "nerfacto", 60),
-        J("fountain", "ours", 30), J("fountain", "ours", 120), J("fountain", "fixed", 30), J("fountain", "sgbm", 0),
-        J("robovision", "ours", 30), J("robovision", "ours", 120), J("robovision", "fixed", 30),
-        J("robovision", "sgbm", 0),
+        J("fountain", "ours", 30), J("fountain", "sgbm", 0), J("fountain", "ours", 120), J("fountain", "fixed", 30),
+        J("robovision", "ours", 30), J("robovision", "sgbm", 0), J("robovision", "ours", 120),
+        J("robovision", "fixed", 30),
     ],
 }
 LISTS["full"] = LISTS["standard"] + [
