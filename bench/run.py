@@ -391,7 +391,7 @@ def main(argv=None) -> int:
                 "started": time.strftime("%Y-%m-%d %H:%M:%S")})
     jobs = [j for j in LISTS[args.list] if not args.only or j["scene"] in args.only]
     key = lambda j: (j["scene"], j["method"], j["preset"], j["budget_s"])  # noqa: E731
-    done = {key(r) for r in res["runs"] if r.get("list") == args.list}
+    done = {key(r) for r in res["runs"] if r.get("list") == args.list and r.get("status") == "ok"}  # failed: retried
     try:
         from tqdm import tqdm
 
