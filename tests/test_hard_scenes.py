@@ -34,7 +34,7 @@ def test_repeated_texture_is_registered_correctly_or_refused(tmp_path):
     registered = report["sfm"]["images_registered"]
     assert registered >= 8
     assert pe["images_compared"] == registered
-    # measured: all 16 registered, median 0.05 deg; a model folded by the repetition would be off by degrees
+    # a model folded by the repetition would be off by tens of degrees for the photos it misplaced
     assert pe["rotation_error_deg_max"] < 2.0 and pe["center_error_rel_median"] < 0.02
 
 
