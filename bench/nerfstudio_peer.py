@@ -8,7 +8,6 @@ the held-out photos, not taken from nerfstudio's output."""
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import subprocess
 import time

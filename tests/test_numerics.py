@@ -75,7 +75,6 @@ def test_the_normalised_frame_does_not_depend_on_units_or_offset(rays_at_every_s
 def test_whole_pipeline_has_the_same_relative_error_at_every_scale(name, turntable, tmp_path):
     scale, offset = SCENES[name]
     poses = _rescaled_poses(turntable, tmp_path, scale, offset)
-    from pipeline.cameras import Frame  # noqa: F401
     import open3d as o3d
 
     truth = o3d.io.read_triangle_mesh(str(turntable / "ground_truth.ply"))
