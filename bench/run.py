@@ -38,6 +38,16 @@ from pipeline.datasets import SHARED_DATA, load_middlebury, load_robovision, loa
 BENCH = ROOT / "bench"
 RESULTS = BENCH / "results.json"
 WORK = BENCH / "runs"
+QUICK = BENCH / "quick"
+"""The quick list's results, page and plots: a development check must never overwrite the committed
+BENCHMARKS.md and bench/results.json of the standard list."""
+
+
+def outputs(list_name: str) -> tuple[Path, Path]:
+    """(results.json, BENCHMARKS.md) of one list."""
+    if list_name == "quick":
+        return QUICK / "results.json", QUICK / "BENCHMARKS.md"
+    return RESULTS, ROOT / "BENCHMARKS.md"
 
 FIXED_CAPACITY = ["nerf.voxel_size=0.0001", "nerf.shrink_box=false", "nerf.max_resolution=192",
                   "nerf.memory_budget_mb=8192"]
@@ -85,6 +95,8 @@ LISTS = {
         J("fountain", "ours", 30), J("fountain", "sgbm", 0), J("fountain", "ours", 120), J("fountain", "fixed", 30),
         J("robovision", "ours", 30), J("robovision", "sgbm", 0), J("robovision", "ours", 120),
         J("robovision", "fixed", 30),
+        J("fountain", "vanilla", 60), J("robovision", "vanilla", 60),
+        J("fountain", "nerfacto", 60), J("robovision", "nerfacto", 60),
     ],
 }
 LISTS["full"] = LISTS["standard"] + [
@@ -352,16 +364,17 @@ def warmup() -> dict:
     return {"imports_s": round(t_import, 2), "first_kernels_s": round(time.perf_counter() - t, 3)}
 
 
-def load_results() -> dict:
-    if RESULTS.exists():
-        return json.loads(RESULTS.read_text())
+def load_results(path: Path = RESULTS) -> dict:
+    if path.exists():
+        return json.loads(path.read_text())
     return {"runs": []}
 
 
-def save_results(res: dict) -> None:
-    tmp = RESULTS.with_suffix(".json.tmp")
+def save_results(res: dict, path: Path = RESULTS) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(res, indent=1, default=str))
-    os.replace(tmp, RESULTS)
+    os.replace(tmp, path)
 
 
 def main(argv=None) -> int:
@@ -377,18 +390,21 @@ def main(argv=None) -> int:
         return 0
     from bench.report import write_benchmarks
 
+    results_path, page = outputs(args.list)
     if args.report_only:
-        write_benchmarks(load_results())
+        write_benchmarks(load_results(results_path), page)
         return 0
+    jobs = [j for j in LISTS[args.list] if not args.only or j["scene"] in args.only]
     if args.fresh:
-        shutil.rmtree(WORK, ignore_errors=True)
-        RESULTS.unlink(missing_ok=True)
+        # only this list's results and its scenes' workspaces: the other list's figures stay
+        for name in sorted({j["scene"] for j in jobs}):
+            shutil.rmtree(WORK / name, ignore_errors=True)
+        results_path.unlink(missing_ok=True)
     WORK.mkdir(parents=True, exist_ok=True)
-    res = load_results()
+    res = load_results(results_path)
     res.update({"machine": machine(), "warmup": warmup(), "list": args.list,
                 "command": f"make bench{'-quick' if args.list == 'quick' else ''}",
                 "started": time.strftime("%Y-%m-%d %H:%M:%S")})
-    jobs = [j for j in LISTS[args.list] if not args.only or j["scene"] in args.only]
     key = lambda j: (j["scene"], j["method"], j["preset"], j["budget_s"])  # noqa: E731
     done = {key(r) for r in res["runs"] if r.get("list") == args.list and r.get("status") == "ok"}  # failed: retried
     try:
@@ -410,11 +426,11 @@ def main(argv=None) -> int:
             row.update(job, list=args.list)
             res["runs"] = [r for r in res["runs"] if not (key(r) == key(job) and r.get("list") == args.list)]
             res["runs"].append(row)
-            save_results(res)
+            save_results(res, results_path)
     finally:
         res["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
-        save_results(res)
-        write_benchmarks(res)
+        save_results(res, results_path)
+        write_benchmarks(res, page)
     return 0
 
 

@@ -144,6 +144,9 @@ class NerfConfig:
     """Total-variation weight on the density grid (random vertex subset per step)."""
     tv_colour: float = 0.0
     tv_vertices: int = 65536
+    distortion_weight: float = 0.0
+    """Weight of the distortion loss (weight spread along a ray, in normalised units: the box spans
+    about 2), which pulls each ray's weight into one thin surface: fewer floaters, sharper depth."""
     opacity_weight: float = 0.1
     """With masks: weight of the opacity-vs-mask loss (the background is not modelled)."""
     max_nonfinite_steps: int = 20

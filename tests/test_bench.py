@@ -81,3 +81,35 @@ def test_benchmarks_page_lists_every_run_with_its_ratios(tmp_path):
     assert "| ours | 30 |" in page and "| fixed | 30 |" in page and "failed: RuntimeError: ns-train exited 1" in page
     assert "ours 30 s vs fixed 30 s: PSNR +5.00 dB, Chamfer ×0.50" in page
     assert "parameters ×0.25" in page and "test cpu, 2 cores" in page
+
+
+def test_quick_list_never_touches_the_standard_results(tmp_path, monkeypatch):
+    """`make bench-quick --fresh` during development must leave BENCHMARKS.md, bench/results.json and the
+    standard list's workspaces alone."""
+    import json
+
+    import bench.run as br
+
+    monkeypatch.setattr(br, "RESULTS", tmp_path / "results.json")
+    monkeypatch.setattr(br, "QUICK", tmp_path / "quick")
+    monkeypatch.setattr(br, "WORK", tmp_path / "runs")
+    standard = {"list": "standard", "runs": [{"scene": "fountain", "method": "ours", "preset": "balanced",
+                                              "budget_s": 30, "status": "ok", "list": "standard"}]}
+    br.RESULTS.write_text(json.dumps(standard))
+    (br.WORK / "fountain" / "ours-balanced").mkdir(parents=True)
+    (br.WORK / "synthetic-quick" / "ours-balanced").mkdir(parents=True)
+    # the harness's bookkeeping under test, not the jobs: each job "runs" instantly
+    import bench.report
+
+    monkeypatch.setitem(br.LISTS, "quick", [br.J("synthetic-quick", "ours", 10)])
+    monkeypatch.setattr(br, "run_job_isolated", lambda job: {"psnr_heldout_db": 30.0})
+    monkeypatch.setattr(br, "warmup", lambda: {})
+    pages = []
+    monkeypatch.setattr(bench.report, "write_benchmarks", lambda res, page: pages.append(page))
+    br.main(["--list", "quick", "--fresh"])
+    assert json.loads(br.RESULTS.read_text()) == standard
+    assert (br.WORK / "fountain" / "ours-balanced").is_dir()
+    assert not (br.WORK / "synthetic-quick" / "ours-balanced").exists()
+    quick = json.loads((tmp_path / "quick" / "results.json").read_text())
+    assert [(r["scene"], r["psnr_heldout_db"]) for r in quick["runs"]] == [("synthetic-quick", 30.0)]
+    assert pages == [tmp_path / "quick" / "BENCHMARKS.md"] and br.outputs("standard")[1].name == "BENCHMARKS.md"

@@ -4,8 +4,8 @@ import math
 import pytest
 import torch
 
-from stages.nerf.render import (accumulated_opacity, composite, density_normals, expected_depth, median_depth,
-                                ray_aabb, render_weights, uniform_intervals)
+from stages.nerf.render import (accumulated_opacity, composite, density_normals, distortion_loss, expected_depth,
+                                median_depth, ray_aabb, render_weights, uniform_intervals)
 
 D = torch.float64
 
@@ -143,3 +143,43 @@ def test_normals_from_density_gradient_of_a_sphere():
 
     p = torch.tensor([[1.0, 0, 0], [0, -1.0, 0], [0.6, 0.8, 0]], dtype=D)
     assert torch.allclose(density_normals(density, p), p, atol=1e-9)
+
+
+def test_distortion_loss_against_the_double_sum_and_closed_forms():
+    g = torch.Generator().manual_seed(3)
+    w = torch.rand(5, 40, generator=g, dtype=D) / 20
+    t = torch.cumsum(torch.rand(5, 40, generator=g, dtype=D) + 0.01, -1)
+    delta = torch.rand(5, 40, generator=g, dtype=D) * 0.01
+    brute = (w[:, :, None] * w[:, None, :] * (t[:, :, None] - t[:, None, :]).abs()).sum((1, 2)) \
+        + (w ** 2 * delta).sum(-1) / 3
+    assert torch.allclose(distortion_loss(w, t, delta), brute, rtol=1e-12, atol=1e-15)
+    # one opaque interval of length d: w^2 d / 3; two spikes a distance L apart: 2 w1 w2 L
+    assert distortion_loss(torch.tensor([[1.0]], dtype=D), torch.tensor([[2.0]], dtype=D),
+                           torch.tensor([[0.3]], dtype=D)).item() == pytest.approx(0.1, rel=1e-12)
+    two = distortion_loss(torch.tensor([[0.5, 0.0, 0.25]], dtype=D), torch.tensor([[1.0, 7.0, 3.0]], dtype=D),
+                          torch.zeros(1, 3, dtype=D))
+    assert two.item() == pytest.approx(2 * 0.5 * 0.25 * 2.0, rel=1e-12)
+    # the same weight spread wider costs more: what pulls floaters and smeared surfaces together
+    mid = torch.linspace(0, 1, 11, dtype=D)[None]
+    tight = torch.zeros(1, 11, dtype=D).index_fill(1, torch.tensor([5]), 1.0)
+    spread = torch.full((1, 11), 1 / 11, dtype=D)
+    assert distortion_loss(spread, mid, torch.full_like(mid, 0.1)) > distortion_loss(tight, mid, torch.full_like(mid, 0.1))
+
+
+def test_distortion_loss_gradcheck_and_padding():
+    g = torch.Generator().manual_seed(4)
+    sigma = (torch.rand(3, 12, generator=g, dtype=D) * 4).requires_grad_(True)
+    t = torch.cumsum(torch.rand(3, 12, generator=g, dtype=D) + 0.05, -1)
+    delta = torch.full_like(t, 0.05)
+
+    def f(s):
+        w, _, _ = render_weights(s, delta)
+        return distortion_loss(w, t, delta)
+
+    assert torch.autograd.gradcheck(f, (sigma,))
+    # zero-weight padding after the samples (the marcher's layout) changes nothing, whatever its t
+    w, _, _ = render_weights(sigma.detach(), delta)
+    padded = distortion_loss(torch.cat([w, torch.zeros(3, 4, dtype=D)], 1),
+                             torch.cat([t, torch.full((3, 4), -50.0, dtype=D)], 1),
+                             torch.cat([delta, torch.zeros(3, 4, dtype=D)], 1))
+    assert torch.allclose(padded, distortion_loss(w, t, delta), rtol=1e-12)

@@ -168,7 +168,7 @@ def march(field: GridField, rays_o: torch.Tensor, rays_d: torch.Tensor, near: to
 
 
 def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=None,
-                colour_weight_threshold: float = 1e-4, want_depth: bool = False):
+                colour_weight_threshold: float = 1e-4, want_depth: bool = False, want_distortion: bool = False):
     """Volume-render a batch of rays through the grid field.
 
     Colour is evaluated only where the weight exceeds ``colour_weight_threshold`` (this is where
@@ -190,6 +190,9 @@ def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=
     opacity = render.accumulated_opacity(weights)
     rgb = rgb + (1.0 - opacity)[:, None] * background
     out = {"rgb": rgb, "opacity": opacity, "samples": len(ts), "colour_samples": int(live.sum())}
+    if want_distortion:
+        t_mid = torch.zeros(R * K, device=rays_o.device, dtype=ts.dtype).index_put((pos,), ts).view(R, K)
+        out["distortion"] = render.distortion_loss(weights, t_mid, delta)
     if want_depth:
         t_pad = torch.zeros(R * K, device=rays_o.device).index_put((pos,), ts).view(R, K)
         # padding repeats each ray's last t so the intervals stay ordered

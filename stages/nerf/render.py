@@ -121,6 +121,24 @@ def median_depth(sigma: torch.Tensor, t_starts: torch.Tensor, t_ends: torch.Tens
     return torch.where(any_cross, t, fallback.expand_as(t))
 
 
+def distortion_loss(weights: torch.Tensor, t_mid: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
+    """(R,) Mip-NeRF 360's distortion loss for intervals ordered along each ray:
+
+        sum_ij w_i w_j |m_i - m_j|  +  1/3 sum_i w_i^2 delta_i
+
+    (m the interval midpoints). Small when the weight sits in one short run, as on an opaque surface,
+    and large for weight spread along the ray (fog, floaters, a surface smeared over many cells). The
+    double sum is 2 sum_i w_i (m_i W_<i - S_<i) with W, S exclusive cumsums of w and w m, so it costs O(S).
+    Padded entries must have zero weight; their midpoints may be anything.
+    """
+    wm = weights * t_mid
+    w_before = torch.cumsum(weights, -1) - weights
+    wm_before = torch.cumsum(wm, -1) - wm
+    between = 2.0 * (weights * (t_mid * w_before - wm_before)).sum(-1)
+    within = (weights ** 2 * deltas.clamp_min(0.0)).sum(-1) / 3.0
+    return between + within
+
+
 def density_normals(density_fn, points: torch.Tensor) -> torch.Tensor:
     """Outward unit normals -grad(sigma)/|grad(sigma)| at (N,3) points (autograd)."""
     with torch.enable_grad():

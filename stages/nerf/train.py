@@ -218,10 +218,11 @@ def view_dependence(field: GridField, views: Views, idx: torch.Tensor, backgroun
 
 
 def render_rays(model, rays_o, rays_d, near, far, background, generator=None, jitter=None,
-                want_depth=False):
+                want_depth=False, want_distortion=False):
     if isinstance(model, GridField):
         return render_grid(model, rays_o, rays_d, near, far, background, jitter=jitter, want_depth=want_depth,
-                           colour_weight_threshold=1e-4 if model.training else 1e-5)
+                           colour_weight_threshold=1e-4 if model.training else 1e-5,
+                           want_distortion=want_distortion)
     return render_vanilla(model, rays_o, rays_d, near, far, background, generator=generator, want_depth=want_depth)
 
 
@@ -461,8 +462,10 @@ class Trainer:
         self.touched = ([], [])
         if isinstance(self.model, GridField):
             self.model.touched = self.touched
+        grid = isinstance(self.model, GridField)
+        distortion = grid and cfg.distortion_weight > 0
         out = render_rays(self.model, tr.origins[idx], tr.directions[idx], tr.near_far[idx, 0], tr.near_far[idx, 1],
-                          self.background(), generator=self.gen, jitter=jitter)
+                          self.background(), generator=self.gen, jitter=jitter, want_distortion=distortion)
         target = tr.rgb[idx]
         mse = torch.mean((out["rgb"] - target) ** 2)
         loss = mse
@@ -470,7 +473,8 @@ class Trainer:
             loss = loss + torch.mean((out["rgb_coarse"] - target) ** 2)
         if self.has_masks and cfg.opacity_weight > 0:
             loss = loss + cfg.opacity_weight * torch.mean((out["opacity"] - tr.mask[idx]) ** 2)
-        grid = isinstance(self.model, GridField)
+        if distortion:
+            loss = loss + cfg.distortion_weight * out["distortion"].mean()
         if grid and (cfg.tv_density > 0 or cfg.tv_colour > 0):
             from .grid import total_variation
 
