@@ -27,7 +27,7 @@ import numpy as np
 from pipeline.runner import RunInputs, StageContext, StageError
 
 NAME = "sfm"
-VERSION = 1
+VERSION = 2
 REQUIRES: tuple = ()
 SECTION = "sfm"
 
@@ -107,6 +107,21 @@ def _to_rgb8(im) -> tuple[np.ndarray, np.ndarray | None]:
     return np.asarray(im), alpha
 
 
+def alpha_is_valid_region(alpha: np.ndarray, border_opaque_min: float = 0.5) -> bool:
+    """True when an alpha channel marks the photo's valid pixels, not the object.
+
+    An object mask (NeRF-style RGBA photos) leaves the background transparent, and the background
+    is what the image border shows. An alpha that is opaque along most of the border marks instead
+    where the image holds data, as undistortion tools write it (transparent only in the corners that
+    the undistorted image does not fill); taking it for an object mask would tell the field that the
+    whole frame is solid object."""
+    a = np.asarray(alpha)
+    # a band 3 % in from the edges: undistorted images often carry a transparent frame a pixel or two wide
+    r, c = int(0.03 * a.shape[0]), int(0.03 * a.shape[1])
+    border = np.concatenate([a[r], a[-1 - r], a[:, c], a[:, -1 - c]])
+    return float(np.mean(border > 127)) > border_opaque_min
+
+
 def ingest_photo(src: Path, max_side: int) -> dict:
     """Decode one photo upright; returns rgb, alpha, scale and metadata. Raises ValueError if unusable."""
     from PIL import Image, ImageOps
@@ -170,7 +185,7 @@ def ingest(ctx: StageContext) -> tuple[list[dict], list[dict]]:
     img_out = ctx.out_dir / "images"
     mask_out = ctx.out_dir / "masks"
     img_out.mkdir()
-    kept, skipped, seen = [], [], {}
+    kept, skipped, seen, valid_region_alpha = [], [], {}, []
     for src in tqdm(files, desc="[sfm] reading photos", unit="photo", leave=False):
         if src.suffix.lower() not in IMAGE_EXTENSIONS:
             skipped.append({"name": src.name, "reason": f"not an image file type ({src.suffix or 'no extension'})"})
@@ -198,9 +213,11 @@ def ingest(ctx: StageContext) -> tuple[list[dict], list[dict]]:
                 raise StageError(f"could not encode {src.name} for SfM")
             (img_out / name).write_bytes(buf.tobytes())
         mask = None
-        if d["alpha"] is not None:
+        if d["alpha"] is not None and alpha_is_valid_region(d["alpha"]):
+            valid_region_alpha.append(src.name)
+        elif d["alpha"] is not None:
             mask = d["alpha"]
-        elif ctx.run.mask_dir is not None:
+        if mask is None and ctx.run.mask_dir is not None:
             cand = [ctx.run.mask_dir / (src.stem + ".png"), ctx.run.mask_dir / (src.name + ".png"),
                     ctx.run.mask_dir / src.name]
             mpath = next((c for c in cand if c.exists()), None)
@@ -224,9 +241,14 @@ def ingest(ctx: StageContext) -> tuple[list[dict], list[dict]]:
         ex = d["exif"]
         kept.append({"name": name, "source": src.name, "width": rgb.shape[1], "height": rgb.shape[0],
                      "scale": d["scale"], "orig_size": d["orig_size"], "exif": ex, "has_mask": mask is not None,
+                     "alpha_valid_region": src.name in valid_region_alpha,
                      "camera_group": f"{rgb.shape[1]}x{rgb.shape[0]}|{ex.get('make', '')}|{ex.get('model', '')}"})
     for s in skipped:
         ctx.log(f"[sfm] warning: skipped {s['name']}: {s['reason']}")
+    if valid_region_alpha:
+        ctx.log(f"[sfm] the alpha channel of {len(valid_region_alpha)} photos ({valid_region_alpha[0]}, ...) is opaque "
+                "along the image border: taken as the region of valid pixels, not as an object mask; pass object "
+                "masks with a masks/ folder to use them")
     if len(kept) < 3:
         raise StageError(f"only {len(kept)} usable photos in {ctx.run.image_dir} "
                          f"({len(skipped)} skipped); SfM needs at least 3 overlapping photos")
@@ -443,6 +465,10 @@ def run(ctx: StageContext) -> dict:
     sparse_dir = ctx.out_dir / "sparse"
     sparse_dir.mkdir()
     notes = []
+    n_valid_region = sum(k["alpha_valid_region"] for k in kept)
+    if n_valid_region:
+        notes.append(f"the alpha channel of {n_valid_region} photos is opaque along the image border: taken as the "
+                     "region of valid pixels (as undistortion writes it), not as an object mask")
     if ctx.run.poses:
         t = time.perf_counter()
         rec, matcher = _known_pose_model(ctx, kept, db_path, image_dir, sparse_dir)

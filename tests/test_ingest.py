@@ -1,4 +1,7 @@
 """Photo ingest: one orientation convention (EXIF applied by us, upright pixels to COLMAP), odd formats."""
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -82,3 +85,49 @@ def test_huge_jpeg_is_decoded_reduced(tmp_path):
     assert max(d["decoded_size"]) <= 3200  # the JPEG draft shrank it by at least 4x at decode time
     assert d["rgb"].shape == (1200, 1600, 3)
     assert d["scale"] == pytest.approx(1600 / 12000)
+
+
+def test_alpha_that_marks_valid_pixels_is_not_an_object_mask(turntable, tmp_path):
+    """RGBA photos whose alpha is the object (NeRF-style) give masks; the same photos with an alpha that
+    is opaque except in the corners (what undistortion writes, e.g. the robovision set) do not: that
+    alpha taken as an object mask makes the whole frame solid object."""
+    from pipeline.config import load_config
+    from pipeline.runner import RunInputs, reconstruct
+    from stages.sfm import alpha_is_valid_region
+
+    H, W = 240, 320
+    yy, xx = np.mgrid[:H, :W]
+    corners = ((xx - W / 2) ** 2 / (W / 2) ** 2 + (yy - H / 2) ** 2 / (H / 2) ** 2 < 1.6).astype(np.uint8) * 255
+    assert corners.mean() / 255 > 0.9 and alpha_is_valid_region(corners)
+    runs = {}
+    for kind in ("object", "valid_region"):
+        d = tmp_path / kind
+        (d / "photos").mkdir(parents=True)
+        for p in sorted((turntable / "images").glob("*.jpg")):
+            rgb = np.asarray(Image.open(p).convert("RGB"))
+            obj = np.asarray(Image.open(turntable / "masks" / (p.stem + ".png")).convert("L"))
+            assert not alpha_is_valid_region(obj)
+            alpha = obj if kind == "object" else corners
+            Image.fromarray(np.dstack([rgb, alpha]), "RGBA").save(d / "photos" / (p.stem + ".png"))
+        poses = json.loads((turntable / "transforms.json").read_text())
+        for f in poses["frames"]:
+            f["file_path"] = "photos/" + Path(f["file_path"]).stem + ".png"
+        (d / "transforms.json").write_text(json.dumps(poses))
+        runs[kind] = reconstruct(RunInputs(image_dir=d / "photos", poses=d / "transforms.json"), tmp_path / f"ws_{kind}",
+                                 load_config("tiny"), until="rays", log=lambda s: None)
+    assert runs["object"]["rays"]["has_masks"] and (tmp_path / "ws_object" / "sfm" / "masks").is_dir()
+    assert not runs["valid_region"]["rays"]["has_masks"]
+    assert not (tmp_path / "ws_valid_region" / "sfm" / "masks").exists()
+    assert any("region of valid pixels" in n for n in runs["valid_region"]["sfm"]["notes"])
+    assert not any("region of valid pixels" in n for n in runs["object"]["sfm"]["notes"])
+
+
+def test_robovision_alpha_is_the_valid_region():
+    from tests.conftest import shared_set
+
+    from stages.sfm import alpha_is_valid_region
+
+    folder = shared_set("robovision_mvs_2016_10_25__12_12_50")
+    for p in sorted((folder / "undistorted_images").glob("*.png"))[:3]:
+        alpha = np.asarray(Image.open(p))[..., -1]
+        assert alpha_is_valid_region(alpha), p.name
