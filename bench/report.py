@@ -136,7 +136,10 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
          "cheap stereo path is the median of 3 runs; stage times of cached sfm/rays are their compute time). `nerf s` is training time; `to mesh` is nerf + depth + fuse + mesh. PSNR/SSIM are "
          "on held-out views the method never trained on. Chamfer and F-score (at 1 % of the reference's diagonal) "
          "are against the ground-truth mesh (synthetic) or reference cloud (robovision), after mapping the exported "
-         "mesh back through its stored transform; cameras were the true ones except for `ours-sfm`. Depth error is "
+         "mesh back through its stored transform; cameras were the true ones except for `ours-sfm`. The reference "
+         "cloud covers the object alone, so there accuracy counts only the mesh inside its box grown by 5 % of its "
+         "diagonal (as DTU's observation mask and the Tanks and Temples crop do); the share of the mesh left out is "
+         "listed under the table. Depth error is "
          "the median |rendered − true| ray distance on confident pixels, relative to the box diagonal.", ""]
     scenes = []
     for r in res.get("runs", []):
@@ -165,6 +168,11 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
                 _f(100 * r["depth_error_median_rel"] if r.get("depth_error_median_rel") is not None else None, "{:.2f}"),
                 _f(100 * r["chamfer_rel_diagonal"] if r.get("chamfer_rel_diagonal") is not None else None, "{:.2f}"),
                 _f(r.get("fscore"), "{:.3f}"), {True: "yes", False: "no"}.get(r.get("watertight"), "–")]) + " |")
+        cropped = [r for r in rows if r.get("status") == "ok" and r.get("mesh_outside_crop_fraction") is not None]
+        if cropped:
+            L.append("\nMesh outside the reference's box (not counted for accuracy): " + ", ".join(
+                f"{_label(r)} {r['budget_s'] or ''} {100 * r['mesh_outside_crop_fraction']:.0f} %".replace("  ", " ")
+                for r in cropped) + ".")
         extra = [r for r in rows if r.get("pose_rotation_error_deg_median") is not None]
         for r in extra:
             L.append(f"\nPose error of `ours-sfm` against the true cameras (Sim(3)-aligned): median rotation "

@@ -188,7 +188,8 @@ def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
         "samples_per_ray": nerf.get("samples_per_ray"),
         "chamfer": err.get("chamfer"), "chamfer_rel_diagonal": err.get("chamfer_rel_diagonal"),
         "fscore": err.get("fscore"), "precision": err.get("precision"), "recall": err.get("recall"),
-        "threshold": err.get("threshold"), "watertight": mesh.get("watertight"), "faces": mesh.get("faces"),
+        "threshold": err.get("threshold"), "mesh_outside_crop_fraction": err.get("mesh_outside_crop_fraction"),
+        "watertight": mesh.get("watertight"), "faces": mesh.get("faces"),
         "units": mesh.get("units"), "scale_source": mesh.get("scale_source"),
     }
     pe = report.get("sfm", {}).get("pose_error", {})
@@ -284,7 +285,8 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
     timings = {k: float(np.median([r[0][k] for r in runs])) for k in runs[0][0]}
     info, mesh_fig = runs[-1][1], runs[-1][2]
     stage_s.update({k: round(v, 3) for k, v in timings.items()})
-    err = mesh_error_against_truth(ws, prep["truth_mesh"], prep["poses"], cfg.mesh.evaluation_threshold) \
+    err = mesh_error_against_truth(ws, prep["truth_mesh"], prep["poses"], cfg.mesh.evaluation_threshold,
+                                   cfg.mesh.evaluation_crop_margin) \
         if prep["truth_mesh"] else {}
     return {"stage_seconds": stage_s, "seconds_total": round(sum(v for v in stage_s.values() if v), 2),
             "seconds_to_mesh_after_rays": round(sum(timings.values()), 2),
@@ -292,7 +294,8 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
             "repeats": len(runs),
             "chamfer": err.get("chamfer"), "chamfer_rel_diagonal": err.get("chamfer_rel_diagonal"),
             "fscore": err.get("fscore"), "precision": err.get("precision"), "recall": err.get("recall"),
-            "threshold": err.get("threshold"), "watertight": mesh_fig.get("watertight"),
+            "threshold": err.get("threshold"), "mesh_outside_crop_fraction": err.get("mesh_outside_crop_fraction"),
+            "watertight": mesh_fig.get("watertight"),
             "faces": mesh_fig.get("faces"), "units": mesh_fig.get("units"), "overrides": sets}
 
 

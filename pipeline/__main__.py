@@ -113,7 +113,7 @@ def cmd_evaluate_mesh(args) -> int:
         T = icp_refine(sample_surface(v, f, 100_000), ref_pts, args.icp_distance or 0.05 * diag)
         v = v @ T[:3, :3].T + T[:3, 3]
         out["icp_transform"] = T.tolist()
-    out.update(mesh_errors(v, f, ref_v, ref_f, args.threshold))
+    out.update(mesh_errors(v, f, ref_v, ref_f, args.threshold, crop_margin=args.crop_margin))
     print(json.dumps(out, indent=1))
     return 0
 
@@ -157,6 +157,8 @@ def main(argv=None) -> int:
     e.add_argument("--threshold", type=float, help="F-score distance (default 1 %% of the reference diagonal)")
     e.add_argument("--transform", help="text file with a 4x4 matrix applied to the mesh first")
     e.add_argument("--icp", action="store_true", help="refine the alignment with rigid ICP first")
+    e.add_argument("--crop-margin", type=float, help="count accuracy only for the mesh inside the reference's box "
+                   "grown by this fraction of its diagonal (for a reference of the object alone)")
     e.add_argument("--icp-distance", type=float, help="ICP correspondence distance (default 5 %% of the diagonal)")
     e.set_defaults(func=cmd_evaluate_mesh)
     args = p.parse_args(argv)

@@ -231,6 +231,9 @@ class MeshConfig:
     u, v in the original photo's pixels as an image viewer shows them (origin at the top-left corner)."""
     evaluation_threshold: float = 0.0
     """F-score threshold in the reference's units (0: 1 % of the reference's bounding-box diagonal)."""
+    evaluation_crop_margin: float = 0.05
+    """Against a reference point cloud (the object alone), accuracy counts only the mesh inside the
+    reference's box grown by this fraction of its diagonal (DTU / Tanks and Temples practice)."""
 
 
 @dataclass

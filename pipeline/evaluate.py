@@ -135,18 +135,31 @@ def visible_from_cameras(points: np.ndarray, vertices, triangles, cameras: list,
 
 
 def mesh_errors(vertices, triangles, ref_points, ref_triangles=None, threshold: float | None = None,
-                samples: int = 200_000, seed: int = 0, cameras: list | None = None) -> dict:
+                samples: int = 200_000, seed: int = 0, cameras: list | None = None,
+                crop_margin: float | None = None) -> dict:
     """Accuracy (mesh -> reference), completeness (reference -> mesh), Chamfer (their mean) and
     precision / recall / F-score at ``threshold`` (default 1 % of the reference's bounding-box diagonal),
     all in the reference's units. The reference is a mesh (``ref_triangles``) or a point cloud. With
     ``cameras`` (in the reference's frame) and a reference mesh, completeness counts only the part of
-    the reference some camera sees: no method can recover a face that no photo shows."""
+    the reference some camera sees: no method can recover a face that no photo shows. With
+    ``crop_margin`` (a fraction of the reference's diagonal), accuracy and precision count only the
+    mesh inside the reference's bounding box grown by that margin, as DTU's observation mask and the
+    Tanks and Temples crop do: a reference that covers only the object says nothing about the table
+    and the wall behind it. The share of the mesh left out is reported."""
     ref = np.asarray(ref_points, np.float64)
     diag = float(np.linalg.norm(ref.max(0) - ref.min(0)))
     threshold = 0.01 * diag if not threshold else float(threshold)
     ours = sample_surface(vertices, triangles, samples, seed)
     if len(ours) == 0:
         return {"error": "the mesh has no surface", "threshold": threshold}
+    crop = {}
+    if crop_margin is not None:
+        lo, hi = ref.min(0) - crop_margin * diag, ref.max(0) + crop_margin * diag
+        inside = np.all((ours >= lo) & (ours <= hi), axis=1)
+        crop = {"crop_margin": float(crop_margin), "mesh_outside_crop_fraction": float(1.0 - inside.mean())}
+        ours = ours[inside]
+        if len(ours) == 0:
+            return {"error": "no part of the mesh lies inside the reference's box", "threshold": threshold, **crop}
     if ref_triangles is not None and len(ref_triangles):
         ref_s = sample_surface(ref, ref_triangles, samples, seed + 1)
         acc = distance_to_mesh(ours, ref, ref_triangles)
@@ -169,6 +182,7 @@ def mesh_errors(vertices, triangles, ref_points, ref_triangles=None, threshold: 
         "threshold": threshold, "reference_diagonal": diag,
         "chamfer_rel_diagonal": float(0.5 * (acc.mean() + comp.mean()) / diag) if diag > 0 else None,
         **({"reference_observed_fraction": observed_fraction} if cameras and ref_triangles is not None else {}),
+        **crop,
     }
 
 
@@ -189,13 +203,15 @@ def load_geometry(path: Path):
 
 
 def mesh_error_against_truth(workspace: Path, truth_mesh: Path, truth_cameras: Path,
-                             threshold: float = 0.0) -> dict:
+                             threshold: float = 0.0, cloud_crop_margin: float | None = 0.05) -> dict:
     """Error of the exported mesh against a ground-truth mesh or cloud in the truth cameras' frame.
 
     The mesh file is mapped back to the SfM frame with its stored output_from_world, then into the
     truth frame by the Sim(3) that aligns the SfM camera centres with the true ones (identity up to
     noise when the true cameras were given as --poses). The scale the mesh stage chose is compared
-    with that Sim(3)'s scale: for a metric truth this is the error of the metric scale."""
+    with that Sim(3)'s scale: for a metric truth this is the error of the metric scale. A reference
+    point cloud (a cleaned MVS result of the object alone) crops the mesh to its box grown by
+    ``cloud_crop_margin`` of its diagonal before accuracy; a reference mesh is the whole truth."""
     import json
 
     from .geometry import apply_transform, umeyama_sim3
@@ -217,7 +233,8 @@ def mesh_error_against_truth(workspace: Path, truth_mesh: Path, truth_cameras: P
     ref_v, ref_f = load_geometry(Path(truth_mesh))
     views = [{"K": truth_frames[n].K, "c2w": truth_frames[n].c2w, "width": truth_frames[n].width,
               "height": truth_frames[n].height} for n in common]
-    out = mesh_errors(v_truth, f, ref_v, ref_f, threshold or None, cameras=views)
+    out = mesh_errors(v_truth, f, ref_v, ref_f, threshold or None, cameras=views,
+                      crop_margin=cloud_crop_margin if ref_f is None else None)
     out["truth_from_sfm_scale"] = s
     if info.get("metres_per_sfm_unit"):
         out["metric_scale_error_rel"] = abs(info["metres_per_sfm_unit"] / s - 1.0)

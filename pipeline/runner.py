@@ -250,7 +250,8 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
             if run.truth_mesh is not None and run.truth is not None and "mesh" in keys:
                 from .evaluate import mesh_error_against_truth
 
-                err = mesh_error_against_truth(workspace, run.truth_mesh, run.truth, cfg.mesh.evaluation_threshold)
+                err = mesh_error_against_truth(workspace, run.truth_mesh, run.truth, cfg.mesh.evaluation_threshold,
+                                               cfg.mesh.evaluation_crop_margin)
                 report["mesh"]["error"] = err
                 if "chamfer" in err:
                     log(f"[mesh] error against truth: Chamfer {err['chamfer']:.5g} "

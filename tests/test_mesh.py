@@ -58,6 +58,30 @@ def test_a_plane_shifted_by_d_has_accuracy_d_and_a_point_reference_works():
     assert abs(e["accuracy_median"] - d) < 0.01, e
 
 
+def test_crop_to_the_reference_box_leaves_out_the_table_but_not_a_misplaced_object():
+    """A reference cloud of the object alone: the table around it must not count against accuracy, and
+    the share left out is reported; an object that is off by d inside the box is still measured."""
+    sv, sf = sphere(0.5, 60, (0, 0, 0.5))
+    pv, pf = plane(size=10.0, n=20, z=0.0)
+    v = np.concatenate([sv, pv])
+    f = np.concatenate([sf, pf + len(sv)])
+    cloud = sample_surface(sv, sf, 100_000, seed=5)
+    uncropped = mesh_errors(v, f, cloud, None, samples=100_000, threshold=0.02)
+    assert uncropped["accuracy_mean"] > 1.0 and "mesh_outside_crop_fraction" not in uncropped
+    cropped = mesh_errors(v, f, cloud, None, samples=100_000, threshold=0.02, crop_margin=0.05)
+    area_sphere, area_plane = 4 * np.pi * 0.25, 100.0
+    # what stays is the sphere and the plane inside the grown box (1.17 x 1.17 around the sphere)
+    inside_plane = (1.0 + 2 * 0.05 * np.sqrt(3)) ** 2
+    expected_out = (area_plane - inside_plane) / (area_plane + area_sphere)
+    assert cropped["mesh_outside_crop_fraction"] == pytest.approx(expected_out, abs=0.01), cropped
+    assert cropped["accuracy_mean"] < 0.1 and cropped["completeness_mean"] < 0.01
+    centre = np.array([0, 0, 0.5])
+    grown = centre + (sv - centre) * 1.1  # every point 0.05 off, still inside the grown box
+    off = mesh_errors(grown, sf, cloud, None, samples=50_000, threshold=0.02, crop_margin=0.05)
+    assert abs(off["accuracy_median"] - 0.05) < 0.005 and off["fscore"] < 0.05, off
+    assert off["mesh_outside_crop_fraction"] == 0.0
+
+
 def test_only_the_observed_part_of_a_reference_counts_for_completeness():
     v, f = sphere(0.5, 40)
     cam = look_at([0, 0, 3.0], [0, 0, 0], up=(0, 1, 0))
