@@ -115,6 +115,14 @@ def _ratios(rows) -> list[str]:
     return lines
 
 
+def _short_error(text: str) -> str:
+    """The exception line of a job's error (its traceback's last frame), fit for a table cell."""
+    parts = [p.strip() for p in text.split(" | ") if p.strip()]
+    last = next((p for p in reversed(parts) if "Error:" in p or "Exception:" in p), parts[-1] if parts else text)
+    last = last.split("Error: ", 1)[-1] if "StageError" in last else last
+    return last.replace("|", "/")[:300]
+
+
 def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
     import os
 
@@ -155,7 +163,7 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
         for r in rows:
             if r.get("status") != "ok":
-                L.append(f"| {_label(r)} | {r['budget_s']} | failed: {r.get('error', '')[:300]} |" + " |" * 14)
+                L.append(f"| {_label(r)} | {r['budget_s']} | failed: {_short_error(r.get('error', ''))} |" + " |" * 14)
                 continue
             s = r.get("stage_seconds", {})
             L.append("| " + " | ".join([

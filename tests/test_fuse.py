@@ -124,3 +124,37 @@ def test_auto_voxel_size():
     box = np.array([[-1, -1, -1], [1, 1, 1.0]])
     assert auto_voxel_size(box, 0.02, 1.0, 320) == (0.02, "pixel footprint")
     assert auto_voxel_size(box, 0.001, 1.0, 200) == (0.01, "max_voxels_per_axis")
+
+
+def test_rendered_normals_and_depth_of_a_density_sphere():
+    """A grid field holding a solid sphere: the depth stage's rendered normals point along the sphere's
+    radius and its median depth lies on the sphere within a voxel, in every pixel the sphere covers."""
+    import torch
+
+    from stages.depth import render_view
+    from stages.nerf.field import GridField
+
+    f = GridField(torch.tensor([[-1.0, -1, -1], [1, 1, 1]]), (65, 65, 65))
+    radius = 0.5
+    with torch.no_grad():
+        axes = [torch.linspace(-1, 1, 65)] * 3
+        p = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        sdf = p.norm(dim=1) - radius
+        # a density that rises smoothly across the surface (over ~3 voxels), as a trained field's does
+        f.density[:, 0] = (-300.0 * sdf).clamp(-20.0, 10.0) - f.shift
+    f.eval()
+    K = np.array([[120.0, 0, 32], [0, 120.0, 32], [0, 0, 1]])
+    c2w = look_at(np.array([0.4, -2.5, 1.2]), np.zeros(3))
+    o, d = pixels_to_rays(pixel_centers(64, 64), K, c2w)
+    nf = torch.tensor([[1.0, 5.0]]).expand(len(o), 2)
+    out = render_view(f, torch.tensor(o, dtype=torch.float32), torch.tensor(d, dtype=torch.float32), nf,
+                      torch.ones(3), 2048, normals=True)
+    hit = out["opacity"] > 0.99
+    assert hit.sum() > 400
+    pts = o[hit] + out["depth_median"][hit, None] * d[hit]
+    voxel = 2 / 64
+    assert np.abs(np.linalg.norm(pts, axis=1) - radius).max() < voxel
+    true_n = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    cos = np.sum(out["normals"][hit] * true_n, axis=1)
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    assert np.median(angle) < 3.0 and np.percentile(angle, 95) < 10.0, (np.median(angle), np.percentile(angle, 95))
