@@ -177,7 +177,8 @@ class DepthConfig:
     include_holdout: bool = False
     """Also render depth for the views held out from NeRF training."""
     normals: bool = True
-    """Also render normals (from the density gradient); about doubles the rendering time."""
+    """Also render normals (the density gradient where each ray meets the surface; +10 % rendering time
+    on fountain)."""
     chunk_rays: int = 8192
     """Rays rendered at once: bounds memory at any image size."""
 

@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.runner import StageContext, StageError
 
 NAME = "depth"
-VERSION = 1
+VERSION = 2
 REQUIRES = ("rays", "nerf")
 SECTION = "depth"
 
@@ -80,13 +80,15 @@ def render_view(model, origins, directions, near_far, background, chunk: int, no
         for k in ("rgb", "opacity", "depth_median", "depth_expected"):
             parts[k].append(r[k].float().cpu())
         if normals and isinstance(model, GridField):
-            w = r["weights"].reshape(-1)[r["pos"]]
-            keep = w > 1e-3
-            ids = r["ray_ids"][keep]
-            pts = o[ids] + r["ts"][keep, None] * d[ids]
-            n = render.density_normals(model.sigma, pts).detach()
-            acc = torch.zeros(len(o), 3).index_add(0, ids.cpu(), (w[keep, None] * n).cpu())
-            parts["normals"].append(acc / acc.norm(dim=1, keepdim=True).clamp_min(1e-12))
+            # the normal where the ray meets the surface (its median depth): one density gradient per
+            # ray instead of one per weighted sample, which cost as much as the rendering on fog-heavy scenes
+            t_surface = r["depth_median"]
+            hit = t_surface > 0
+            n = torch.zeros(len(o), 3)
+            if bool(hit.any()):
+                pts = o[hit] + t_surface[hit, None] * d[hit]
+                n[hit.cpu()] = render.density_normals(model.sigma, pts).detach().float().cpu()
+            parts["normals"].append(n)
     return {k: torch.cat(v).numpy() for k, v in parts.items() if v}
 
 
