@@ -115,6 +115,23 @@ def _ratios(rows) -> list[str]:
     return lines
 
 
+def _measured_when(rows: list) -> str:
+    """When the rows were measured and how fast the machine was then (bench.run.speed_probe)."""
+    probes = [r["speed_probe_s"] for r in rows if r.get("speed_probe_s")]
+    when = sorted(r["finished_at"] for r in rows if r.get("finished_at"))
+    untimed = sum(1 for r in rows if r.get("status") == "ok" and not r.get("speed_probe_s"))
+    text = "\nMeasured "
+    text += f"{when[0]} to {when[-1]}" if when else "at times not recorded"
+    if probes:
+        text += f"; speed probe {min(probes):.3f}–{max(probes):.3f} s (lower is faster)"
+        if max(probes) > 1.3 * min(probes):
+            text += (f": the machine's speed varied by ×{max(probes) / min(probes):.2f} between these rows, "
+                     "so compare their times with that in mind")
+    if untimed:
+        text += f"; {untimed} rows come from runs before the probe existed (not comparable for speed drift)"
+    return text + "."
+
+
 def _short_error(text: str) -> str:
     """The exception line of a job's error (its traceback's last frame), fit for a table cell."""
     parts = [p.strip() for p in text.split(" | ") if p.strip()]
@@ -176,6 +193,7 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
                 _f(100 * r["depth_error_median_rel"] if r.get("depth_error_median_rel") is not None else None, "{:.2f}"),
                 _f(100 * r["chamfer_rel_diagonal"] if r.get("chamfer_rel_diagonal") is not None else None, "{:.2f}"),
                 _f(r.get("fscore"), "{:.3f}"), {True: "yes", False: "no"}.get(r.get("watertight"), "–")]) + " |")
+        L += [_measured_when(rows)]
         cropped = [r for r in rows if r.get("status") == "ok" and r.get("mesh_outside_crop_fraction") is not None]
         if cropped:
             L.append("\nMesh outside the reference's box (not counted for accuracy): " + ", ".join(

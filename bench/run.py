@@ -310,9 +310,31 @@ def run_job_isolated(job: dict, timeout_s: float = 7200) -> dict:
     return json.loads(lines[-1])
 
 
+def speed_probe() -> float:
+    """Seconds for a fixed torch workload (volume-rendering weights forward and backward), taken just
+    before each job: this machine's speed drifts between runs (the same 60 s job did 2204 steps at
+    14:45 and 1112 at 16:35 on one day), so rows whose probes differ were not measured on equal terms."""
+    import torch
+
+    from stages.nerf.render import render_weights
+
+    g = torch.Generator().manual_seed(0)
+    sigma = torch.rand(4096, 128, generator=g).requires_grad_(True)
+    delta = torch.full((4096, 128), 0.01)
+    render_weights(sigma, delta)[0].sum().backward()  # first-call costs stay out of the figure
+    times = []
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(10):
+            render_weights(sigma, delta)[0].sum().backward()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
 def run_job(job: dict) -> dict:
     scene = SCENES[job["scene"]]
     prep = prepare_scene(scene)
+    probe = speed_probe()
     t0 = time.perf_counter()
     if job["method"] == "sgbm":
         row = run_sgbm_job(scene, prep, job)
@@ -323,6 +345,8 @@ def run_job(job: dict) -> dict:
     else:
         row = run_pipeline_job(scene, prep, job)
     row["wall_seconds"] = round(time.perf_counter() - t0, 2)
+    row["speed_probe_s"] = round(probe, 4)
+    row["finished_at"] = time.strftime("%Y-%m-%d %H:%M")
     return row
 
 

@@ -113,3 +113,16 @@ def test_quick_list_never_touches_the_standard_results(tmp_path, monkeypatch):
     quick = json.loads((tmp_path / "quick" / "results.json").read_text())
     assert [(r["scene"], r["psnr_heldout_db"]) for r in quick["runs"]] == [("synthetic-quick", 30.0)]
     assert pages == [tmp_path / "quick" / "BENCHMARKS.md"] and br.outputs("standard")[1].name == "BENCHMARKS.md"
+
+
+def test_rows_measured_on_a_slower_machine_are_flagged():
+    from bench.report import _measured_when
+    from bench.run import speed_probe
+
+    assert 0 < speed_probe() < 30
+    rows = [{"status": "ok", "speed_probe_s": 0.20, "finished_at": "2026-12-13 14:00"},
+            {"status": "ok", "speed_probe_s": 0.41, "finished_at": "2026-12-13 16:00"},
+            {"status": "ok"}]
+    text = _measured_when(rows)
+    assert "2026-12-13 14:00 to 2026-12-13 16:00" in text and "×2.05" in text and "1 rows come from runs" in text
+    assert "varied" not in _measured_when(rows[:1])
