@@ -81,7 +81,7 @@ def render_view(model, origins, directions, near_far, background, chunk: int, no
             parts[k].append(r[k].float().cpu())
         if normals and isinstance(model, GridField):
             # the normal where the ray meets the surface (its median depth): one density gradient per
-            # ray instead of one per weighted sample, which cost as much as the rendering on fog-heavy scenes
+            # ray instead of one per weighted sample (fountain: depth stage 205 -> 188 s)
             t_surface = r["depth_median"]
             hit = t_surface > 0
             n = torch.zeros(len(o), 3)
