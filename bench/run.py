@@ -173,6 +173,15 @@ def _stage_seconds(report: dict) -> dict:
     return out
 
 
+ERROR_FIELDS = ("chamfer", "chamfer_rel_diagonal", "fscore", "precision", "recall", "threshold",
+                "mesh_outside_crop_fraction")
+
+
+def _error_fields(err: dict) -> dict:
+    """The mesh-error figures a results row keeps (None where the run had no reference)."""
+    return {k: err.get(k) for k in ERROR_FIELDS}
+
+
 def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
     nerf, mesh = report.get("nerf", {}), report.get("mesh", {})
     err = mesh.get("error", {}) if isinstance(mesh, dict) else {}
@@ -186,10 +195,7 @@ def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
         "nerf_steps": nerf.get("steps"), "nerf_params": nerf.get("params"), "nerf_param_mb": nerf.get("param_mb"),
         "nerf_train_seconds": nerf.get("train_seconds"), "nerf_stopped_by": nerf.get("stopped_by"),
         "samples_per_ray": nerf.get("samples_per_ray"),
-        "chamfer": err.get("chamfer"), "chamfer_rel_diagonal": err.get("chamfer_rel_diagonal"),
-        "fscore": err.get("fscore"), "precision": err.get("precision"), "recall": err.get("recall"),
-        "threshold": err.get("threshold"), "mesh_outside_crop_fraction": err.get("mesh_outside_crop_fraction"),
-        "watertight": mesh.get("watertight"), "faces": mesh.get("faces"),
+        **_error_fields(err), "watertight": mesh.get("watertight"), "faces": mesh.get("faces"),
         "units": mesh.get("units"), "scale_source": mesh.get("scale_source"),
     }
     pe = report.get("sfm", {}).get("pose_error", {})
@@ -292,10 +298,7 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
             "seconds_to_mesh_after_rays": round(sum(timings.values()), 2),
             "peak_rss_mb": None, "psnr_heldout_db": None, "stereo_valid_fraction": round(info["valid_fraction"], 4),
             "repeats": len(runs),
-            "chamfer": err.get("chamfer"), "chamfer_rel_diagonal": err.get("chamfer_rel_diagonal"),
-            "fscore": err.get("fscore"), "precision": err.get("precision"), "recall": err.get("recall"),
-            "threshold": err.get("threshold"), "mesh_outside_crop_fraction": err.get("mesh_outside_crop_fraction"),
-            "watertight": mesh_fig.get("watertight"),
+            **_error_fields(err), "watertight": mesh_fig.get("watertight"),
             "faces": mesh_fig.get("faces"), "units": mesh_fig.get("units"), "overrides": sets}
 
 

@@ -213,7 +213,8 @@ def ingest(ctx: StageContext) -> tuple[list[dict], list[dict]]:
                 raise StageError(f"could not encode {src.name} for SfM")
             (img_out / name).write_bytes(buf.tobytes())
         mask = None
-        if d["alpha"] is not None and alpha_is_valid_region(d["alpha"]):
+        alpha_valid_region = d["alpha"] is not None and alpha_is_valid_region(d["alpha"])
+        if alpha_valid_region:
             valid_region_alpha.append(src.name)
         elif d["alpha"] is not None:
             mask = d["alpha"]
@@ -241,7 +242,7 @@ def ingest(ctx: StageContext) -> tuple[list[dict], list[dict]]:
         ex = d["exif"]
         kept.append({"name": name, "source": src.name, "width": rgb.shape[1], "height": rgb.shape[0],
                      "scale": d["scale"], "orig_size": d["orig_size"], "exif": ex, "has_mask": mask is not None,
-                     "alpha_valid_region": src.name in valid_region_alpha,
+                     "alpha_valid_region": alpha_valid_region,
                      "camera_group": f"{rgb.shape[1]}x{rgb.shape[0]}|{ex.get('make', '')}|{ex.get('model', '')}"})
     for s in skipped:
         ctx.log(f"[sfm] warning: skipped {s['name']}: {s['reason']}")
