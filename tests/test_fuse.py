@@ -158,3 +158,37 @@ def test_rendered_normals_and_depth_of_a_density_sphere():
     cos = np.sum(out["normals"][hit] * true_n, axis=1)
     angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
     assert np.median(angle) < 3.0 and np.percentile(angle, 95) < 10.0, (np.median(angle), np.percentile(angle, 95))
+
+
+def test_ideal_depths_of_the_sample_object_fuse_and_clean_to_its_shape(turntable):
+    """The fusion and cleanup path on the sample's own object (sharp edges, a through-hole), fed the true
+    depth maps: what `fuse` + `mesh` lose on their own, apart from any error of the rendered depth.
+    Measured: F 0.957 at 1 % of the diagonal (precision 0.933, recall 0.983), Chamfer 0.31 % of it. What
+    precision loses is the cap the hole closing puts over the through-hole's bottom, whose lower walls no
+    camera sees (the raw TSDF surface has precision 1.000). Fed ray distances as z, F falls to 0.69;
+    depth maps half a pixel off give Chamfer 0.36 %, one pixel off 0.50 %."""
+    from pipeline.cameras import load_transforms_json
+    from pipeline.config import FuseConfig, MeshConfig
+    from pipeline.evaluate import load_geometry, mesh_errors, raycast_depth
+    from stages.mesh import clean_mesh
+    from stages.nerf.train import pixel_footprint
+
+    frames = load_transforms_json(turntable / "transforms.json")
+    ref_v, ref_f = load_geometry(turntable / "ground_truth.ply")
+    lo, hi = ref_v.min(0), ref_v.max(0)
+    box = np.stack([lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)])  # the rays stage's default margin
+    cams = [{"K": fr.K, "c2w": fr.c2w, "width": fr.width, "height": fr.height} for fr in frames]
+    fuse, mesh = FuseConfig(), MeshConfig()
+    voxel, _ = auto_voxel_size(box, pixel_footprint(cams, box), fuse.voxels_per_pixel, fuse.max_voxels_per_axis)
+    views = []
+    for c in cams:
+        t = raycast_depth(ref_v, ref_f, c["K"], c["c2w"], c["height"], c["width"]).reshape(-1)
+        _, d = pixels_to_rays(pixel_centers(c["height"], c["width"]), c["K"], c["c2w"])
+        z = ray_distance_to_z(np.where(np.isfinite(t), t, np.nan), d, c["c2w"]).reshape(c["height"], c["width"])
+        views.append({"z_depth": np.nan_to_num(z, nan=0.0).astype(np.float32), "K": c["K"], "c2w": c["c2w"],
+                      "depth_max": 1.0})
+    v, f, colours, info = fuse_depth_maps(views, voxel, fuse.truncation_voxels, fuse.weight_threshold,
+                                          fuse.block_resolution, box)
+    v, f, colours, _ = clean_mesh(v, f, colours, mesh)
+    err = mesh_errors(v, f, ref_v, ref_f, cameras=cams)
+    assert err["fscore"] > 0.94 and err["recall"] > 0.97 and err["chamfer_rel_diagonal"] < 0.0034, (voxel, err)
