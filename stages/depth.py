@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.runner import StageContext, StageError
 
 NAME = "depth"
-VERSION = 2
+VERSION = 3
 REQUIRES = ("rays", "nerf")
 SECTION = "depth"
 
@@ -30,8 +30,9 @@ def ray_distance_to_z(t: np.ndarray, directions: np.ndarray, c2w: np.ndarray) ->
 
 
 def valid_depth(z: np.ndarray, confidence: np.ndarray, min_opacity: float, far_z: float,
-                mask: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
-    """Pixels whose depth may be fused, and how many were dropped for which reason."""
+                mask: np.ndarray | None = None, real: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Pixels whose depth may be fused, and how many were dropped for which reason. ``mask``: on the
+    object; ``real``: a real photo pixel, not undistortion padding."""
     finite = np.isfinite(z)
     zf = np.where(finite, z, 0.0)
     reasons = {
@@ -42,6 +43,8 @@ def valid_depth(z: np.ndarray, confidence: np.ndarray, min_opacity: float, far_z
     }
     if mask is not None:
         reasons["outside_mask"] = ~mask
+    if real is not None:
+        reasons["padding_pixel"] = ~real
     bad = np.zeros(z.shape, bool)
     for r in reasons.values():
         bad |= r
@@ -111,6 +114,8 @@ def run(ctx: StageContext) -> dict:
     background = torch.tensor(spec["background"], dtype=torch.float32, device=device)
     o_all = np.load(rays_dir / "rays_o.npy", mmap_mode="r")
     d_all = np.load(rays_dir / "rays_d.npy", mmap_mode="r")
+    valid_path = rays_dir / "valid.npy"
+    real_all = np.load(valid_path, mmap_mode="r") if valid_path.exists() else None
     by_name = {c["name"]: c for c in cams}
     (ctx.out_dir / "preview").mkdir()
     rows, total_valid, total_px = [], 0, 0
@@ -131,7 +136,8 @@ def run(ctx: StageContext) -> dict:
             m = cv2.imread(str(rays_dir / "masks" / (name + ".png")), cv2.IMREAD_GRAYSCALE)
             mask = None if m is None else m > 127
         far_z = c["near_far"][1]
-        ok, dropped = valid_depth(z, conf, cfg.min_opacity, far_z, mask)
+        real = None if real_all is None else np.asarray(real_all[sl]).reshape(H, W) > 0
+        ok, dropped = valid_depth(z, conf, cfg.min_opacity, far_z, mask, real)
         z_out = np.where(ok, z, 0.0).astype(np.float32)
         arrays = {"z_depth": z_out, "confidence": conf.astype(np.float32),
                   "ray_depth_median": out["depth_median"].reshape(H, W).astype(np.float32),

@@ -5,6 +5,8 @@ Artifacts in OUT/rays/:
   masks/<name>.png    the same for masks, when the photos had any
   rays_o.npy, rays_d.npy  (N,3) float32 origins and unit directions in the normalised frame
   rgb.npy (N,3) uint8, mask.npy (N,) uint8 (255 = object, or everywhere when there are no masks)
+  valid.npy (N,) uint8  255 where the pixel is real: 0 where undistortion had no source pixel or the
+                      photo's alpha marked padding; later stages neither learn from nor fuse those
                       memory-mapped .npy, rays of view k at [offset_k, offset_k + W_k*H_k), row-major
   cameras.json        per view: name, width, height, K, c2w (normalised frame, OpenCV), near_far, offset
   scene.json          norm_from_world / world_from_norm (4x4, float64), object box (both frames),
@@ -25,7 +27,7 @@ from pipeline.geometry import pixel_centers, pixels_to_rays, robust_bounds
 from pipeline.runner import StageContext, StageError
 
 NAME = "rays"
-VERSION = 1
+VERSION = 2
 REQUIRES = ("sfm",)
 SECTION = "rays"
 
@@ -108,6 +110,15 @@ def _undistort_maps(cam, pinhole):
     return src[..., 0], src[..., 1]
 
 
+def remap_valid(valid: np.ndarray, maps) -> np.ndarray:
+    """(H,W) uint8 255/0 valid-pixel mask of a photo -> the same for its undistorted view: a pixel is
+    real only when every source pixel its bilinear interpolation reads is real and inside the photo."""
+    import cv2
+
+    out = cv2.remap(valid, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return np.where(out == 255, 255, 0).astype(np.uint8)
+
+
 def _read(path: Path, flags):
     import cv2
 
@@ -149,12 +160,19 @@ def run(ctx: StageContext) -> dict:
                 pinholes[image.camera_id] = (pin, _undistort_maps(cam, pin))
         pin, maps = pinholes[image.camera_id]
         rgb = _read(sfm / "images" / image.name, cv2.IMREAD_COLOR)
+        vpath = sfm / "valid" / (image.name + ".png")
+        valid = _read(vpath, cv2.IMREAD_GRAYSCALE) if vpath.exists() else np.full(rgb.shape[:2], 255, np.uint8)
+        if valid.shape != rgb.shape[:2]:
+            raise StageError(f"{vpath} is {valid.shape[1]}x{valid.shape[0]} but its photo is "
+                             f"{rgb.shape[1]}x{rgb.shape[0]}; rerun with --force sfm")
+        valid = np.where(valid > 127, 255, 0).astype(np.uint8)
         mask = None
         mpath = sfm / "masks" / (image.name + ".png")
         if has_masks and mpath.exists():
             mask = _read(mpath, cv2.IMREAD_GRAYSCALE)
         if maps is not None:
             rgb = cv2.remap(rgb, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            valid = remap_valid(valid, maps)
             if mask is not None:
                 mask = cv2.remap(mask, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         K = np.asarray(pin.calibration_matrix(), dtype=np.float64)
@@ -162,14 +180,20 @@ def run(ctx: StageContext) -> dict:
             W, H = pin.width // cfg.downscale, pin.height // cfg.downscale
             sx, sy = W / pin.width, H / pin.height
             rgb = cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)
+            # a downscaled pixel is real when all of its block is
+            valid = np.where(cv2.resize(valid, (W, H), interpolation=cv2.INTER_AREA) == 255, 255, 0).astype(np.uint8)
             if mask is not None:
                 mask = cv2.resize(mask, (W, H), interpolation=cv2.INTER_AREA)
             K = np.diag([sx, sy, 1.0]) @ K  # exact in the +0.5 pixel frame
+        if mask is not None:
+            # no photo behind a padding pixel, so no evidence of background there: the nerf stage must
+            # not carve the cells it sees (and never trains on it)
+            mask = np.where(valid == 0, 255, mask).astype(np.uint8)
         w2c = np.eye(4)
         w2c[:3, :4] = image.cam_from_world().matrix()
         pids = [p.point3D_id for p in image.points2D if p.has_point3D()]
         views.append({"name": image.name, "K": K, "c2w": np.linalg.inv(w2c), "rgb": rgb, "mask": mask,
-                      "point_ids": pids})
+                      "valid": valid, "point_ids": pids})
 
     # 2. scene frame from the sparse points (or the cameras when there are none)
     pts_all = {pid: p for pid, p in rec.points3D.items()}
@@ -223,7 +247,8 @@ def run(ctx: StageContext) -> dict:
         cams.append({"name": v["name"], "width": W, "height": H, "K": v["K"].tolist(),
                      "c2w": v["c2w_norm"].tolist(), "c2w_world": v["c2w"].tolist(),
                      "near_far": [near, far], "near_far_source": source, "offset": total,
-                     "has_mask": v["mask"] is not None})
+                     "has_mask": v["mask"] is not None,
+                     "valid_fraction": round(float(np.mean(v["valid"] > 0)), 6)})
         total += W * H
 
     # 4. the ray bundle, written view by view into memory-mapped arrays
@@ -233,6 +258,7 @@ def run(ctx: StageContext) -> dict:
     rays_d = open_memmap(ctx.out_dir / "rays_d.npy", "w+", np.float32, (total, 3))
     rgb_all = open_memmap(ctx.out_dir / "rgb.npy", "w+", np.uint8, (total, 3))
     mask_all = open_memmap(ctx.out_dir / "mask.npy", "w+", np.uint8, (total,))
+    valid_all = open_memmap(ctx.out_dir / "valid.npy", "w+", np.uint8, (total,))
     for v, c in tqdm(list(zip(views, cams)), desc="[rays] writing rays", unit="view", leave=False):
         H, W = v["rgb"].shape[:2]
         o, d = pixels_to_rays(pixel_centers(H, W), v["K"], v["c2w_norm"])
@@ -241,12 +267,13 @@ def run(ctx: StageContext) -> dict:
         rays_d[sl] = d
         rgb_all[sl] = v["rgb"][..., ::-1].reshape(-1, 3)
         mask_all[sl] = 255 if v["mask"] is None else v["mask"].reshape(-1)
+        valid_all[sl] = v["valid"].reshape(-1)
         cv2.imwrite(str(out_img / (v["name"] + ".png")), v["rgb"])
         if v["mask"] is not None:
             cv2.imwrite(str(ctx.out_dir / "masks" / (v["name"] + ".png")), v["mask"])
-    for a in (rays_o, rays_d, rgb_all, mask_all):
+    for a in (rays_o, rays_d, rgb_all, mask_all, valid_all):
         a.flush()
-    del rays_o, rays_d, rgb_all, mask_all
+    del rays_o, rays_d, rgb_all, mask_all, valid_all
 
     pts_norm = (np.array([p.xyz for p in pts_all.values()]).reshape(-1, 3) - centre) * scale
     np.save(ctx.out_dir / "points.npy", pts_norm.astype(np.float32))
@@ -264,7 +291,8 @@ def run(ctx: StageContext) -> dict:
         ctx.log(f"[rays] note: {n}")
     return {
         "views": len(cams), "rays": int(total),
-        "bundle_mb": round(total * (12 + 12 + 3 + 1) / 2**20, 1),
+        "bundle_mb": round(total * (12 + 12 + 3 + 1 + 1) / 2**20, 1),
+        "invalid_pixels": int(sum(int((v["valid"] == 0).sum()) for v in views)),
         "box_source": box_source, "scale": scale,
         "aabb_world": [lo.tolist(), hi.tolist()],
         "near_range": [float(nf[:, 0].min()), float(nf[:, 0].max())],

@@ -5,6 +5,8 @@ Artifacts in OUT/sfm/:
                    ``max_image_side``. Every later stage reads these, never the originals, so there
                    is one orientation convention in the whole pipeline (upright pixels).
   masks/           per-photo masks (255 = object) from alpha channels or the input masks/ folder
+  valid/           per-photo valid-pixel masks (255 = a real pixel), from an alpha channel that marks
+                   the region an earlier undistortion filled; the rest is padding no stage may learn from
   database.db      COLMAP database (features, matches)
   sparse/0/        COLMAP model (binary): open it in the COLMAP GUI with this images/ folder
   photos.json      per-photo ingest record: original name, size, scale factor, camera group, issues
@@ -27,7 +29,7 @@ import numpy as np
 from pipeline.runner import RunInputs, StageContext, StageError
 
 NAME = "sfm"
-VERSION = 2
+VERSION = 3
 REQUIRES: tuple = ()
 SECTION = "sfm"
 
@@ -216,6 +218,10 @@ def ingest(ctx: StageContext) -> tuple[list[dict], list[dict]]:
         alpha_valid_region = d["alpha"] is not None and alpha_is_valid_region(d["alpha"])
         if alpha_valid_region:
             valid_region_alpha.append(src.name)
+            valid_out = ctx.out_dir / "valid"
+            valid_out.mkdir(exist_ok=True)
+            ok, buf = cv2.imencode(".png", np.where(d["alpha"] >= 250, 255, 0).astype(np.uint8))
+            (valid_out / (name + ".png")).write_bytes(buf.tobytes())
         elif d["alpha"] is not None:
             mask = d["alpha"]
         if mask is None and ctx.run.mask_dir is not None:
@@ -248,8 +254,8 @@ def ingest(ctx: StageContext) -> tuple[list[dict], list[dict]]:
         ctx.log(f"[sfm] warning: skipped {s['name']}: {s['reason']}")
     if valid_region_alpha:
         ctx.log(f"[sfm] the alpha channel of {len(valid_region_alpha)} photos ({valid_region_alpha[0]}, ...) is opaque "
-                "along the image border: taken as the region of valid pixels, not as an object mask; pass object "
-                "masks with a masks/ folder to use them")
+                "along the image border: taken as the region of valid pixels (the rest is not learnt from), not as an "
+                "object mask; pass object masks with a masks/ folder to use them")
     if len(kept) < 3:
         raise StageError(f"only {len(kept)} usable photos in {ctx.run.image_dir} "
                          f"({len(skipped)} skipped); SfM needs at least 3 overlapping photos")

@@ -118,6 +118,11 @@ def test_valid_depth_names_every_reason():
     ok, dropped = valid_depth(z, conf, 0.5, 4.0, mask)
     assert ok.tolist() == [[True, False, False, False], [False, False, False, False]]
     assert dropped == {"not_finite": 2, "not_positive": 2, "beyond_far": 1, "low_opacity": 1, "outside_mask": 1}
+    real = np.array([[False, True, True, True], [True, True, True, True]])
+    ok, dropped = valid_depth(z, conf, 0.5, 4.0, None, real)
+    # without the mask the one pixel outside it is good; the first good pixel is now padding
+    assert ok.tolist() == [[False, False, False, False], [False, False, True, False]]
+    assert dropped["padding_pixel"] == 1 and "outside_mask" not in dropped
 
 
 def test_auto_voxel_size():

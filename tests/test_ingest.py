@@ -120,6 +120,15 @@ def test_alpha_that_marks_valid_pixels_is_not_an_object_mask(turntable, tmp_path
     assert not (tmp_path / "ws_valid_region" / "sfm" / "masks").exists()
     assert any("region of valid pixels" in n for n in runs["valid_region"]["sfm"]["notes"])
     assert not any("region of valid pixels" in n for n in runs["object"]["sfm"]["notes"])
+    # the padding travels as a per-ray flag that training and fusion skip (true poses: no resampling)
+    cams = json.loads((tmp_path / "ws_valid_region" / "rays" / "cameras.json").read_text())
+    valid = np.load(tmp_path / "ws_valid_region" / "rays" / "valid.npy")
+    for c in cams:
+        flags = valid[c["offset"]:c["offset"] + c["width"] * c["height"]].reshape(c["height"], c["width"])
+        assert ((flags > 0) == (corners > 127)).all(), c["name"]
+    assert runs["valid_region"]["rays"]["invalid_pixels"] == len(cams) * int((corners == 0).sum())
+    assert runs["object"]["rays"]["invalid_pixels"] == 0
+    assert (np.load(tmp_path / "ws_object" / "rays" / "valid.npy") == 255).all()
 
 
 def test_robovision_alpha_is_the_valid_region():

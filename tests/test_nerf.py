@@ -229,3 +229,35 @@ def test_vanilla_model_trains_on_the_same_data_path(views):
     assert all(np.isfinite(c["holdout_psnr_db"]) for c in t.curve)
     assert all(torch.isfinite(v).all() for v in _params(t).values())
     assert any("vanilla NeRF" in d for d in t.decisions)
+
+
+def test_padding_rays_are_never_trained_on_nor_scored():
+    """Rays of padding pixels (no real photo behind them) are never drawn for a training batch, and
+    the held-out PSNR leaves them out: a view rendered exactly on its real pixels scores inf whatever
+    its padding holds."""
+    from stages.nerf.field import GridField
+    from stages.nerf.train import Views, evaluate_views, render_views
+
+    torch.manual_seed(0)
+    H, W = 16, 20  # SSIM's window is 11 px
+    ys, xs = torch.meshgrid(torch.linspace(-0.3, 0.3, H), torch.linspace(-0.4, 0.4, W), indexing="ij")
+    d = torch.stack([xs, ys, torch.ones_like(xs)], -1).reshape(-1, 3)
+    d = d / d.norm(dim=1, keepdim=True)
+    o = torch.tensor([0.0, 0.0, -3.0]).expand_as(d).contiguous()
+    field = GridField(torch.tensor([[-1.0, -1, -1], [1, 1, 1]]), (9, 9, 9))
+    with torch.no_grad():
+        field.density.normal_(0.0, 4.0)
+        field.colour.uniform_(-2.0, 2.0)
+    valid = torch.ones(H * W, dtype=torch.bool)
+    valid[:W] = False  # the top row is padding
+    bg = torch.ones(3)
+    views = Views(["v"], o, d, torch.zeros(H * W, 3), torch.ones(H * W), torch.tensor([[1.0, 5.0]]).expand(H * W, 2),
+                  [(H, W)], valid, torch.nonzero(valid).squeeze(1))
+    pred = render_views(field, views, bg)[0]["rgb"].reshape(-1, 3).clamp(0, 1)
+    views.rgb = torch.where(valid[:, None], pred, 1.0 - pred)  # the padding holds something else
+    row = evaluate_views(field, views, bg)[0]
+    assert row["psnr_db"] == float("inf") and row["valid_fraction"] == pytest.approx(1 - 1 / H)
+    everything = dataclasses.replace(views, valid=None, valid_idx=None)
+    assert evaluate_views(field, everything, bg)[0]["psnr_db"] < 30
+    idx = views.sample(20000, torch.Generator().manual_seed(1))
+    assert bool(valid[idx].all()) and len(torch.unique(idx)) == int(valid.sum())

@@ -65,3 +65,21 @@ def test_box_from_masks_holds_the_object_and_near_far_bracket_it(turntable, turn
     # masks travel with the rays
     m = np.asarray(a["mask"][: cams[0]["width"] * cams[0]["height"]])
     assert 0.02 < (m > 127).mean() < 0.6
+
+
+def test_undistortion_marks_pixels_without_a_real_source_as_padding():
+    """A pixel of the undistorted view is real only when every photo pixel its bilinear interpolation
+    reads is real: maps that reach past the photo's edge, or into its padding, give padding."""
+    from stages.rays import remap_valid
+
+    H, W = 20, 30
+    valid = np.full((H, W), 255, np.uint8)
+    valid[:, :4] = 0  # the photo's own padding (an alpha-marked border)
+    ys, xs = np.mgrid[:H, :W].astype(np.float32)
+    shift = remap_valid(valid, (xs + 2.5, ys))  # reads 2.5 px to the right
+    # columns whose source x + 1 (the right neighbour) passes W - 1 read outside the photo
+    assert (shift[:, W - 3:] == 0).all() and (shift[:, 2:W - 3] == 255).all()
+    # source x in [1.5, 3.5] touches columns 1..4, of which 1..3 are padding
+    assert (shift[:, :2] == 0).all()
+    same = remap_valid(valid, (xs, ys))
+    assert (same == valid).all()

@@ -17,7 +17,7 @@ import numpy as np
 from pipeline.runner import StageContext, StageError
 
 NAME = "nerf"
-VERSION = 1
+VERSION = 2
 REQUIRES = ("rays",)
 SECTION = "nerf"
 

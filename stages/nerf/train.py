@@ -45,9 +45,19 @@ class Views:
     """(N,2) per-ray near/far (from its camera)."""
     sizes: list = dc_field(default_factory=list)
     """(H, W) per view, rays of view k contiguous."""
+    valid: torch.Tensor | None = None
+    """(N,) bool, False on padding pixels (no real photo behind them); None when every pixel is real."""
+    valid_idx: torch.Tensor | None = None
+    """Indices of the valid rays (None: all), for sampling."""
 
     def __len__(self):
         return self.origins.shape[0]
+
+    def sample(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        """``count`` random ray indices, drawn from the valid rays only."""
+        n = len(self) if self.valid_idx is None else len(self.valid_idx)
+        idx = torch.randint(0, n, (count,), generator=generator).to(self.origins.device)
+        return idx if self.valid_idx is None else self.valid_idx[idx]
 
 
 def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool, background: float = 1.0) -> Views:
@@ -55,8 +65,10 @@ def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool,
     d = np.load(rays_dir / "rays_d.npy", mmap_mode="r")
     c = np.load(rays_dir / "rgb.npy", mmap_mode="r")
     m = np.load(rays_dir / "mask.npy", mmap_mode="r")
+    # bundles from before the valid-pixel flag have none: every pixel counts as real
+    v = np.load(rays_dir / "valid.npy", mmap_mode="r") if (rays_dir / "valid.npy").exists() else None
     by_name = {cam["name"]: cam for cam in cams}
-    parts = {k: [] for k in ("o", "d", "c", "m", "nf")}
+    parts = {k: [] for k in ("o", "d", "c", "m", "nf", "v")}
     sizes = []
     for n in names:
         cam = by_name[n]
@@ -65,14 +77,19 @@ def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool,
         parts["d"].append(np.asarray(d[sl]))
         parts["c"].append(np.asarray(c[sl]))
         parts["m"].append(np.asarray(m[sl]))
+        parts["v"].append(np.asarray(v[sl]) if v is not None else np.full(sl.stop - sl.start, 255, np.uint8))
         parts["nf"].append(np.broadcast_to(np.asarray(cam["near_far"], np.float32), (sl.stop - sl.start, 2)))
         sizes.append((cam["height"], cam["width"]))
     cat = {k: torch.from_numpy(np.concatenate(v) if v else np.zeros((0,))) for k, v in parts.items()}
     mask = cat["m"].float().div(255.0) if has_masks else torch.ones(len(cat["m"]))
     rgb = cat["c"].float().div(255.0).reshape(-1, 3)
     rgb = rgb * mask[:, None] + background * (1 - mask[:, None])
+    valid = cat["v"] > 0
+    everywhere = bool(valid.all())
     return Views(list(names), cat["o"].reshape(-1, 3).float().to(device), cat["d"].reshape(-1, 3).float().to(device),
-                 rgb.to(device), mask.to(device), cat["nf"].reshape(-1, 2).float().to(device), sizes)
+                 rgb.to(device), mask.to(device), cat["nf"].reshape(-1, 2).float().to(device), sizes,
+                 None if everywhere else valid.to(device),
+                 None if everywhere else torch.nonzero(valid).squeeze(1).to(device))
 
 
 def holdout_split(names: list, every: int, listed: list | None = None):
@@ -353,8 +370,11 @@ class Trainer:
         self.stopped_by = None
         self.make_optimizer()
         val = torch.Generator().manual_seed(cfg.seed + 1)
-        n_val = min(cfg.eval_rays, len(held)) if len(held) else 0
-        self.val_idx = torch.randperm(len(held), generator=val)[:n_val].to(device) if n_val else None
+        pool = held.valid_idx.cpu() if held.valid_idx is not None else None
+        n_pool = len(held) if pool is None else len(pool)
+        n_val = min(cfg.eval_rays, n_pool)
+        pick = torch.randperm(n_pool, generator=val)[:n_val]
+        self.val_idx = (pick if pool is None else pool[pick]).to(device) if n_val else None
 
     def decide(self, text: str) -> None:
         self.decisions.append(text)
@@ -415,7 +435,7 @@ class Trainer:
         if progress < cfg.sh_check_at[self.sh_checks_done] or self.model.sh_degree >= cfg.sh_degree_max:
             return
         self.sh_checks_done += 1
-        idx = torch.randint(0, len(self.train), (cfg.sh_probe_rays,), generator=self.gen).to(self.device)
+        idx = self.train.sample(cfg.sh_probe_rays, self.gen)
         vd = view_dependence(self.model, self.train, idx, self.background())
         raise_it = vd["share"] >= cfg.sh_min_share
         verdict = f"raise SH degree to {self.model.sh_degree + 1}" if raise_it else f"keep SH degree {self.model.sh_degree}"
@@ -456,7 +476,7 @@ class Trainer:
     def train_step(self):
         cfg = self.cfg
         batch = cfg.batch_rays if isinstance(self.model, GridField) else cfg.vanilla_batch_rays
-        idx = torch.randint(0, len(self.train), (batch,), generator=self.gen).to(self.device)
+        idx = self.train.sample(batch, self.gen)
         tr = self.train
         jitter = torch.rand(batch, generator=self.gen).to(self.device)
         self.touched = ([], [])
@@ -637,9 +657,19 @@ def evaluate_views(model, views: Views, background, out_dir: Path | None = None,
     rows, start = [], 0
     for name, (H, W), r in zip(views.names, views.sizes, rendered):
         real = views.rgb[start:start + H * W].cpu().reshape(H, W, 3)
-        start += H * W
         pred = r["rgb"].clamp(0, 1)
-        rows.append({"name": name, "psnr_db": psnr(pred, real), "ssim": ssim(pred, real)})
+        row = {"name": name}
+        if views.valid is not None:
+            # padding pixels have no real colour: out of PSNR, and shown as the real image to SSIM
+            ok = views.valid[start:start + H * W].cpu().reshape(H, W)
+            row["valid_fraction"] = round(float(ok.float().mean()), 6)
+            scored = torch.where(ok[..., None], pred, real)
+            row["psnr_db"] = psnr(pred[ok], real[ok]) if bool(ok.any()) else math.nan
+            row["ssim"] = ssim(scored, real)
+        else:
+            row["psnr_db"], row["ssim"] = psnr(pred, real), ssim(pred, real)
+        start += H * W
+        rows.append(row)
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             pair = torch.cat([pred, real], 1).numpy()
