@@ -198,7 +198,9 @@ def _largest_component_faces(ms) -> int:
 
 def fill_small_loops(vertices, triangles, colours, max_edges: int):
     """Close the boundary loops pymeshlab left (it refuses some rims) with a fan around each loop's
-    centroid, oriented against the loop's own faces. Loops longer than ``max_edges`` stay open."""
+    centroid, oriented against the loop's own faces. Loops longer than ``max_edges`` stay open. A rim
+    vertex where two loops touch (two border edges leave it) is shared by both fans: every edge then
+    has two faces, though that vertex stays a pinch."""
     f = np.asarray(triangles, np.int64)
     half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     key = half[:, 0] * (len(vertices) + 1) + half[:, 1]
@@ -206,21 +208,35 @@ def fill_small_loops(vertices, triangles, colours, max_edges: int):
     border = half[~np.isin(key, twin)]
     if len(border) == 0:
         return vertices, triangles, colours, 0
-    nxt = {}
-    for a, b in border:
-        if a in nxt:  # a non-manifold rim vertex: leave this mesh as it is
-            return vertices, triangles, colours, 0
-        nxt[int(a)] = int(b)
-    v, c, new_faces, done = list(np.asarray(vertices)), list(np.asarray(colours)), [], set()
-    for start in list(nxt):
-        if start in done:
+    leaving: dict[int, list[int]] = {}
+    for i, a in enumerate(border[:, 0].tolist()):
+        leaving.setdefault(a, []).append(i)
+    used = np.zeros(len(border), bool)
+    loops = []
+    for first in range(len(border)):
+        if used[first]:
             continue
-        loop, cur = [], start
-        while cur not in done and cur in nxt and len(loop) <= max_edges:
-            done.add(cur)
-            loop.append(cur)
-            cur = nxt[cur]
-        if cur != start or len(loop) < 3 or len(loop) > max_edges:
+        path, at, e = [], {}, first
+        while True:  # walk border edges head to tail; a return to a vertex on the path closes a loop
+            used[e] = True
+            at[int(border[e, 0])] = len(path)
+            path.append(int(border[e, 0]))
+            head = int(border[e, 1])
+            if head in at:
+                j = at[head]
+                loops.append(path[j:])
+                for u in path[j:]:
+                    del at[u]
+                path = path[:j]
+                if not path:
+                    break
+            nxt = [k for k in leaving.get(head, []) if not used[k]]
+            if not nxt:  # a rim with inconsistent orientation: what is left of it stays open
+                break
+            e = nxt[0]
+    v, c, new_faces = list(np.asarray(vertices)), list(np.asarray(colours)), []
+    for loop in loops:
+        if len(loop) < 3 or len(loop) > max_edges:
             continue
         centre = len(v)
         v.append(np.mean([vertices[i] for i in loop], 0))

@@ -159,6 +159,26 @@ def test_cleanup_removes_junk_and_closes_small_holes():
     assert len(df) <= 500 and mesh_measures(dv, df)["watertight"]  # decimation ran after hole closing
 
 
+def test_fan_fill_closes_two_holes_that_touch_at_a_vertex():
+    """Two holes sharing one rim vertex (two border edges leave it: the rim pymeshlab refuses): each is
+    closed by its own fan, so no edge stays open and the volume is the sphere's."""
+    from stages.mesh import fill_small_loops
+
+    v, f = sphere(1.0, 30)
+    pinch = int(np.argmax(v[:, 0]))
+    around = np.nonzero((f == pinch).any(1))[0]
+    # two faces at the pinch vertex that share no edge: two triangular holes touching at one vertex
+    a = around[0]
+    b = next(k for k in around[1:] if len(set(f[a]) & set(f[k])) == 1)
+    holed = np.delete(f, [a, b], 0)
+    m = mesh_measures(v, holed)
+    assert m["boundary_edges"] == 6 and not m["watertight"]
+    fv, ff, _, added = fill_small_loops(v, holed, np.full_like(v, 0.5), 100)
+    m = mesh_measures(fv, ff)
+    assert added == 6 and m["watertight"] and m["boundary_edges"] == 0, m
+    assert m["volume"] == pytest.approx(mesh_measures(v, f)["volume"], rel=1e-3)
+
+
 def test_export_round_trip_keeps_counts_and_states_units(tmp_path):
     import pymeshlab as ml
 

@@ -150,10 +150,11 @@ def test_report_page_has_every_section_and_no_missing_image(posed_full_run, tmp_
 def test_robovision_mesh_against_its_reference_cloud(tmp_path):
     """The real object with its calibrated cameras (metres) as --poses: the exported mesh, mapped back to
     the cameras' frame, against the PMVS reference cloud (metres; the mesh cropped to the cloud's box).
-    The bounds are what is measured (completeness median 1.33 mm, Chamfer 3.02 mm, accuracy median
-    3.9 mm on a 60 mm diagonal, 2026-12-13) with margin; the target is 1 mm completeness. Until the
+    The bounds are what is measured (completeness median 1.29 mm, Chamfer 3.01 mm, accuracy median
+    3.83 mm on a 60 mm diagonal, 2026-12-13) with margin; the target is 1 mm completeness. Until the
     photos' alpha (valid pixels of the undistortion) stopped being read as an object mask, this
-    measured 11.6 mm / 16.4 mm."""
+    measured 11.6 mm / 16.4 mm; while the black padding it marks (1.7-2 % of each photo) was still
+    trained on, 1.33 mm / 3.02 mm / 3.9 mm."""
     from pipeline.cameras import write_transforms_json
     from pipeline.datasets import load_robovision
     from tests.conftest import shared_set
@@ -175,6 +176,6 @@ def test_robovision_mesh_against_its_reference_cloud(tmp_path):
     assert err["mesh_outside_crop_fraction"] < 0.2
 
 
-ROBO_COMPLETENESS_MEDIAN_M = 0.002  # measured 1.33 mm
-ROBO_ACCURACY_MEDIAN_M = 0.006  # measured 3.9 mm
-ROBO_CHAMFER_M = 0.0045  # measured 3.02 mm
+ROBO_COMPLETENESS_MEDIAN_M = 0.002  # measured 1.29 mm
+ROBO_ACCURACY_MEDIAN_M = 0.006  # measured 3.83 mm
+ROBO_CHAMFER_M = 0.0045  # measured 3.01 mm
