@@ -21,7 +21,7 @@ from pipeline.geometry import apply_transform, fit_plane, frame_from_axes, trian
 from pipeline.runner import StageContext, StageError
 
 NAME = "mesh"
-VERSION = 2
+VERSION = 3
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
