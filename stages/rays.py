@@ -5,8 +5,8 @@ Artifacts in OUT/rays/:
   masks/<name>.png    the same for masks, when the photos had any
   rays_o.npy, rays_d.npy  (N,3) float32 origins and unit directions in the normalised frame
   rgb.npy (N,3) uint8, mask.npy (N,) uint8 (255 = object, or everywhere when there are no masks)
-  valid.npy (N,) uint8  255 where the pixel is real: 0 where undistortion had no source pixel or the
-                      photo's alpha marked padding; later stages neither learn from nor fuse those
+  valid.npy (N,) uint8  255 on real pixels, 0 on padding (undistortion had no source pixel, or the
+                      photo's alpha marked it): later stages neither learn from, score nor fuse it
                       memory-mapped .npy, rays of view k at [offset_k, offset_k + W_k*H_k), row-major
   cameras.json        per view: name, width, height, K, c2w (normalised frame, OpenCV), near_far, offset
   scene.json          norm_from_world / world_from_norm (4x4, float64), object box (both frames),
