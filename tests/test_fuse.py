@@ -192,8 +192,8 @@ def test_ideal_depths_of_the_sample_object_fuse_and_clean_to_its_shape(turntable
         z = ray_distance_to_z(np.where(np.isfinite(t), t, np.nan), d, c["c2w"]).reshape(c["height"], c["width"])
         views.append({"z_depth": np.nan_to_num(z, nan=0.0).astype(np.float32), "K": c["K"], "c2w": c["c2w"],
                       "depth_max": 1.0})
-    v, f, colours, info = fuse_depth_maps(views, voxel, fuse.truncation_voxels, fuse.weight_threshold,
-                                          fuse.block_resolution, box)
+    v, f, colours, _ = fuse_depth_maps(views, voxel, fuse.truncation_voxels, fuse.weight_threshold,
+                                       fuse.block_resolution, box)
     v, f, colours, _ = clean_mesh(v, f, colours, mesh)
     err = mesh_errors(v, f, ref_v, ref_f, cameras=cams)
     assert err["fscore"] > 0.94 and err["recall"] > 0.97 and err["chamfer_rel_diagonal"] < 0.0034, (voxel, err)
