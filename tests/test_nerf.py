@@ -252,12 +252,12 @@ def test_padding_rays_are_never_trained_on_nor_scored():
     valid[:W] = False  # the top row is padding
     bg = torch.ones(3)
     views = Views(["v"], o, d, torch.zeros(H * W, 3), torch.ones(H * W), torch.tensor([[1.0, 5.0]]).expand(H * W, 2),
-                  [(H, W)], valid, torch.nonzero(valid).squeeze(1))
+                  [(H, W)], valid)
     pred = render_views(field, views, bg)[0]["rgb"].reshape(-1, 3).clamp(0, 1)
     views.rgb = torch.where(valid[:, None], pred, 1.0 - pred)  # the padding holds something else
     row = evaluate_views(field, views, bg)[0]
     assert row["psnr_db"] == float("inf") and row["valid_fraction"] == pytest.approx(1 - 1 / H)
-    everything = dataclasses.replace(views, valid=None, valid_idx=None)
+    everything = dataclasses.replace(views, valid=None)
     assert evaluate_views(field, everything, bg)[0]["psnr_db"] < 30
     idx = views.sample(20000, torch.Generator().manual_seed(1))
     assert bool(valid[idx].all()) and len(torch.unique(idx)) == int(valid.sum())

@@ -47,8 +47,9 @@ class Views:
     """(H, W) per view, rays of view k contiguous."""
     valid: torch.Tensor | None = None
     """(N,) bool, False on padding pixels (no real photo behind them); None when every pixel is real."""
-    valid_idx: torch.Tensor | None = None
-    """Indices of the valid rays (None: all), for sampling."""
+
+    def __post_init__(self):
+        self.valid_idx = None if self.valid is None else torch.nonzero(self.valid).squeeze(1)
 
     def __len__(self):
         return self.origins.shape[0]
@@ -88,8 +89,7 @@ def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool,
     everywhere = bool(valid.all())
     return Views(list(names), cat["o"].reshape(-1, 3).float().to(device), cat["d"].reshape(-1, 3).float().to(device),
                  rgb.to(device), mask.to(device), cat["nf"].reshape(-1, 2).float().to(device), sizes,
-                 None if everywhere else valid.to(device),
-                 None if everywhere else torch.nonzero(valid).squeeze(1).to(device))
+                 None if everywhere else valid.to(device))
 
 
 def holdout_split(names: list, every: int, listed: list | None = None):
