@@ -181,6 +181,24 @@ class DepthConfig:
     on fountain)."""
     chunk_rays: int = 8192
     """Rays rendered at once: bounds memory at any image size."""
+    photometric_refine: bool = True
+    """Move each rendered depth to where the photos agree best along its ray (normalised cross-correlation
+    of a patch with nearby views, a plane sweep). Fixes the soft density layer's bias (a voxel behind
+    walls on the sample) and false floors in regions few rays see (the inside of a hole)."""
+    refine_search_px: list[float] = field(default_factory=lambda: [-4.0, 16.0])
+    """Sweep range along the ray, from the rendered depth, in pixel footprints at the view's depth
+    (negative: towards the camera). Longer behind: a false floor sits in front of the true surface."""
+    refine_step_px: float = 1.0
+    """Sweep step, in pixel footprints; the winner is refined on a grid 4x finer."""
+    refine_patch_radius: int = 2
+    """Patch of (2r+1)^2 pixels compared between views (r=2: 5x5; 9x9 gave F 0.87 against 0.93 on the
+    sample, as slanted walls stop looking fronto-parallel)."""
+    refine_sources: int = 4
+    """Views compared with each view: the nearest in direction, 3 to 60 degrees away."""
+    refine_top_k: int = 2
+    """A depth's score is the mean of its best k sources (the others may not see the point)."""
+    refine_min_score: float = 0.5
+    """Keep the rendered depth where the best score is below this."""
 
 
 @dataclass
