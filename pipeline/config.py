@@ -229,6 +229,12 @@ class MeshConfig:
     max_hole_edges: int = 5000
     """Holes bounded by at most this many edges are closed (the default closes the unseen underside
     of an object on a table, so that the mesh is watertight; lower it for open scenes)."""
+    close_to_ground: bool = True
+    """When the marker plane gives the ground: close the open underside down onto it (each rim joined
+    straight down to its footprint's outline, the ground triangulated between the outer rim and any
+    through-hole the masks see through) instead of capping each boundary loop on its own."""
+    ground_rim_voxels: float = 5.0
+    """A boundary loop that comes within this many TSDF voxels of the ground is the underside's rim."""
     smooth_steps: int = 0
     """Taubin smoothing iterations (0: none)."""
     max_faces: int = 200000

@@ -21,7 +21,7 @@ from pipeline.geometry import apply_transform, fit_plane, frame_from_axes, trian
 from pipeline.runner import StageContext, StageError
 
 NAME = "mesh"
-VERSION = 3
+VERSION = 4
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -131,9 +131,12 @@ def known_distance_points_world(points: list, sfm_dir: Path, cams: list[dict]) -
     return out
 
 
-def clean_mesh(vertices, triangles, colours, cfg, log=None):
+def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None):
     """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
-    optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps)."""
+    optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps).
+
+    ``ground``: (rim_tol, snap_tol, see_through) in a frame whose z = 0 is the ground the object stands
+    on: the underside is closed onto it (close_to_ground) before the remaining holes are capped."""
     import pymeshlab as ml
 
     ms = ml.MeshSet()
@@ -152,6 +155,21 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None):
     steps["faces_in_small_pieces_removed"] = before - ms.current_mesh().face_number()
     ms.meshing_repair_non_manifold_edges()
     ms.meshing_repair_non_manifold_vertices()
+    if ground is not None:
+        m = ms.current_mesh()
+        gv, gf, gc, info = close_to_ground(m.vertex_matrix(), m.face_matrix(), m.vertex_color_matrix()[:, :3],
+                                           *ground)
+        steps["ground"] = info
+        if "skipped" in info:
+            if log:
+                log(f"[mesh] underside not closed onto the ground: {info['skipped']}; capping holes instead")
+        else:
+            ms = ml.MeshSet()
+            ms.add_mesh(ml.Mesh(vertex_matrix=gv, face_matrix=gf.astype(np.int32),
+                                v_color_matrix=np.concatenate([gc, np.ones((len(gv), 1))], 1)))
+            if log:
+                log(f"[mesh] underside closed onto the ground: {info['ground_loops']} rim(s) on it, "
+                    f"{info['through_loops']} through-hole rim(s) extended down to it")
     if cfg.max_hole_edges > 0:
         before = ms.current_mesh().face_number()
         # new faces must not stay selected, or a later quadric decimation silently does nothing; a
@@ -196,18 +214,16 @@ def _largest_component_faces(ms) -> int:
     return int(np.max(counts)) if len(counts) else 0
 
 
-def fill_small_loops(vertices, triangles, colours, max_edges: int):
-    """Close the boundary loops pymeshlab left (it refuses some rims) with a fan around each loop's
-    centroid, oriented against the loop's own faces. Loops longer than ``max_edges`` stay open. A rim
-    vertex where two loops touch (two border edges leave it) is shared by both fans: every edge then
-    has two faces, though that vertex stays a pinch."""
+def boundary_loops(n_vertices: int, triangles) -> list[list[int]]:
+    """The mesh's boundary loops, each a list of vertex indices in the direction of its faces' border
+    half-edges. A rim vertex where two loops touch (two border edges leave it) splits them in two."""
     f = np.asarray(triangles, np.int64)
+    if len(f) == 0:
+        return []
     half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    key = half[:, 0] * (len(vertices) + 1) + half[:, 1]
-    twin = half[:, 1] * (len(vertices) + 1) + half[:, 0]
+    key = half[:, 0] * (n_vertices + 1) + half[:, 1]
+    twin = half[:, 1] * (n_vertices + 1) + half[:, 0]
     border = half[~np.isin(key, twin)]
-    if len(border) == 0:
-        return vertices, triangles, colours, 0
     leaving: dict[int, list[int]] = {}
     for i, a in enumerate(border[:, 0].tolist()):
         leaving.setdefault(a, []).append(i)
@@ -234,6 +250,18 @@ def fill_small_loops(vertices, triangles, colours, max_edges: int):
             if not nxt:  # a rim with inconsistent orientation: what is left of it stays open
                 break
             e = nxt[0]
+    return loops
+
+
+def fill_small_loops(vertices, triangles, colours, max_edges: int):
+    """Close the boundary loops pymeshlab left (it refuses some rims) with a fan around each loop's
+    centroid, oriented against the loop's own faces. Loops longer than ``max_edges`` stay open. A rim
+    vertex where two loops touch is shared by both fans: every edge then has two faces, though that
+    vertex stays a pinch."""
+    f = np.asarray(triangles, np.int64)
+    loops = boundary_loops(len(vertices), f)
+    if not loops:
+        return vertices, triangles, colours, 0
     v, c, new_faces = list(np.asarray(vertices)), list(np.asarray(colours)), []
     for loop in loops:
         if len(loop) < 3 or len(loop) > max_edges:
@@ -245,6 +273,236 @@ def fill_small_loops(vertices, triangles, colours, max_edges: int):
     if not new_faces:
         return vertices, triangles, colours, 0
     return np.array(v), np.concatenate([f, np.array(new_faces)]), np.array(c), len(new_faces)
+
+
+def cap_samples(points: np.ndarray, count: int = 200) -> np.ndarray:
+    """Points on the fan cap a hole closing would put over a loop: between its centroid and its rim."""
+    p = np.asarray(points, np.float64)
+    p = p[np.linspace(0, len(p) - 1, min(count, len(p))).astype(int)]
+    c = p.mean(0)
+    return np.concatenate([c + s * (p - c) for s in (0.2, 0.45, 0.7, 0.9)])
+
+
+def mask_see_through(cams: list, rays_dir: Path, world_from_frame: np.ndarray, min_fraction: float = 0.01,
+                     margin_px: int = 1):
+    """A test for close_to_ground: would a cap over these rim points (in the frame ``world_from_frame``
+    maps to the SfM frame) lie where some view's mask sees background? Then the masks see through the
+    loop and it must not be capped. ``margin_px``: the mask is grown by this much first, so that a cap
+    on the object's own silhouette edge is not taken for background. None without masks."""
+    import cv2
+
+    views = []
+    for c in cams:
+        path = rays_dir / "masks" / (c["name"] + ".png")
+        m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if c.get("has_mask") and path.exists() else None
+        if m is not None:
+            grown = cv2.dilate((m > 127).astype(np.uint8), np.ones((2 * margin_px + 1,) * 2, np.uint8)) > 0
+            views.append((np.asarray(c["K"], np.float64), np.linalg.inv(np.asarray(c["c2w_world"], np.float64)), grown))
+    if not views:
+        return None
+
+    def see_through(rim_points: np.ndarray) -> bool:
+        p = apply_transform(world_from_frame, cap_samples(rim_points))
+        for K, w2c, grown in views:
+            x = p @ w2c[:3, :3].T + w2c[:3, 3]
+            front = x[:, 2] > 0
+            uv = x[front, :2] / x[front, 2:] @ K[:2, :2].T + K[:2, 2]
+            H, W = grown.shape
+            ij = np.floor(uv).astype(int)  # pixel centres at +0.5: pixel i spans [i, i + 1)
+            inside = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
+            # a through-hole is often seen through by a few views only, and through a slit
+            if np.sum(~grown[ij[inside, 1], ij[inside, 0]]) >= max(3, min_fraction * len(p)):
+                return True
+        return False
+
+    return see_through
+
+
+def ground_outline(xy: np.ndarray, spacing: float) -> np.ndarray | None:
+    """A simple counter-clockwise polygon, vertices ``spacing`` apart, around the region a loop's xy
+    footprint encloses. A rim that runs up and down a wall folds back and forth when seen from above;
+    its outline does not (it is traced on a raster of half the spacing)."""
+    import cv2
+
+    cell = spacing / 2
+    lo = xy.min(0) - 4 * spacing
+    ij = np.round((xy - lo) / cell).astype(np.int32)
+    w, h = ij.max(0) + int(8 * spacing / cell)
+    img = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(img, [ij.reshape(-1, 1, 2)], 1)
+    cv2.polylines(img, [ij.reshape(-1, 1, 2)], True, 1)
+    img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    contours, _ = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    c = cv2.approxPolyDP(max(contours, key=cv2.contourArea), 1.0, True)[:, 0, :].astype(np.float64) * cell + lo
+    closed = np.concatenate([c, c[:1]])
+    arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
+    n = int(round(arc[-1] / spacing))
+    if n < 8:
+        return None
+    at = np.arange(n) * arc[-1] / n
+    out = np.stack([np.interp(at, arc, closed[:, 0]), np.interp(at, arc, closed[:, 1])], 1)
+    for _ in range(3):  # round off the raster's acute notches: Delaunay keeps the edges of a smooth outline
+        out = 0.5 * out + 0.25 * (np.roll(out, 1, 0) + np.roll(out, -1, 0))
+    return out if _signed_area(out) > 0 else out[::-1]
+
+
+def _signed_area(xy: np.ndarray) -> float:
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def loft(rim: list[int], rim_xyz: np.ndarray, ground: list[int], ground_xy: np.ndarray) -> list[list[int]]:
+    """Triangles of a band from a boundary loop ``rim`` (vertex ids, in its border half-edges' direction)
+    down to the loop ``ground`` (ids, same winding), both walked by arc length. Each triangle uses the
+    rim's edges as b->a (against the faces already there) and the ground's edges as g_j->g_j+1."""
+    def params(xy):
+        closed = np.concatenate([xy, xy[:1]])
+        arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
+        return arc / max(arc[-1], 1e-30)
+
+    start = int(np.argmin(np.linalg.norm(ground_xy - rim_xyz[0, :2], axis=1)))
+    ground = ground[start:] + ground[:start]
+    ground_xy = np.roll(ground_xy, -start, axis=0)
+    t_r, t_g = params(rim_xyz[:, :2]), params(ground_xy)
+    n, m = len(rim), len(ground)
+    faces, i, j = [], 0, 0
+    while i < n or j < m:
+        if j == m or (i < n and t_r[i + 1] <= t_g[j + 1]):
+            faces.append([rim[(i + 1) % n], rim[i], ground[j % m]])
+            i += 1
+        else:
+            faces.append([rim[i % n], ground[j], ground[(j + 1) % m]])
+            j += 1
+    return faces
+
+
+def close_to_ground(vertices, triangles, colours, ground_tol: float, spacing: float, see_through=None):
+    """Close the open underside of an object standing on the ground plane z = 0 the way it stands.
+
+    A hole closing caps each boundary loop on its own. On an object with a through-hole that gives a
+    disk under the whole footprint and a lid inside the hole. Here instead each chosen loop is joined
+    by a band straight down to the outline of its footprint on the ground (ground_outline), and the
+    ground is triangulated between the outlines (even-odd: the outer rim minus the through-holes).
+    Chosen loops: those that come within ``ground_tol`` of the ground around a footprint (the
+    underside's rim), and those ``see_through(points) -> bool`` says a cap must not close (the masks
+    see through them). ``spacing``: the new vertices' spacing (the TSDF voxel).
+
+    Returns (vertices, triangles, colours, info); the mesh unchanged with info["skipped"] saying why
+    when there is no such loop or the outlines do not triangulate into a clean ground.
+    """
+    from matplotlib.path import Path as PolyPath
+    from scipy.spatial import Delaunay, cKDTree
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(triangles, np.int64)
+    col = np.asarray(colours, np.float64)
+    loops = [lp for lp in boundary_loops(len(v), f) if len(lp) >= 3]
+
+    def compactness(lp):  # 4 pi area / perimeter^2 in xy: 1 for a disk, ~0 for a slit in a wall
+        xy = v[lp, :2]
+        perimeter = np.linalg.norm(xy - np.roll(xy, -1, 0), axis=1).sum()
+        return 4 * np.pi * abs(_signed_area(xy)) / max(perimeter**2, 1e-30)
+
+    near = [lp for lp in loops if v[lp, 2].min() <= ground_tol and compactness(lp) >= 0.1]
+    # holes in the wall near the ground are small beside the rim (the legs of a table are alike)
+    largest = max([abs(_signed_area(v[lp, :2])) for lp in near], default=0.0)
+    ground = [lp for lp in near if abs(_signed_area(v[lp, :2])) >= 0.1 * largest]
+    if not ground:
+        return vertices, triangles, colours, {"skipped": "no boundary loop comes down to the ground"}
+    # a through-hole goes down: its rim encloses a footprint (a window in a wall, seen through sideways,
+    # is capped as before)
+    through = [lp for lp in loops if lp not in ground and see_through is not None and compactness(lp) >= 0.1
+               and see_through(v[lp])]
+    new_xy, new_col, band, outlines, ground_edges, used = [], [], [], [], [], {"ground": 0, "through": 0}
+    for kind, lp in [("ground", lp) for lp in ground] + [("through", lp) for lp in through]:
+        outline = ground_outline(v[lp, :2], spacing)
+        if outline is None:  # a few voxels across: the hole closing caps it as it would anyway
+            continue
+        used[kind] += 1
+        if _signed_area(v[lp, :2]) < 0:  # wind the outline the way the rim runs
+            outline = outline[::-1]
+        ids = list(range(len(v) + len(new_xy), len(v) + len(new_xy) + len(outline)))
+        new_xy += outline.tolist()
+        nearest = cKDTree(v[lp, :2]).query(outline)[1]
+        new_col += col[np.asarray(lp)[nearest]].tolist()
+        band += loft(lp, v[lp], ids, outline)
+        outlines.append(outline)
+        ground_edges += [(ids[k], ids[(k + 1) % len(ids)]) for k in range(len(ids))]
+    if not outlines:
+        return vertices, triangles, colours, {"skipped": "the rims on the ground are only a few voxels across"}
+    rim_xy = np.array(new_xy)
+    polys = [PolyPath(o) for o in outlines]
+
+    def inside(xy):
+        return (np.sum([p.contains_points(xy) for p in polys], 0) % 2) == 1
+
+    # the ground: the outlines plus a grid inside kept clear of every outline edge's diametral circle,
+    # so that Delaunay keeps the outline edges
+    a_xy = np.array([new_xy[a - len(v)] for a, _ in ground_edges])
+    b_xy = np.array([new_xy[b - len(v)] for _, b in ground_edges])
+    clear = cKDTree(np.concatenate([rim_xy, 0.5 * (a_xy + b_xy)]))
+    lo, hi = rim_xy.min(0), rim_xy.max(0)
+    gx, gy = np.meshgrid(np.arange(lo[0] + spacing / 2, hi[0], spacing), np.arange(lo[1] + spacing / 2, hi[1], spacing))
+    grid = np.stack([gx.ravel(), gy.ravel()], 1)
+    if len(grid):
+        grid = grid[inside(grid)]
+        grid = grid[clear.query(grid)[0] > 0.75 * spacing]
+    pts = np.concatenate([rim_xy, grid])
+    try:
+        dt = Delaunay(pts)
+    except Exception as e:  # noqa: BLE001 - scipy raises QhullError on degenerate input
+        return vertices, triangles, colours, {"skipped": f"ground triangulation failed ({e})"}
+    tri = dt.simplices.astype(np.int64)
+    # the outline edges cut the triangulation into regions, each wholly inside or outside; a region's
+    # vote (centroids, by area) is sure where one sliver's centroid is not
+    outline_edges = {(min(a, b) - len(v), max(a, b) - len(v)) for a, b in ground_edges}
+    region = np.arange(len(tri))
+
+    def find(i):
+        while region[i] != i:
+            region[i] = region[region[i]]
+            i = region[i]
+        return i
+
+    for t in range(len(tri)):
+        for k in range(3):
+            nb = dt.neighbors[t, k]
+            if nb < 0:
+                continue
+            a, b = tri[t, (k + 1) % 3], tri[t, (k + 2) % 3]  # the edge opposite vertex k
+            if (min(a, b), max(a, b)) not in outline_edges:
+                region[find(t)] = find(nb)
+    roots = np.array([find(t) for t in range(len(tri))])
+    p0, p1, p2 = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    area = 0.5 * np.abs((p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0]))
+    vote_in = np.bincount(roots, weights=area * inside(pts[tri].mean(1)), minlength=len(tri))
+    vote_all = np.bincount(roots, weights=area, minlength=len(tri))
+    tri = tri[vote_in[roots] > 0.5 * vote_all[roots]]
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    clockwise = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) < 0
+    tri[clockwise] = tri[clockwise][:, [0, 2, 1]]  # all counter-clockwise seen from above, for now
+    tri = tri + len(v)
+    n_all = len(v) + len(pts) + 1
+    wanted = {b * n_all + a for a, b in ground_edges}  # the band uses g_j -> g_j+1; the ground the reverse
+    for _ in range(2):
+        half = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+        keys = half[:, 0] * n_all + half[:, 1]
+        present = set(keys.tolist())
+        border = {int(k) for k in keys.tolist() if (k % n_all) * n_all + k // n_all not in present}
+        if border == wanted:
+            break
+        tri = tri[:, [0, 2, 1]]  # the rims run the other way: the ground looks down
+    else:
+        return vertices, triangles, colours, {"skipped": f"the ground does not triangulate cleanly "
+                                              f"({len(wanted - border)} of {len(wanted)} outline edges missing)"}
+    v_out = np.concatenate([v, np.c_[pts, np.zeros(len(pts))]])
+    bottom = np.mean(new_col, 0)
+    col_out = np.concatenate([col, np.array(new_col), np.tile(bottom, (len(grid), 1))])
+    f_out = np.concatenate([f, np.array(band, np.int64), tri])
+    return v_out, f_out, col_out, {"ground_loops": used["ground"], "through_loops": used["through"],
+                                   "faces_added": int(len(band) + len(tri))}
 
 
 def mesh_measures(vertices, triangles) -> dict:
@@ -344,13 +602,7 @@ def run(ctx: StageContext) -> dict:
     sfm_figures = json.loads((sfm_dir / "manifest.json").read_text()).get("figures", {})
     centres = np.array([np.asarray(c["c2w_world"])[:3, 3] for c in cams])
 
-    # 1. cleanup, in the SfM frame
-    v, f, col, steps = clean_mesh(v, f, col, cfg, ctx.log)
-    if len(f) == 0:
-        raise StageError("cleanup removed every face (the fused surface was only small pieces); "
-                         "lower mesh.min_component_fraction or check the depth previews")
-
-    # 2. metric scale
+    # 1. metric scale
     markers = {}
     if cfg.marker_size_mm > 0 or (cfg.known_distance_mm > 0 and len(cfg.known_distance_ids) == 2):
         markers = triangulate_markers(cams, rays_dir / "images", cfg.marker_dictionary, cfg.marker_min_views, ctx.log)
@@ -380,28 +632,36 @@ def run(ctx: StageContext) -> dict:
     ctx.log(f"[mesh] scale from {scale_source}" + (f": {metres_per_unit:.6g} m per SfM unit, exported in {units}"
                                                     if metres_per_unit is not None else ": arbitrary (SfM units)"))
 
-    # 3. levelling: marker plane -> z = 0, else principal axes; z points towards the cameras
+    # 2. levelling by the marker plane (z = 0, z towards the cameras) before cleanup, which then knows
+    # the ground; without markers, by the cleaned mesh's principal axes after it
     levelled_by = "none"
     R_T = np.eye(4)
-    if cfg.level:
-        up_hint = centres.mean(0) - v.mean(0)
-        if markers:
-            pts = np.concatenate([m["corners"] for m in markers.values()])
-            origin, normal, rms = fit_plane(pts)
-            first = markers[min(markers)]["corners"]
-            x_hint = first[1] - first[0]
-            levelled_by = "marker plane"
-            scale_info["marker_plane_rms"] = rms
-        else:
-            origin = 0.5 * (v.min(0) + v.max(0))
-            _, _, Vt = np.linalg.svd(v - v.mean(0), full_matrices=False)
-            normal, x_hint = Vt[2], Vt[0]
-            levelled_by = "principal axes"
-        if np.dot(normal, up_hint) < 0:
-            normal = -normal
-        R_T = frame_from_axes(origin, normal, x_hint)
-        if levelled_by == "principal axes":  # the lowest point sits on z = 0
-            R_T[2, 3] -= apply_transform(R_T, v)[:, 2].min()
+    up_hint = centres.mean(0) - v.mean(0)
+    if cfg.level and markers:
+        pts = np.concatenate([m["corners"] for m in markers.values()])
+        origin, normal, rms = fit_plane(pts)
+        first = markers[min(markers)]["corners"]
+        R_T = frame_from_axes(origin, normal if np.dot(normal, up_hint) >= 0 else -normal, first[1] - first[0])
+        levelled_by = "marker plane"
+        scale_info["marker_plane_rms"] = rms
+
+    # 3. cleanup, in the levelled SfM-unit frame
+    ground = None
+    if levelled_by == "marker plane" and cfg.close_to_ground:
+        voxel = json.loads((fuse_dir / "fuse.json").read_text())["voxel_size_sfm"]
+        ground = (cfg.ground_rim_voxels * voxel, voxel, mask_see_through(cams, rays_dir, np.linalg.inv(R_T)))
+    v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground)
+    v = apply_transform(np.linalg.inv(R_T), v)
+    if len(f) == 0:
+        raise StageError("cleanup removed every face (the fused surface was only small pieces); "
+                         "lower mesh.min_component_fraction or check the depth previews")
+    if cfg.level and not markers:  # the lowest point sits on z = 0
+        origin = 0.5 * (v.min(0) + v.max(0))
+        _, _, Vt = np.linalg.svd(v - v.mean(0), full_matrices=False)
+        normal = Vt[2] if np.dot(Vt[2], centres.mean(0) - v.mean(0)) >= 0 else -Vt[2]
+        R_T = frame_from_axes(origin, normal, Vt[0])
+        R_T[2, 3] -= apply_transform(R_T, v)[:, 2].min()
+        levelled_by = "principal axes"
     output_from_world = np.diag([unit_scale] * 3 + [1.0]) @ R_T
     v_out = apply_transform(output_from_world, v)
 

@@ -10,7 +10,8 @@ import pytest
 
 from pipeline.evaluate import mesh_errors, sample_surface, visible_from_cameras
 from pipeline.geometry import fit_plane, frame_from_axes, look_at, apply_transform, triangulate, umeyama_sim3
-from stages.mesh import clean_mesh, export_mesh, marker_scale, mesh_measures, triangulate_markers
+from stages.mesh import (boundary_loops, clean_mesh, close_to_ground, export_mesh, marker_scale, mesh_measures,
+                         triangulate_markers)
 
 
 def sphere(radius=1.0, resolution=30, centre=(0, 0, 0)):
@@ -177,6 +178,73 @@ def test_fan_fill_closes_two_holes_that_touch_at_a_vertex():
     m = mesh_measures(fv, ff)
     assert added == 6 and m["watertight"] and m["boundary_edges"] == 0, m
     assert m["volume"] == pytest.approx(mesh_measures(v, f)["volume"], rel=1e-3)
+
+
+def _frame_seen_from_above():
+    """The sample's frame with a through-hole (metres) as a TSDF gives it: no underside, and the
+    inside of the hole only down to 15-25 mm, with a ragged rim; plus a small hole in an outer wall
+    near the ground."""
+    from pipeline.synth import frame_with_hole
+
+    v, f = frame_with_hole()
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
+    m = m.subdivide_midpoint(6).remove_duplicated_vertices()
+    v, f = np.asarray(m.vertices), np.asarray(m.triangles)
+    c = v[f].mean(1)
+    in_hole = (np.abs(c[:, 0] - 0.015) < 0.0251) & (np.abs(c[:, 1]) < 0.0176)
+    ragged = 0.02 + 0.005 * np.sin(c[:, 0] * 400 + c[:, 1] * 300)
+    wall_hole = (np.abs(c[:, 1] + 0.045) < 1e-6) & (np.abs(c[:, 0]) < 0.003) & (c[:, 2] > 0.0015) & (c[:, 2] < 0.004)
+    keep = (c[:, 2] > 1e-6) & ~(in_hole & (c[:, 2] < ragged)) & ~wall_hole
+    return v, f[keep], 0.12 * 0.09 * 0.045 - 0.05 * 0.035 * 0.045
+
+
+def test_close_to_ground_keeps_a_through_hole_open_and_closes_the_underside():
+    v, f, true_volume = _frame_seen_from_above()
+    loops = boundary_loops(len(v), f)
+    assert len(loops) == 3  # the underside's rim, the hole's ragged rim, the hole in the wall
+
+    def hole_rim(points):  # what the masks say on the sample: the ground shows through the hole
+        return bool(np.all((np.abs(points[:, 0] - 0.015) < 0.026) & (np.abs(points[:, 1]) < 0.0185)))
+
+    v2, f2, _, info = close_to_ground(v, f, np.full_like(v, 0.5), 0.005, 0.001, hole_rim)
+    assert info == {"ground_loops": 1, "through_loops": 1, "faces_added": info["faces_added"]}, info
+    left = boundary_loops(len(v2), f2)
+    assert len(left) == 1 and np.all(v2[left[0], 2] < 0.005)  # only the wall's hole, for the hole closing
+    v3, f3, _, _ = clean_mesh(v2, f2, np.full_like(v2, 0.5), _cleanup_cfg())
+    figures = mesh_measures(v3, f3)
+    assert figures["watertight"] and figures["components"] == 1 and figures["genus"] == 1, figures
+    # the hole stays a through-hole: the volume is the frame's (measured: 0.014 % off; the outline's
+    # corners are rounded by about a voxel)
+    assert abs(figures["volume"] - true_volume) < 0.001 * true_volume, (figures["volume"], true_volume)
+    truth_v, truth_f = _frame_truth()
+    e = mesh_errors(v3, f3, truth_v, truth_f, samples=100_000, threshold=0.0015)
+    assert e["fscore"] > 0.999 and e["chamfer"] < 2e-5, e  # measured: 1.0 and 1.3 um
+
+    # capping each loop on its own, as before: a lid in the hole, a floor under it (measured: volume
+    # +6.4 %, F 0.943)
+    v4, f4, _, _ = clean_mesh(v, f, np.full_like(v, 0.5), _cleanup_cfg())
+    capped = mesh_measures(v4, f4)
+    assert capped["volume"] > true_volume + 0.25 * 0.05 * 0.035 * 0.045, capped  # a quarter of the hole filled
+    assert mesh_errors(v4, f4, truth_v, truth_f, samples=100_000, threshold=0.0015)["fscore"] < 0.97
+
+
+def test_close_to_ground_leaves_an_object_without_a_rim_on_the_ground_alone():
+    v, f = sphere(0.02, 40, (0, 0, 0.05))
+    f = f[v[f].mean(1)[:, 2] > 0.035]  # open at the bottom, but 15 mm above the ground
+    _, f2, _, info = close_to_ground(v, f, np.full_like(v, 0.5), 0.005, 0.001)
+    assert "skipped" in info and len(f2) == len(f)
+
+
+def _frame_truth():
+    from pipeline.synth import frame_with_hole
+
+    return frame_with_hole()
+
+
+def _cleanup_cfg():
+    from pipeline.config import MeshConfig
+
+    return MeshConfig(max_faces=0)
 
 
 def test_export_round_trip_keeps_counts_and_states_units(tmp_path):

@@ -21,16 +21,20 @@ def test_sample_ends_with_a_watertight_metric_mesh_close_to_the_truth(posed_full
     assert m["units"] == "mm" and m["scale_source"] == "poses" and m["levelled_by"] == "marker plane"
     assert m["watertight"] and m["components"] == 1
     err = m["error"]
-    # measured (tiny preset, 14 training views of 320x240): Chamfer 1.34 % of the diagonal, F-score 0.76 at 1 %;
-    # the balanced preset on 25 views of 200x200 gives 0.96 % and 0.75 (see BENCHMARKS.md)
-    assert err["chamfer_rel_diagonal"] < 0.02, err
-    assert err["fscore"] > 0.65, err
+    # measured (tiny preset, 14 training views of 320x240): Chamfer 0.54 % of the diagonal, F-score 0.87 at 1 %
+    # (before the photometric refinement and the closing onto the ground: 1.34 % and 0.76)
+    assert err["chamfer_rel_diagonal"] < 0.008, err
+    assert err["fscore"] > 0.8, err
     assert err["metric_scale_error_rel"] < 0.01
+    # the through-hole stays one, closed onto the ground with the rest of the underside
+    assert m["cleanup"]["ground"]["ground_loops"] == 1 and m["cleanup"]["ground"]["through_loops"] == 1, m["cleanup"]
     # the object is 120 x 90 x 45 mm; levelled on the marker plane its box is axis-aligned. Measured:
-    # 127 x 98 x 52-53 mm (the short training leaves a few mm of fuzz on the top and the sides)
+    # 125 x 95 x 49 mm (a few outliers on the sides and the top)
     size = np.sort(m["bbox_size"])[::-1] / [120, 90, 45]
-    assert np.all(size > 0.97) and np.all(size < 1.25), size
+    assert np.all(size > 0.97) and np.all(size < 1.15), size
     assert m["bbox_min"][2] > -3.0  # the base sits on z = 0 (mm)
+    # 120 x 90 x 45 less the 50 x 35 hole: 407 250 mm^3 (measured 426 900: 4.8 % over)
+    assert abs(m["volume"] / 407250 - 1) < 0.1, m["volume"]
 
 
 def test_exported_files_reload_with_the_same_counts(posed_full_run):
