@@ -174,6 +174,8 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
             scenes.append(r["scene"])
     from bench.run import SCENES
 
+    order = list(SCENES)
+    scenes.sort(key=lambda n: order.index(n) if n in order else len(order))
     for scene in scenes:
         rows = _rows(res, scene)
         L += [f"## {scene}", "", SCENES[scene].description if scene in SCENES else "", ""]

@@ -68,6 +68,10 @@ SCENES = {
     "synthetic": Scene("synthetic", "synthetic", description="built-in turntable (frame with a hole, 120x90x45 mm), "
                        "32 views 200x200, true metric poses, ground-truth mesh"),
     "synthetic-quick": Scene("synthetic-quick", "synthetic", description="the same at 20 views 120x120"),
+    "sample": Scene("sample", "synthetic", ["mesh.marker_size_mm=50"],
+                    "the `make reconstruct` sample as it runs it: the same turntable, 24 views 400x300, poses from "
+                    "SfM, scale from its two 50 mm ArUco markers, the balanced preset's own budget (120 s, "
+                    "4000 steps), ground-truth mesh"),
     "fountain": Scene("fountain", "strecha", "strecha_fountain-P11_x4", ["rays.downscale=2"],
                       "EPFL fountain-P11, 11 photos 768x512 (used at 384x256), ground-truth cameras"),
     "temple": Scene("temple", "middlebury", "middlebury_templeRing_subset", [],
@@ -88,6 +92,7 @@ LISTS = {
               J("synthetic-quick", "fixed", 30), J("synthetic-quick", "vanilla", 30),
               J("synthetic-quick", "sgbm", 0)],
     "standard": [
+        J("sample", "ours-sfm", 0),
         J("synthetic", "ours", 15), J("synthetic", "ours", 30), J("synthetic", "ours", 60), J("synthetic", "ours", 120),
         J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
         J("synthetic", "fixed", 15), J("synthetic", "fixed", 60),
@@ -114,8 +119,8 @@ def prepare_scene(scene: Scene) -> dict:
 
     data = WORK / "data" / scene.name
     if scene.kind == "synthetic":
-        opts = SynthOptions(views=32, width=200, height=200) if scene.name == "synthetic" else \
-            SynthOptions(views=20, width=120, height=120)
+        opts = {"synthetic": SynthOptions(views=32, width=200, height=200), "sample": SynthOptions(),
+                "synthetic-quick": SynthOptions(views=20, width=120, height=120)}[scene.name]
         if not (data / "transforms.json").exists():
             render_scene("turntable", data, opts, progress=False)
         return {"image_dir": data / "images", "mask_dir": data / "masks", "poses": data / "transforms.json",

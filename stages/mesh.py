@@ -378,6 +378,29 @@ def loft(rim: list[int], rim_xyz: np.ndarray, ground: list[int], ground_xy: np.n
     return faces
 
 
+def _join_pinched(loops: list[list[int]]) -> list[list[int]]:
+    """Loops that share a rim vertex (boundary_loops splits a rim where it touches itself) joined back
+    into one vertex sequence that passes that vertex twice: one rim, one footprint."""
+    loops = [list(lp) for lp in loops]
+    merged = True
+    while merged:
+        merged = False
+        for a in range(len(loops)):
+            where = {u: k for k, u in enumerate(loops[a])}
+            for b in range(a + 1, len(loops)):
+                shared = next((u for u in loops[b] if u in where), None)
+                if shared is None:
+                    continue
+                i, j = where[shared], loops[b].index(shared)
+                loops[a] = loops[a][i:] + loops[a][:i] + loops[b][j:] + loops[b][:j]
+                del loops[b]
+                merged = True
+                break
+            if merged:
+                break
+    return loops
+
+
 def close_to_ground(vertices, triangles, colours, ground_tol: float, spacing: float, see_through=None):
     """Close the open underside of an object standing on the ground plane z = 0 the way it stands.
 
@@ -400,9 +423,16 @@ def close_to_ground(vertices, triangles, colours, ground_tol: float, spacing: fl
     col = np.asarray(colours, np.float64)
     loops = [lp for lp in boundary_loops(len(v), f) if len(lp) >= 3]
 
-    def compactness(lp):  # 4 pi area / perimeter^2 in xy: 1 for a disk, ~0 for a slit in a wall
+    def compactness(lp):
+        """4 pi area / perimeter^2 of the xy footprint: 1 for a disk, 0 for a hole in a vertical wall. The
+        perimeter is the convex hull's: a rim that zigzags up and down a wall is long, its hull is not."""
+        from scipy.spatial import ConvexHull
+
         xy = v[lp, :2]
-        perimeter = np.linalg.norm(xy - np.roll(xy, -1, 0), axis=1).sum()
+        try:
+            perimeter = ConvexHull(xy).area  # in 2-D, scipy's "area" is the perimeter
+        except Exception:  # noqa: BLE001 - QhullError: all points on a line
+            return 0.0
         return 4 * np.pi * abs(_signed_area(xy)) / max(perimeter**2, 1e-30)
 
     near = [lp for lp in loops if v[lp, 2].min() <= ground_tol and compactness(lp) >= 0.1]
@@ -413,8 +443,8 @@ def close_to_ground(vertices, triangles, colours, ground_tol: float, spacing: fl
         return vertices, triangles, colours, {"skipped": "no boundary loop comes down to the ground"}
     # a through-hole goes down: its rim encloses a footprint (a window in a wall, seen through sideways,
     # is capped as before)
-    through = [lp for lp in loops if lp not in ground and see_through is not None and compactness(lp) >= 0.1
-               and see_through(v[lp])]
+    through = _join_pinched([lp for lp in loops if lp not in ground])
+    through = [lp for lp in through if see_through is not None and compactness(lp) >= 0.1 and see_through(v[lp])]
     new_xy, new_col, band, outlines, ground_edges, used = [], [], [], [], [], {"ground": 0, "through": 0}
     for kind, lp in [("ground", lp) for lp in ground] + [("through", lp) for lp in through]:
         outline = ground_outline(v[lp, :2], spacing)

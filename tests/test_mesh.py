@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.evaluate import mesh_errors, sample_surface, visible_from_cameras
 from pipeline.geometry import fit_plane, frame_from_axes, look_at, apply_transform, triangulate, umeyama_sim3
-from stages.mesh import (boundary_loops, clean_mesh, close_to_ground, export_mesh, marker_scale, mesh_measures,
+from stages.mesh import (_join_pinched, boundary_loops, clean_mesh, close_to_ground, export_mesh, marker_scale, mesh_measures,
                          triangulate_markers)
 
 
@@ -233,6 +233,10 @@ def test_close_to_ground_leaves_an_object_without_a_rim_on_the_ground_alone():
     f = f[v[f].mean(1)[:, 2] > 0.035]  # open at the bottom, but 15 mm above the ground
     _, f2, _, info = close_to_ground(v, f, np.full_like(v, 0.5), 0.005, 0.001)
     assert "skipped" in info and len(f2) == len(f)
+
+
+def test_rims_that_touch_at_a_vertex_are_one_footprint():
+    assert _join_pinched([[1, 2, 3, 4], [9, 8], [4, 5, 6]]) == [[4, 1, 2, 3, 4, 5, 6], [9, 8]]
 
 
 def _frame_truth():

@@ -21,7 +21,7 @@ def test_sample_ends_with_a_watertight_metric_mesh_close_to_the_truth(posed_full
     assert m["units"] == "mm" and m["scale_source"] == "poses" and m["levelled_by"] == "marker plane"
     assert m["watertight"] and m["components"] == 1
     err = m["error"]
-    # measured (tiny preset, 14 training views of 320x240): Chamfer 0.54 % of the diagonal, F-score 0.87 at 1 %
+    # measured (tiny preset, 14 training views of 320x240): Chamfer 0.49-0.54 % of the diagonal, F-score 0.87-0.89 at 1 %
     # (before the photometric refinement and the closing onto the ground: 1.34 % and 0.76)
     assert err["chamfer_rel_diagonal"] < 0.008, err
     assert err["fscore"] > 0.8, err
@@ -33,7 +33,7 @@ def test_sample_ends_with_a_watertight_metric_mesh_close_to_the_truth(posed_full
     size = np.sort(m["bbox_size"])[::-1] / [120, 90, 45]
     assert np.all(size > 0.97) and np.all(size < 1.15), size
     assert m["bbox_min"][2] > -3.0  # the base sits on z = 0 (mm)
-    # 120 x 90 x 45 less the 50 x 35 hole: 407 250 mm^3 (measured 426 900: 4.8 % over)
+    # 120 x 90 x 45 less the 50 x 35 hole: 407 250 mm^3 (measured 426 000-426 900: 4.6-4.8 % over)
     assert abs(m["volume"] / 407250 - 1) < 0.1, m["volume"]
 
 
