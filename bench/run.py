@@ -68,8 +68,8 @@ SCENES = {
     "synthetic": Scene("synthetic", "synthetic", description="built-in turntable (frame with a hole, 120x90x45 mm), "
                        "32 views 200x200, true metric poses, ground-truth mesh"),
     "synthetic-quick": Scene("synthetic-quick", "synthetic", description="the same at 20 views 120x120"),
-    "sample": Scene("sample", "synthetic", ["mesh.marker_size_mm=50"],
-                    "the `make reconstruct` sample as it runs it: the same turntable, 24 views 400x300, poses from "
+    "sample": Scene("sample", "synthetic", overrides=["mesh.marker_size_mm=50"],
+                    description="the `make reconstruct` sample as it runs it: the same turntable, 24 views 400x300, poses from "
                     "SfM, scale from its two 50 mm ArUco markers, the balanced preset's own budget (120 s, "
                     "4000 steps), ground-truth mesh"),
     "fountain": Scene("fountain", "strecha", "strecha_fountain-P11_x4", ["rays.downscale=2"],
