@@ -75,7 +75,8 @@ def gray_image(rgb_u8: np.ndarray) -> np.ndarray:
 
 def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cams: list, centre: np.ndarray):
     """Photometric plane sweep of view ``index``'s valid depths (see pipeline.photometric). Returns the
-    new z map, the winning scores and figures for the report."""
+    new z map, the winning scores and figures for the report. A depth is kept only where at least
+    ``refine_top_k`` views agree (a source that cannot judge scores NO_SCORE in the mean)."""
     from pipeline import photometric
 
     c = cams[index]
@@ -84,7 +85,7 @@ def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cam
     rows, cols = np.nonzero(ok)
     src = photometric.choose_sources([cc["c2w"] for cc in cams], index, centre, cfg.refine_sources)
     if len(rows) == 0 or not src:
-        return z, score, {"refined_fraction": 0.0, "sources": len(src)}
+        return z, score, {"refined_fraction": 0.0, "rejected_fraction": 0.0, "sources": len(src)}
     # one pixel footprint at the view's typical depth: the sweep's natural step
     footprint = float(np.median(z[ok])) / float(np.sqrt(K[0, 0] * K[1, 1]))
     lo, hi = cfg.refine_search_px
