@@ -135,7 +135,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None):
     """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
     optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps).
 
-    ``ground``: (rim_tol, snap_tol, see_through) in a frame whose z = 0 is the ground the object stands
+    ``ground``: (rim_tol, spacing, see_through) in a frame whose z = 0 is the ground the object stands
     on: the underside is closed onto it (close_to_ground) before the remaining holes are capped."""
     import pymeshlab as ml
 
