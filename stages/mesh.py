@@ -337,7 +337,7 @@ def ground_outline(xy: np.ndarray, spacing: float) -> np.ndarray | None:
         return None
     c = cv2.approxPolyDP(max(contours, key=cv2.contourArea), 1.0, True)[:, 0, :].astype(np.float64) * cell + lo
     closed = np.concatenate([c, c[:1]])
-    arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
+    arc = _arc_lengths(c)
     n = int(round(arc[-1] / spacing))
     if n < 8:
         return None
@@ -346,6 +346,12 @@ def ground_outline(xy: np.ndarray, spacing: float) -> np.ndarray | None:
     for _ in range(3):  # round off the raster's acute notches: Delaunay keeps the edges of a smooth outline
         out = 0.5 * out + 0.25 * (np.roll(out, 1, 0) + np.roll(out, -1, 0))
     return out if _signed_area(out) > 0 else out[::-1]
+
+
+def _arc_lengths(xy: np.ndarray) -> np.ndarray:
+    """(N+1,) distance along a closed polygon from its first vertex to each vertex, and back to it."""
+    closed = np.concatenate([xy, xy[:1]])
+    return np.r_[0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
 
 
 def _signed_area(xy: np.ndarray) -> float:
@@ -358,8 +364,7 @@ def loft(rim: list[int], rim_xyz: np.ndarray, ground: list[int], ground_xy: np.n
     down to the loop ``ground`` (ids, same winding), both walked by arc length. Each triangle uses the
     rim's edges as b->a (against the faces already there) and the ground's edges as g_j->g_j+1."""
     def params(xy):
-        closed = np.concatenate([xy, xy[:1]])
-        arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
+        arc = _arc_lengths(xy)
         return arc / max(arc[-1], 1e-30)
 
     start = int(np.argmin(np.linalg.norm(ground_xy - rim_xyz[0, :2], axis=1)))
@@ -416,7 +421,7 @@ def close_to_ground(vertices, triangles, colours, ground_tol: float, spacing: fl
     when there is no such loop or the outlines do not triangulate into a clean ground.
     """
     from matplotlib.path import Path as PolyPath
-    from scipy.spatial import Delaunay, cKDTree
+    from scipy.spatial import ConvexHull, Delaunay, cKDTree
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(triangles, np.int64)
@@ -426,8 +431,6 @@ def close_to_ground(vertices, triangles, colours, ground_tol: float, spacing: fl
     def compactness(lp):
         """4 pi area / perimeter^2 of the xy footprint: 1 for a disk, 0 for a hole in a vertical wall. The
         perimeter is the convex hull's: a rim that zigzags up and down a wall is long, its hull is not."""
-        from scipy.spatial import ConvexHull
-
         xy = v[lp, :2]
         try:
             perimeter = ConvexHull(xy).area  # in 2-D, scipy's "area" is the perimeter
@@ -506,12 +509,11 @@ def close_to_ground(vertices, triangles, colours, ground_tol: float, spacing: fl
                 region[find(t)] = find(nb)
     roots = np.array([find(t) for t in range(len(tri))])
     p0, p1, p2 = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
-    area = 0.5 * np.abs((p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0]))
-    vote_in = np.bincount(roots, weights=area * inside(pts[tri].mean(1)), minlength=len(tri))
-    vote_all = np.bincount(roots, weights=area, minlength=len(tri))
-    tri = tri[vote_in[roots] > 0.5 * vote_all[roots]]
-    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
-    clockwise = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]) < 0
+    cross = (p1[:, 0] - p0[:, 0]) * (p2[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (p2[:, 0] - p0[:, 0])
+    vote_in = np.bincount(roots, weights=np.abs(cross) * inside(pts[tri].mean(1)), minlength=len(tri))
+    vote_all = np.bincount(roots, weights=np.abs(cross), minlength=len(tri))
+    keep = vote_in[roots] > 0.5 * vote_all[roots]
+    tri, clockwise = tri[keep], cross[keep] < 0
     tri[clockwise] = tri[clockwise][:, [0, 2, 1]]  # all counter-clockwise seen from above, for now
     tri = tri + len(v)
     n_all = len(v) + len(pts) + 1
