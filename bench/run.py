@@ -161,7 +161,7 @@ def depth_error(workspace: Path, truth_mesh: Path) -> dict | None:
     diag = float(np.linalg.norm(aabb[1] - aabb[0]))
     errs = []
     for row in listing["views"][:8]:
-        c = cams[row["name"]]
+        c = dict(cams[row["name"]], **{k: row[k] for k in ("K", "width", "height") if k in row})
         with np.load(workspace / "depth" / f"{row['name']}.npz") as z:
             pred, conf = z["ray_depth_median"], z["confidence"]
         true = raycast_depth(v_norm, f, np.asarray(c["K"]), np.asarray(c["c2w"]), c["height"], c["width"])

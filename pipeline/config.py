@@ -79,6 +79,29 @@ class RaysConfig:
     """The object box is scaled so that its largest half-extent equals this (normalised units)."""
     visual_hull_resolution: int = 64
     """Voxels per axis for the masks' visual hull (when masks exist)."""
+    cone_min_view_fraction: float = 0.8
+    """Without masks, the object is looked for where at least this fraction of the cameras have it in
+    front of them and inside their image (where the view cones meet)."""
+    box_photo_consistency: bool = True
+    """Without masks, the box is the bounds of what the photos agree on inside the cones' meeting
+    region: a plane sweep of every view at low resolution, kept where other views confirm the depth.
+    Off: the sparse points' bounds (which a dark capture with no triangulated point does not have, and
+    which stray background points stretch)."""
+    box_sweep_max_side: int = 200
+    """Longest image side of that sweep, in pixels."""
+    box_sweep_max_views: int = 40
+    """At most this many views (evenly spread) take part in it."""
+    box_min_score: float = 0.6
+    """A depth the sweep keeps has a normalised cross-correlation of at least this with its sources."""
+    box_min_points: int = 200
+    """Fewer photo-consistent points than this: fall back to the sparse points."""
+    box_density_fraction: float = 0.1
+    """The box is the densest connected cluster of photo-consistent points: cells of a 40^3 grid over the
+    cones' region holding at least this fraction of the 99th-percentile cell count (stray matches on the
+    background scatter thinly; percentile bounds stretched to them)."""
+    texture_noise_factor: float = 2.5
+    """A patch is textureless when its standard deviation is below this many times the image's noise
+    (estimated per photo), so dark and flat-lit photos are judged against their own noise."""
     chunk_rays: int = 262144
     """Rays per chunk when writing the ray bundle."""
 
@@ -86,8 +109,9 @@ class RaysConfig:
 @dataclass
 class NerfConfig:
     model: str = "grid"
-    """'grid' (dense density + spherical-harmonics colour grids, sized by the scene) or 'vanilla'
-    (the seed's positional-encoding MLP, the benchmark baseline)."""
+    """'grid' (dense density + spherical-harmonics colour grids, sized by the scene), 'vanilla'
+    (the seed's positional-encoding MLP, the benchmark baseline) or 'none' (train nothing: for
+    depth.source=sweep, multi-view stereo without a radiance field)."""
     seed: int = 0
     """Random seed for ray batches and initialisation."""
     time_budget_s: float = 120.0
@@ -169,6 +193,10 @@ class NerfConfig:
 
 @dataclass
 class DepthConfig:
+    source: str = "nerf"
+    """Where each view's depth comes from: 'nerf' (the radiance field's rendered depth, refined along
+    each ray by the photos) or 'sweep' (a plane sweep of the photos over the object box, no radiance
+    field: classical multi-view stereo, and the benchmark's `mvs` ablation)."""
     fused_depth: str = "median"
     """Which rendered depth the `fuse` stage integrates: 'median' (where the accumulated weight
     crosses 0.5; sharp on bounded objects) or 'expected' (the weight-averaged distance)."""
@@ -199,6 +227,27 @@ class DepthConfig:
     """A depth's score is the mean of its best k sources (the others may not see the point)."""
     refine_min_score: float = 0.5
     """Keep the rendered depth where the best score is below this."""
+    sweep_step_px: float = 1.0
+    """depth.source=sweep: planes one pixel footprint times this apart along each ray."""
+    sweep_coarse_factor: int = 2
+    """depth.source=sweep: the sweep runs on images this many times smaller, then each depth is searched
+    again at full size along its ray (1: one full-size sweep, about 8 times the time)."""
+    sweep_min_score: float = 0.5
+    """depth.source=sweep: a depth is kept where its best NCC (mean of the best ``refine_top_k`` of
+    ``refine_sources`` views, ``refine_patch_radius`` patch) reaches this."""
+    texture_noise_factor: float = 2.5
+    """A patch is textureless (no view can judge it) when its standard deviation is below this many
+    times its photo's noise, estimated per photo: a dark capture is judged against its own noise."""
+    max_pixels_across_box: int = 320
+    """Depth maps are made no finer than the object box's longest side / this at the box centre (the
+    fusion voxel's default cap): a 1280x1024 photo of a small object is worked at the size fusion uses."""
+    consistency_min_views: int = 2
+    """A depth is fused only when this many other views confirm it (its point lands on a pixel of theirs
+    whose own point comes back within ``consistency_reprojection_px`` and ``consistency_depth_px``): the
+    check that removes stray matches and floaters; 0 turns it off."""
+    consistency_reprojection_px: float = 1.0
+    consistency_depth_px: float = 2.0
+    """Depth agreement, in pixel footprints (depth / focal length) of the view."""
 
 
 @dataclass

@@ -23,7 +23,7 @@ import numpy as np
 from pipeline.runner import StageContext, StageError
 
 NAME = "depth"
-VERSION = 4
+VERSION = 5
 REQUIRES = ("rays", "nerf")
 SECTION = "depth"
 
@@ -73,10 +73,12 @@ def gray_image(rgb_u8: np.ndarray) -> np.ndarray:
     return (np.asarray(rgb_u8, np.float32) / 255.0) @ np.array([0.299, 0.587, 0.114], np.float32)
 
 
-def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cams: list, centre: np.ndarray):
+def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cams: list, centre: np.ndarray,
+                min_std: float = 0.01):
     """Photometric plane sweep of view ``index``'s valid depths (see pipeline.photometric). Returns the
     new z map, the winning scores and figures for the report. A depth is kept only where at least
-    ``refine_top_k`` views agree (a source that cannot judge scores NO_SCORE in the mean)."""
+    ``refine_top_k`` views agree (a source that cannot judge scores NO_SCORE in the mean); a patch is
+    textureless below ``min_std`` (the depth stage passes a multiple of the photo's own noise)."""
     from pipeline import photometric
 
     c = cams[index]
@@ -94,7 +96,7 @@ def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cam
     pixels = np.stack([cols, rows], 1)
     z_best, s_best, _ = photometric.sweep_depth(
         grays[index], K, np.asarray(c["c2w"], np.float64), pixels, z[rows, cols].astype(np.float64), sources,
-        photometric.patch_offsets(cfg.refine_patch_radius, 1), along_ray, top_k=cfg.refine_top_k)
+        photometric.patch_offsets(cfg.refine_patch_radius, 1), along_ray, top_k=cfg.refine_top_k, min_std=min_std)
     use = s_best >= cfg.refine_min_score
     # judged and found wanting: no depth in the range looks like the photos (occluded, specular, or the
     # rendered depth is off by more than the range). Unjudged (textureless, seen by no source): the
@@ -108,6 +110,57 @@ def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cam
     return out, score, {"refined_fraction": round(float(use.mean()), 4),
                         "rejected_fraction": round(float(reject.mean()), 4), "sources": len(src),
                         "median_shift_px": round(float(np.median(shift)), 3) if use.any() else 0.0}
+
+
+def sweep_view(cfg, index: int, grays: list, cams: list, box: np.ndarray, centre: np.ndarray, min_std: float):
+    """Depth of view ``index`` from the photos alone: a plane sweep over where each pixel's ray crosses
+    the object box (see pipeline.stereo), kept where the best score reaches ``sweep_min_score``. With
+    ``sweep_coarse_factor`` f > 1 the sweep runs on images f times smaller (f^2 fewer pixels, f fewer
+    planes), and each depth is then refined at full size along its ray (pipeline.photometric).
+    Returns (z (H,W), score (H,W), figures)."""
+    import cv2
+
+    from pipeline import photometric, stereo
+
+    c = cams[index]
+    K, c2w = np.asarray(c["K"], np.float64), np.asarray(c["c2w"], np.float64)
+    H, W = grays[index].shape
+    src = photometric.choose_sources([cc["c2w"] for cc in cams], index, centre, cfg.refine_sources)
+    f = max(1, int(cfg.sweep_coarse_factor))
+    Hc, Wc = max(8, H // f), max(8, W // f)
+
+    def small(j):
+        g = grays[j] if f == 1 else cv2.resize(grays[j], (Wc, Hc), interpolation=cv2.INTER_AREA)
+        Kj = np.asarray(cams[j]["K"], np.float64)
+        return g, (Kj if f == 1 else np.diag([Wc / W, Hc / H, 1.0]) @ Kj), np.asarray(cams[j]["c2w"], np.float64)
+
+    g0, K0, _ = small(index)
+    z_near, z_far = stereo.ray_box_depths(K0, c2w, Hc, Wc, box)
+    hit = z_far > z_near
+    if not hit.any() or not src:
+        return np.zeros((H, W)), np.full((H, W), stereo.NO_SCORE, np.float32), {"sources": len(src), "planes": 0}
+    focal = float(np.sqrt(K0[0, 0] * K0[1, 1]))
+    planes = stereo.depth_planes(float(z_near[hit].min()), float(z_far[hit].max()), focal, cfg.sweep_step_px)
+    z, score = stereo.plane_sweep(g0, K0, c2w, [small(j) for j in src], planes, cfg.refine_patch_radius,
+                                  cfg.refine_top_k, min_std, z_near, z_far)
+    figures = {"sources": len(src), "planes": int(len(planes)), "coarse_factor": f,
+               "judged_fraction": round(float((score > stereo.NO_SCORE).mean()), 4)}
+    keep = score >= cfg.sweep_min_score
+    if f > 1:
+        # back to full size: each coarse depth searched again along its own ray, +-2 coarse steps
+        # every judged coarse depth shapes the windows; only the kept ones are asked for
+        z_up = cv2.resize(z.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
+        judged = cv2.resize((score > stereo.NO_SCORE).astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
+        z_up = np.where(judged > 1 - 1e-6, z_up, 0.0)  # bilinear would mix in the 0 of unjudged pixels
+        wanted = cv2.resize(keep.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
+        coarse_step = np.log1p(cfg.sweep_step_px / focal)
+        steps = np.linspace(-2 * coarse_step, 2 * coarse_step, 4 * f + 1)
+        sources = [(grays[j], np.asarray(cams[j]["K"], np.float64), np.asarray(cams[j]["c2w"], np.float64))
+                   for j in src]
+        z, score = stereo.depth_map_sweep(grays[index], K, c2w, sources, z_up, steps, cfg.refine_patch_radius,
+                                          cfg.refine_top_k, min_std, wanted)
+        keep = score >= cfg.sweep_min_score
+    return np.where(keep, z, 0.0), score, figures
 
 
 def render_view(model, origins, directions, near_far, background, chunk: int, normals: bool):
@@ -142,102 +195,215 @@ def render_view(model, origins, directions, near_far, background, chunk: int, no
     return {k: torch.cat(v).numpy() for k, v in parts.items() if v}
 
 
+def working_scale(cam: dict, aabb: np.ndarray, max_pixels_across: int) -> float:
+    """Factor (<= 1) for a view's depth map: no finer than the box's longest side / ``max_pixels_across``
+    at the box centre (fusion cannot use more, and every pixel costs rendering and matching time)."""
+    if max_pixels_across <= 0:
+        return 1.0
+    K, c2w = np.asarray(cam["K"], np.float64), np.asarray(cam["c2w"], np.float64)
+    footprint = float(np.linalg.norm(c2w[:3, 3] - aabb.mean(0))) / float(np.sqrt(K[0, 0] * K[1, 1]))
+    needed = float(np.max(aabb[1] - aabb[0])) / max_pixels_across
+    return min(1.0, footprint / needed) if needed > 0 else 1.0
+
+
+def scaled_camera(cam: dict, scale: float) -> dict:
+    """The camera of a view resampled by ``scale``: size rounded, K scaled per axis (exact in the +0.5 frame)."""
+    if scale >= 1.0:
+        return dict(cam)
+    W, H = max(8, round(cam["width"] * scale)), max(8, round(cam["height"] * scale))
+    K = np.diag([W / cam["width"], H / cam["height"], 1.0]) @ np.asarray(cam["K"], np.float64)
+    return dict(cam, width=W, height=H, K=K.tolist())
+
+
+def _resize(img: np.ndarray, size: tuple[int, int], all_of_block: bool = False) -> np.ndarray:
+    """Area-average resize to (W, H); with ``all_of_block`` a boolean map stays True only where its whole
+    block was (a padding pixel anywhere under a depth pixel makes it padding)."""
+    import cv2
+
+    if img.shape[1] == size[0] and img.shape[0] == size[1]:
+        return img
+    if img.dtype == bool:
+        out = cv2.resize(img.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+        return out >= (1.0 - 1e-6 if all_of_block else 0.5)
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
 def run(ctx: StageContext) -> dict:
     import cv2
     import torch
     from tqdm import tqdm
 
+    from pipeline import stereo
+    from pipeline.geometry import pixel_centers, pixels_to_rays
     from stages.nerf import load_model
 
     cfg = ctx.config
     if cfg.fused_depth not in ("median", "expected"):
         raise StageError(f"depth.fused_depth must be 'median' or 'expected', not {cfg.fused_depth!r}")
+    if cfg.source not in ("nerf", "sweep"):
+        raise StageError(f"depth.source must be 'nerf' (the radiance field's depth, refined by the photos) or "
+                         f"'sweep' (a plane sweep of the photos over the object box, no radiance field), "
+                         f"not {cfg.source!r}")
     rays_dir, nerf_dir = ctx.inputs["rays"], ctx.inputs["nerf"]
     cams = json.loads((rays_dir / "cameras.json").read_text())
+    scene = json.loads((rays_dir / "scene.json").read_text())
+    aabb = np.asarray(scene["aabb_norm"], np.float64)
+    centre = aabb.mean(0)
     split = json.loads((nerf_dir / "split.json").read_text())
-    names = split["train"] + (split["holdout"] if cfg.include_holdout else [])
     device = torch.device(ctx.device)
-    model, spec = load_model(nerf_dir, device)
-    background = torch.tensor(spec["background"], dtype=torch.float32, device=device)
+    model = spec = background = None
+    if cfg.source == "nerf":
+        if json.loads((nerf_dir / "model.json").read_text()).get("kind") == "none":
+            raise StageError("nerf.model is 'none' (no radiance field was trained): set depth.source=sweep, "
+                             "or train one (nerf.model=grid)")
+        model, spec = load_model(nerf_dir, device)
+        background = torch.tensor(spec["background"], dtype=torch.float32, device=device)
+    # the sweep trains nothing, so nothing is held out from it: every view takes part
+    names = split["train"] + (split["holdout"] if cfg.include_holdout or cfg.source == "sweep" else [])
     o_all = np.load(rays_dir / "rays_o.npy", mmap_mode="r")
     d_all = np.load(rays_dir / "rays_d.npy", mmap_mode="r")
+    rgb_all = np.load(rays_dir / "rgb.npy", mmap_mode="r")
     valid_path = rays_dir / "valid.npy"
     real_all = np.load(valid_path, mmap_mode="r") if valid_path.exists() else None
     by_name = {c["name"]: c for c in cams}
-    grays = []
-    if cfg.photometric_refine:
-        rgb_all = np.load(rays_dir / "rgb.npy", mmap_mode="r")
-        for name in names:
-            c = by_name[name]
-            px = np.asarray(rgb_all[c["offset"]:c["offset"] + c["height"] * c["width"]])
-            grays.append(torch.from_numpy(gray_image(px.reshape(c["height"], c["width"], 3))).to(device))
-        centre = np.asarray(json.loads((rays_dir / "scene.json").read_text())["aabb_norm"], np.float64).mean(0)
-    fused_cams = [by_name[n] for n in names]
-    (ctx.out_dir / "preview").mkdir()
-    rows, total_valid, total_px, refine_s, refined, rejected, refinable = [], 0, 0, 0.0, 0, 0, 0
-    for index, name in enumerate(tqdm(names, desc="[depth] rendering", unit="view", leave=False)):
-        c = by_name[name]
-        H, W = c["height"], c["width"]
-        sl = slice(c["offset"], c["offset"] + H * W)
-        o = torch.from_numpy(np.array(o_all[sl], np.float32)).to(device)
-        d = torch.from_numpy(np.array(d_all[sl], np.float32)).to(device)
-        nf = torch.tensor(c["near_far"], dtype=torch.float32, device=device).expand(H * W, 2)
-        out = render_view(model, o, d, nf, background, cfg.chunk_rays, cfg.normals)
-        t = out["depth_median" if cfg.fused_depth == "median" else "depth_expected"]
-        t = np.where(t > 0, t, np.nan)  # 0 is "no crossing" from the renderer
-        z = ray_distance_to_z(t, np.asarray(d.cpu()), np.asarray(c["c2w"])).reshape(H, W)
-        conf = out["opacity"].reshape(H, W)
+    scale = min(working_scale(by_name[n], aabb, cfg.max_pixels_across_box) for n in names)
+    work = [scaled_camera(by_name[n], scale) for n in names]
+    if scale < 1.0:
+        ctx.log(f"[depth] depth maps at {100 * scale:.0f} % of the photos' size ({work[0]['width']}x{work[0]['height']}): "
+                f"finer than the box's longest side / {cfg.max_pixels_across_box} is more than fusion resolves")
+
+    def photo(i):
+        """(rgb uint8, grey float32, real bool or None, mask bool or None) of view i at the working size."""
+        c, wc = by_name[names[i]], work[i]
+        size = (wc["width"], wc["height"])
+        px = np.asarray(rgb_all[c["offset"]:c["offset"] + c["height"] * c["width"]]).reshape(c["height"], c["width"], 3)
+        rgb = _resize(px, size)
+        real = None
+        if real_all is not None:
+            r = np.asarray(real_all[c["offset"]:c["offset"] + c["height"] * c["width"]]).reshape(c["height"], c["width"]) > 0
+            real = None if r.all() else _resize(r, size, all_of_block=True)
         mask = None
         if c.get("has_mask"):
-            m = cv2.imread(str(rays_dir / "masks" / (name + ".png")), cv2.IMREAD_GRAYSCALE)
-            mask = None if m is None else m > 127
+            m = cv2.imread(str(rays_dir / "masks" / (names[i] + ".png")), cv2.IMREAD_GRAYSCALE)
+            mask = None if m is None else _resize(m, size) > 127
+        return rgb, gray_image(rgb), real, mask
+
+    photos = [photo(i) for i in range(len(names))]
+    grays = [p[1] for p in photos]
+    grays_t = [torch.from_numpy(g) for g in grays]
+    min_std = [stereo.textured_threshold(g, cfg.texture_noise_factor) for g in grays]
+    (ctx.out_dir / "preview").mkdir()
+    rows, depths, refine_s, refined, rejected, refinable = [], [], 0.0, 0, 0, 0
+    for index, name in enumerate(tqdm(names, desc=f"[depth] {'rendering' if model else 'plane sweep'}", unit="view",
+                                      leave=False)):
+        c, wc = by_name[name], work[index]
+        H, W = wc["height"], wc["width"]
+        rgb_photo, _, real, mask = photos[index]
         far_z = c["near_far"][1]
-        real = None if real_all is None else np.asarray(real_all[sl]).reshape(H, W) > 0
-        ok, dropped = valid_depth(z, conf, cfg.min_opacity, far_z, mask, real)
-        z_rendered = np.where(ok, z, 0.0).astype(np.float32)
-        row = {}
-        if cfg.photometric_refine:
+        row, arrays = {}, {}
+        if model is not None:
+            if scale >= 1.0:
+                sl = slice(c["offset"], c["offset"] + H * W)
+                o = torch.from_numpy(np.array(o_all[sl], np.float32))
+                d = torch.from_numpy(np.array(d_all[sl], np.float32))
+            else:
+                o_np, d_np = pixels_to_rays(pixel_centers(H, W), np.asarray(wc["K"]), np.asarray(c["c2w"]))
+                o, d = torch.from_numpy(o_np.astype(np.float32)), torch.from_numpy(d_np.astype(np.float32))
+            o, d = o.to(device), d.to(device)
+            nf = torch.tensor(c["near_far"], dtype=torch.float32, device=device).expand(H * W, 2)
+            out = render_view(model, o, d, nf, background, cfg.chunk_rays, cfg.normals)
+            t = out["depth_median" if cfg.fused_depth == "median" else "depth_expected"]
+            t = np.where(t > 0, t, np.nan)  # 0 is "no crossing" from the renderer
+            z = ray_distance_to_z(t, np.asarray(d.cpu()), np.asarray(c["c2w"])).reshape(H, W)
+            conf = out["opacity"].reshape(H, W)
+            ok, dropped = valid_depth(z, conf, cfg.min_opacity, far_z, mask, real)
+            z_rendered = np.where(ok, z, 0.0).astype(np.float32)
+            arrays.update(z_depth_rendered=z_rendered, ray_depth_median=out["depth_median"].reshape(H, W).astype(np.float32),
+                          ray_depth_expected=out["depth_expected"].reshape(H, W).astype(np.float32),
+                          rgb=(np.clip(out["rgb"].reshape(H, W, 3), 0, 1) * 255 + 0.5).astype(np.uint8))
+            if "normals" in out:
+                arrays["normals"] = out["normals"].reshape(H, W, 3).astype(np.float16)
+            if cfg.photometric_refine:
+                t0 = time.perf_counter()
+                z_ref, score, row = refine_view(cfg, z_rendered, ok, index, grays_t, work, centre, min_std[index])
+                refine_s += time.perf_counter() - t0
+                refinable += int(ok.sum())
+                refined += int(round(row["refined_fraction"] * ok.sum()))
+                kept = ok & (z_ref > 0)
+                dropped["photometric_reject"] = int((ok & ~kept).sum())
+                rejected += dropped["photometric_reject"]
+                beyond = kept & (z_ref > far_z)  # the sweep may step past the far bound
+                dropped["beyond_far"] += int(beyond.sum())
+                ok = kept & ~beyond
+                z = z_ref
+                arrays["photometric_score"] = score
+        else:
             t0 = time.perf_counter()
-            z_ref, score, row = refine_view(cfg, z_rendered, ok, index, grays, fused_cams, centre)
+            z, score, row = sweep_view(cfg, index, grays, work, aabb, centre, min_std[index])
             refine_s += time.perf_counter() - t0
-            refinable += int(ok.sum())
-            refined += int(round(row["refined_fraction"] * ok.sum()))
-            kept = ok & (z_ref > 0)
-            dropped["photometric_reject"] = int((ok & ~kept).sum())
-            rejected += dropped["photometric_reject"]
-            beyond = kept & (z_ref > far_z)  # the sweep may step past the far bound
-            dropped["beyond_far"] += int(beyond.sum())
-            ok = kept & ~beyond
-            z = z_ref
+            conf = np.clip(score, 0.0, 1.0).astype(np.float32)
+            ok, dropped = valid_depth(z, np.ones_like(z), 0.0, far_z, mask, real)
+            dropped["no_photo_agreement"] = dropped.pop("not_positive")
+            dropped.pop("low_opacity")
+            arrays.update(photometric_score=score, rgb=rgb_photo)
+        arrays["confidence"] = np.asarray(conf, np.float32)
         z_out = np.where(ok, z, 0.0).astype(np.float32)
-        arrays = {"z_depth": z_out, "z_depth_rendered": z_rendered, "confidence": conf.astype(np.float32),
-                  "ray_depth_median": out["depth_median"].reshape(H, W).astype(np.float32),
-                  "ray_depth_expected": out["depth_expected"].reshape(H, W).astype(np.float32),
-                  "rgb": (np.clip(out["rgb"].reshape(H, W, 3), 0, 1) * 255 + 0.5).astype(np.uint8)}
-        if cfg.photometric_refine:
-            arrays["photometric_score"] = score
-        if "normals" in out:
-            arrays["normals"] = out["normals"].reshape(H, W, 3).astype(np.float16)
-        np.savez_compressed(ctx.out_dir / f"{name}.npz", **arrays)
-        preview = np.concatenate([colourise(z_out, ok), colourise(conf, np.ones_like(ok), 0.0, 1.0)], 1)
+        depths.append(z_out)
+        np.savez_compressed(ctx.out_dir / f"{name}.npz", z_depth=z_out, **arrays)
+        rows.append({"name": name, "width": W, "height": H, "K": wc["K"], "dropped": dropped, **row})
+
+    # depths no other view confirms are dropped (the forward-backward check of COLMAP's fusion)
+    n_consistent = 0
+    if cfg.consistency_min_views > 0 and len(names) > 1:
+        Ks = [np.asarray(w["K"], np.float64) for w in work]
+        c2ws = [np.asarray(by_name[n]["c2w"], np.float64) for n in names]
+        f_mean = float(np.mean([np.sqrt(k[0, 0] * k[1, 1]) for k in Ks]))
+        confirmed = [stereo.consistent_views(depths, Ks, c2ws, i, cfg.consistency_reprojection_px,
+                                             cfg.consistency_depth_px / f_mean) >= cfg.consistency_min_views
+                     for i in range(len(names))]
+        for i, name in enumerate(names):
+            lost = (depths[i] > 0) & ~confirmed[i]
+            rows[i]["dropped"]["unconfirmed_by_other_views"] = int(lost.sum())
+            if lost.any():
+                with np.load(ctx.out_dir / f"{name}.npz") as f:
+                    arrays = {k: f[k] for k in f.files}
+                arrays["z_depth"] = np.where(confirmed[i], depths[i], 0.0).astype(np.float32)
+                np.savez_compressed(ctx.out_dir / f"{name}.npz", **arrays)
+            depths[i] = np.where(confirmed[i], depths[i], 0.0).astype(np.float32)
+            n_consistent += int(lost.sum())
+    total_valid = total_px = 0
+    for i, name in enumerate(names):
+        ok = depths[i] > 0
+        with np.load(ctx.out_dir / f"{name}.npz") as f:
+            conf = f["confidence"]
+        preview = np.concatenate([colourise(depths[i], ok), colourise(conf, np.ones_like(ok), 0.0, 1.0)], 1)
         cv2.imwrite(str(ctx.out_dir / "preview" / f"{name}.png"), preview)
         n_ok = int(ok.sum())
         if n_ok == 0:
-            ctx.log(f"[depth] warning: view {name} has no valid depth pixel ({dropped}); fusion will skip it")
-        rows.append({"name": name, "valid_fraction": round(n_ok / (H * W), 4), "dropped": dropped, **row})
+            ctx.log(f"[depth] warning: view {name} has no valid depth pixel ({rows[i]['dropped']}); fusion will skip it")
+        rows[i]["valid_fraction"] = round(n_ok / ok.size, 4)
         total_valid += n_ok
-        total_px += H * W
-    (ctx.out_dir / "views.json").write_text(json.dumps({"fused_depth": cfg.fused_depth, "views": rows}, indent=1))
+        total_px += ok.size
+    (ctx.out_dir / "views.json").write_text(json.dumps({"fused_depth": cfg.fused_depth if model else "plane sweep",
+                                                        "source": cfg.source, "views": rows}, indent=1))
     empty = [r["name"] for r in rows if r["valid_fraction"] == 0]
     ctx.log(f"[depth] {len(rows)} views, {100 * total_valid / max(total_px, 1):.1f} % of pixels with valid depth")
-    report = {"views": len(rows), "valid_fraction": round(total_valid / max(total_px, 1), 4),
-              "fused_depth": cfg.fused_depth, "empty_views": empty, "normals": bool(cfg.normals),
-              "photometric_refine": bool(cfg.photometric_refine)}
-    if cfg.photometric_refine:
+    report = {"views": len(rows), "valid_fraction": round(total_valid / max(total_px, 1), 4), "source": cfg.source,
+              "fused_depth": cfg.fused_depth if model else "plane sweep", "empty_views": empty,
+              "normals": bool(cfg.normals and model is not None), "photometric_refine": bool(cfg.photometric_refine),
+              "working_scale": round(scale, 4), "size": [work[0]["width"], work[0]["height"]],
+              "texture_min_std_median": round(float(np.median(min_std)), 5),
+              "dropped_unconfirmed": n_consistent}
+    if model is None:
+        report["sweep_seconds"] = round(refine_s, 2)
+        ctx.log(f"[depth] plane sweep over the object box: {refine_s:.1f} s")
+    elif cfg.photometric_refine:
         report["refined_fraction"] = round(refined / max(refinable, 1), 4)
         report["rejected_fraction"] = round(rejected / max(refinable, 1), 4)
         report["refine_seconds"] = round(refine_s, 2)
         ctx.log(f"[depth] photometric refinement: {100 * report['refined_fraction']:.1f} % of the depths moved to "
                 f"where the photos agree, {100 * report['rejected_fraction']:.1f} % dropped as disagreeing "
                 f"({refine_s:.1f} s)")
+    if cfg.consistency_min_views > 0:
+        ctx.log(f"[depth] {n_consistent} depths dropped: fewer than {cfg.consistency_min_views} other views confirm them")
     return report

@@ -16,7 +16,7 @@ import numpy as np
 from pipeline.runner import StageContext, StageError
 
 NAME = "fuse"
-VERSION = 1
+VERSION = 2
 REQUIRES = ("rays", "depth")
 SECTION = "fuse"
 
@@ -108,6 +108,10 @@ def run(ctx: StageContext) -> dict:
     names = [r["name"] for r in listing["views"]]
     if not names:
         raise StageError("no depth maps to fuse: the depth stage rendered no view")
+    # the depth maps may be smaller than the photos: their own intrinsics, where the depth stage wrote them
+    for r in listing["views"]:
+        if "K" in r:
+            cams[r["name"]] = dict(cams[r["name"]], K=r["K"], width=r["width"], height=r["height"])
     footprint = pixel_footprint([cams[n] for n in names], aabb)
     if cfg.voxel_size > 0:
         voxel, why = cfg.voxel_size, "config fuse.voxel_size"

@@ -27,7 +27,7 @@ from pipeline.geometry import pixel_centers, pixels_to_rays, robust_bounds
 from pipeline.runner import StageContext, StageError
 
 NAME = "rays"
-VERSION = 2
+VERSION = 3
 REQUIRES = ("sfm",)
 SECTION = "rays"
 
@@ -128,6 +128,88 @@ def _read(path: Path, flags):
     return img
 
 
+def object_box(cfg, views: list, sparse: np.ndarray, has_masks: bool, log=print):
+    """The object box in the world frame and how it was found: ``(lo, hi, source, info, notes)``.
+
+    In order: the masks' visual hull; else the photo-consistent points inside the region where the
+    cameras' view cones meet (a low-resolution plane sweep of every view over that region, kept where
+    other views confirm the depth: the box follows what the photos agree on, not what SfM happened to
+    triangulate, and a dark capture with no sparse point still gets one); else the robust bounds of the
+    sparse points; else the cones' meeting region; else a guess from where the cameras look."""
+    import cv2
+
+    from pipeline import photometric, stereo
+
+    notes, info = [], {}
+    c2ws = np.stack([v["c2w"] for v in views])
+    look_at = closest_point_to_axes(c2ws)
+    reach = float(np.median(np.linalg.norm(c2ws[:, :3, 3] - look_at, axis=1)))
+    Ks = [v["K"] for v in views]
+    sizes = [v["rgb"].shape[:2] for v in views]
+    cones = None
+    if np.isfinite(look_at).all() and reach > 0:
+        need = max(2, int(np.ceil(cfg.cone_min_view_fraction * len(views))))
+        cones = stereo.view_cone_region(Ks, c2ws, sizes, look_at - reach, look_at + reach, 48, need)
+        if cones is not None:  # a second, finer pass inside the first one's bounds
+            cones = stereo.view_cone_region(Ks, c2ws, sizes, cones[0], cones[1], 64, need) or cones
+    if has_masks and all(v["mask"] is not None for v in views):
+        if len(sparse) >= 20:
+            lo, hi = robust_bounds(sparse, cfg.bounds_percentile)
+        elif cones is not None:
+            lo, hi = cones[0], cones[1]
+        else:
+            lo, hi = look_at - 0.5 * reach, look_at + 0.5 * reach
+        c = (lo + hi) / 2
+        half = (hi - lo).max() * 0.75
+        hull = visual_hull_box(views, c - half, c + half, cfg.visual_hull_resolution)
+        if hull is not None:
+            return hull[0], hull[1], "visual hull of the masks", {"hull_voxels": hull[2]}, notes
+        notes.append("masks' visual hull is empty (masks and cameras disagree); box from the photos instead")
+    if cones is not None:
+        info["cones"] = {"lo": cones[0].tolist(), "hi": cones[1].tolist()}
+    if cones is not None and cfg.box_photo_consistency:
+        pick = np.linspace(0, len(views) - 1, min(len(views), cfg.box_sweep_max_views)).round().astype(int)
+        pick = sorted(set(pick.tolist()))
+        grays, Ks_small, c2w_small = [], [], []
+        for i in pick:
+            H, W = sizes[i]
+            s = min(1.0, cfg.box_sweep_max_side / max(H, W))
+            w, h = max(8, round(W * s)), max(8, round(H * s))
+            g = cv2.cvtColor(views[i]["rgb"], cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
+            grays.append(cv2.resize(g, (w, h), interpolation=cv2.INTER_AREA))
+            Ks_small.append(np.diag([w / W, h / H, 1.0]) @ views[i]["K"])
+            c2w_small.append(views[i]["c2w"])
+        centre = 0.5 * (cones[0] + cones[1])
+        sources = [photometric.choose_sources(c2w_small, i, centre, 4) for i in range(len(pick))]
+        import time
+
+        t = time.perf_counter()
+        box = np.stack([cones[0], cones[1]])
+        pts, kept = stereo.photo_consistent_points(grays, Ks_small, c2w_small, box, sources,
+                                                   min_score=cfg.box_min_score,
+                                                   noise_factor=cfg.texture_noise_factor)
+        info["photo_consistency"] = {"views": len(pick), "points": int(len(pts)), "seconds": round(time.perf_counter() - t, 2),
+                                     "max_side": cfg.box_sweep_max_side}
+        log(f"[rays] photo-consistency over the view cones' meeting region: {len(pts)} points agreed on by "
+            f"3+ views of {len(pick)} ({info['photo_consistency']['seconds']:.1f} s)")
+        cluster = stereo.dense_cluster_bounds(pts, box, 40, cfg.box_density_fraction) \
+            if len(pts) >= cfg.box_min_points else None
+        if cluster is not None:
+            info["photo_consistency"]["cluster_share"] = round(cluster[2], 3)
+            return cluster[0], cluster[1], "photo-consistency", info, notes
+        notes.append(f"only {len(pts)} photo-consistent points in the view cones' meeting region "
+                     f"(need {cfg.box_min_points})")
+    if len(sparse) >= 20:
+        lo, hi = robust_bounds(sparse, cfg.bounds_percentile)
+        return lo, hi, "sparse points", info, notes
+    if cones is not None:
+        notes.append(f"only {len(sparse)} sparse points: object box from where the view cones meet")
+        return cones[0], cones[1], "view cones", info, notes
+    notes.append(f"only {len(sparse)} sparse points and no region all cameras see: object box guessed from "
+                 "where the cameras look")
+    return look_at - 0.5 * reach, look_at + 0.5 * reach, "cameras (guess)", info, notes
+
+
 def run(ctx: StageContext) -> dict:
     import cv2
     import pycolmap
@@ -195,29 +277,10 @@ def run(ctx: StageContext) -> dict:
         views.append({"name": image.name, "K": K, "c2w": np.linalg.inv(w2c), "rgb": rgb, "mask": mask,
                       "valid": valid, "point_ids": pids})
 
-    # 2. scene frame from the sparse points (or the cameras when there are none)
+    # 2. the object box (masks' hull, else where the view cones meet and the photos agree), then the frame
     pts_all = {pid: p for pid, p in rec.points3D.items()}
-    good = np.array([p.xyz for p in pts_all.values() if p.track.length() >= cfg.min_track_length])
-    c2ws = np.stack([v["c2w"] for v in views])
-    notes = []
-    if len(good) >= 20:
-        lo, hi = robust_bounds(good, cfg.bounds_percentile)
-        box_source = "sparse points"
-    else:
-        centre = closest_point_to_axes(c2ws)
-        r = 0.5 * float(np.median(np.linalg.norm(c2ws[:, :3, 3] - centre, axis=1)))
-        lo, hi = centre - r, centre + r
-        box_source = "cameras (too few sparse points)"
-        notes.append(f"only {len(good)} sparse points: object box guessed from where the cameras look")
-    if has_masks and all(v["mask"] is not None for v in views):
-        c = (lo + hi) / 2
-        half = (hi - lo).max() * 0.75
-        hull = visual_hull_box(views, c - half, c + half, cfg.visual_hull_resolution)
-        if hull is not None:
-            lo, hi, n_vox = hull
-            box_source = f"visual hull of the masks ({n_vox} voxels)"
-        else:
-            notes.append("masks' visual hull is empty (masks and cameras disagree); box from sparse points")
+    good = np.array([p.xyz for p in pts_all.values() if p.track.length() >= cfg.min_track_length]).reshape(-1, 3)
+    lo, hi, box_source, box_info, notes = object_box(cfg, views, good, has_masks, ctx.log)
     centre, scale, norm_from_world, half = normalisation(lo, hi, cfg.box_margin, cfg.scene_radius)
     world_from_norm = np.linalg.inv(norm_from_world)
     aabb_norm = np.stack([-half * scale, half * scale])
@@ -234,7 +297,7 @@ def run(ctx: StageContext) -> dict:
         box_far = max(float(zc[:, 2].max()), box_near * 1.01)
         source = "object box"
         near, far = box_near, box_far
-        if not has_masks and v["point_ids"]:
+        if box_source == "sparse points" and v["point_ids"]:
             p = np.array([pts_all[i].xyz for i in v["point_ids"]]) * scale - scale * centre
             z = (p @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
             z = z[z > 0]
@@ -281,7 +344,8 @@ def run(ctx: StageContext) -> dict:
         "norm_from_world": norm_from_world.tolist(), "world_from_norm": world_from_norm.tolist(),
         "scale": scale, "centre_world": centre.tolist(),
         "aabb_norm": aabb_norm.tolist(), "aabb_world": [lo.tolist(), hi.tolist()],
-        "box_source": box_source, "has_masks": bool(has_masks), "rays": int(total), "views": len(cams),
+        "box_source": box_source, "box": box_info, "has_masks": bool(has_masks), "rays": int(total),
+        "views": len(cams),
         "notes": notes,
     }
     (ctx.out_dir / "scene.json").write_text(json.dumps(scene, indent=2))
@@ -293,7 +357,7 @@ def run(ctx: StageContext) -> dict:
         "views": len(cams), "rays": int(total),
         "bundle_mb": round(total * (12 + 12 + 3 + 1 + 1) / 2**20, 1),
         "invalid_pixels": int(sum(int((v["valid"] == 0).sum()) for v in views)),
-        "box_source": box_source, "scale": scale,
+        "box_source": box_source, "box": box_info, "scale": scale,
         "aabb_world": [lo.tolist(), hi.tolist()],
         "near_range": [float(nf[:, 0].min()), float(nf[:, 0].max())],
         "far_range": [float(nf[:, 1].min()), float(nf[:, 1].max())],

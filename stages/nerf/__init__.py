@@ -65,6 +65,14 @@ def run(ctx: StageContext) -> dict:
     except TrainingError as e:
         raise StageError(str(e)) from None
     has_masks = bool(scene.get("has_masks"))
+    if cfg.model == "none":
+        # no field: the split is still written, so that later stages know which views are which
+        (ctx.out_dir / "model.json").write_text(json.dumps({"kind": "none"}))
+        (ctx.out_dir / "split.json").write_text(json.dumps({"train": train_names, "holdout": held_names}, indent=1))
+        ctx.log("[nerf] nerf.model is 'none': no radiance field trained")
+        return {"model": "none", "train_views": len(train_names), "holdout_views": len(held_names)}
+    if cfg.model not in ("grid", "vanilla"):
+        raise StageError(f"nerf.model must be 'grid', 'vanilla' or 'none', not {cfg.model!r}")
     device = torch.device(ctx.device)
     torch.manual_seed(cfg.seed)
     t_load = time.perf_counter()
