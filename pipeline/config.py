@@ -232,6 +232,8 @@ class DepthConfig:
     sweep_coarse_factor: int = 2
     """depth.source=sweep: the sweep runs on images this many times smaller, then each depth is searched
     again at full size along its ray (1: one full-size sweep, about 8 times the time)."""
+    sweep_aggregate_radius: int = 0
+    """depth.source=sweep: each plane's score is averaged over this radius before the winner is taken."""
     sweep_min_score: float = 0.5
     """depth.source=sweep: a depth is kept where its best NCC (mean of the best ``refine_top_k`` of
     ``refine_sources`` views, ``refine_patch_radius`` patch) reaches this."""

@@ -119,12 +119,14 @@ def top_k_mean(scores, k: int) -> np.ndarray:
 
 def plane_sweep(ref: np.ndarray, K_ref: np.ndarray, c2w_ref: np.ndarray, sources: list, planes: np.ndarray,
                 radius: int = 2, top_k: int = 2, min_std: float = 0.01, z_lo: np.ndarray | None = None,
-                z_hi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                z_hi: np.ndarray | None = None, aggregate_radius: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Best fronto-parallel depth of every reference pixel among ``planes`` (ascending camera-z), refined
     between planes by a parabola through the winner's neighbours.
 
     ``sources``: (grey (H',W') float32, K, c2w) per view. ``z_lo``/``z_hi`` (H,W): each pixel's allowed
     range (e.g. where its ray crosses the object box); planes outside it do not count for that pixel.
+    ``aggregate_radius`` > 0 averages each plane's score over a (2a+1)^2 neighbourhood before the
+    winner is taken (cost aggregation: neighbours on one surface vote together).
     Returns (z (H,W) float64, 0 where nothing was judged; score (H,W) float32, NO_SCORE there).
     """
     ref = np.ascontiguousarray(ref, np.float32)
@@ -148,6 +150,11 @@ def plane_sweep(ref: np.ndarray, K_ref: np.ndarray, c2w_ref: np.ndarray, sources
             warped, inside = warp_to_reference(np.ascontiguousarray(gray, np.float32), H, shape)
             per_source.append(window_ncc(ref, ref_mu, ref_sd, warped, inside, radius, min_std))
         score = top_k_mean(per_source, top_k) if per_source else np.full(shape, NO_SCORE, np.float32)
+        if aggregate_radius > 0:
+            judged = (score > NO_SCORE).astype(np.float32)
+            n = _box(judged, aggregate_radius)
+            total = _box(np.where(score > NO_SCORE, score, 0.0).astype(np.float32), aggregate_radius)
+            score = np.where((score > NO_SCORE) & (n > 0.5), total / np.maximum(n, 1e-6), NO_SCORE).astype(np.float32)
         if z_lo is not None:
             score = np.where((z >= z_lo) & (z <= z_hi), score, NO_SCORE).astype(np.float32)
         # the plane after the current winner: the winner's far neighbour

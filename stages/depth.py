@@ -142,7 +142,7 @@ def sweep_view(cfg, index: int, grays: list, cams: list, box: np.ndarray, centre
     focal = float(np.sqrt(K0[0, 0] * K0[1, 1]))
     planes = stereo.depth_planes(float(z_near[hit].min()), float(z_far[hit].max()), focal, cfg.sweep_step_px)
     z, score = stereo.plane_sweep(g0, K0, c2w, [small(j) for j in src], planes, cfg.refine_patch_radius,
-                                  cfg.refine_top_k, min_std, z_near, z_far)
+                                  cfg.refine_top_k, min_std, z_near, z_far, cfg.sweep_aggregate_radius)
     figures = {"sources": len(src), "planes": int(len(planes)), "coarse_factor": f,
                "judged_fraction": round(float((score > stereo.NO_SCORE).mean()), 4)}
     keep = score >= cfg.sweep_min_score

@@ -1,0 +1,132 @@
+"""Stage `mesh`: cleanup with pymeshlab, metric scale, levelling, export for CAD.
+
+Artifacts in OUT/mesh/:
+  mesh.ply        binary PLY with vertex colours (units in a header comment)
+  mesh.obj        Wavefront OBJ (units in a comment line)
+  mesh.stl        binary STL (units in the 80-byte header)
+  mesh.json       figures, units, scale source, and output_from_world (4x4 similarity: SfM frame -> file)
+  transforms.json the cameras in the mesh's frame and units (nerfstudio convention, undistorted images)
+
+Scale, in order of preference: metric --poses; ArUco markers of known size, triangulated with the
+recovered cameras; a known distance between two markers. Without one the mesh stays in SfM units.
+
+The package: markers.py (scale), cleanup.py (pymeshlab repair, closing, decimation), ground.py
+(closing the underside onto the ground), export.py (measures, files); run() below ties them together.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from pipeline.geometry import apply_transform, fit_plane, frame_from_axes
+from pipeline.runner import StageContext, StageError
+
+from .cleanup import _largest_component_faces, clean_mesh, fill_small_loops  # noqa: F401
+from .export import export_mesh, mesh_measures, nerfstudio_transforms
+from .ground import _join_pinched, boundary_loops, close_to_ground, ground_outline, mask_see_through  # noqa: F401
+from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
+
+NAME = "mesh"
+VERSION = 4
+REQUIRES = ("sfm", "rays", "fuse")
+SECTION = "mesh"
+
+UNIT_PER_METRE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
+
+
+# ------------------------------------------------------------------------------------------ stage
+
+
+def run(ctx: StageContext) -> dict:
+    import open3d as o3d
+
+    cfg = ctx.config
+    if cfg.units not in UNIT_PER_METRE:
+        raise StageError(f"mesh.units must be one of m, cm, mm (not {cfg.units!r})")
+    sfm_dir, rays_dir, fuse_dir = ctx.inputs["sfm"], ctx.inputs["rays"], ctx.inputs["fuse"]
+    src = o3d.io.read_triangle_mesh(str(fuse_dir / "tsdf_mesh.ply"))
+    v, f = np.asarray(src.vertices, np.float64), np.asarray(src.triangles, np.int64)
+    col = np.asarray(src.vertex_colors, np.float64) if src.has_vertex_colors() else np.full_like(v, 0.7)
+    if len(f) == 0:
+        raise StageError(f"{fuse_dir / 'tsdf_mesh.ply'} has no faces; rerun `fuse` with a larger voxel")
+    cams = json.loads((rays_dir / "cameras.json").read_text())
+    sfm_figures = json.loads((sfm_dir / "manifest.json").read_text()).get("figures", {})
+    centres = np.array([np.asarray(c["c2w_world"])[:3, 3] for c in cams])
+
+    # 1. metric scale
+    markers = {}
+    if cfg.marker_size_mm > 0 or (cfg.known_distance_mm > 0 and len(cfg.known_distance_ids) == 2):
+        markers = triangulate_markers(cams, rays_dir / "images", cfg.marker_dictionary, cfg.marker_min_views, ctx.log)
+        ctx.log(f"[mesh] ArUco markers triangulated: {sorted(markers) or 'none'}")
+    scale_info: dict = {}
+    if sfm_figures.get("pose_source", "sfm") != "sfm":
+        metres_per_unit, scale_source = 1.0, "poses"
+    elif cfg.marker_size_mm > 0 and markers:
+        metres_per_unit, scale_info = marker_scale(markers, cfg.marker_size_mm / 1000.0)
+        scale_source = "aruco"
+    elif cfg.known_distance_mm > 0 and len(cfg.known_distance_ids) == 2 and all(
+            i in markers for i in cfg.known_distance_ids):
+        a, b = (markers[i]["corners"].mean(0) for i in cfg.known_distance_ids)
+        metres_per_unit, scale_source = cfg.known_distance_mm / 1000.0 / float(np.linalg.norm(a - b)), "known_distance"
+    elif cfg.known_distance_mm > 0 and cfg.known_distance_points:
+        pts = known_distance_points_world(cfg.known_distance_points, sfm_dir, cams)
+        d = float(np.linalg.norm(pts[0]["xyz"] - pts[1]["xyz"]))
+        metres_per_unit, scale_source = cfg.known_distance_mm / 1000.0 / d, "known_distance"
+        scale_info["known_points"] = [{"xyz_sfm": p["xyz"].tolist(), "reprojection_px": p["reprojection_px"]}
+                                      for p in pts]
+    else:
+        metres_per_unit, scale_source = None, "none"
+        if cfg.marker_size_mm > 0:
+            ctx.log("[mesh] warning: no ArUco marker found in two or more views; the scale stays arbitrary")
+    units = cfg.units if metres_per_unit is not None else "sfm"
+    unit_scale = metres_per_unit * UNIT_PER_METRE[cfg.units] if metres_per_unit is not None else 1.0
+    ctx.log(f"[mesh] scale from {scale_source}" + (f": {metres_per_unit:.6g} m per SfM unit, exported in {units}"
+                                                    if metres_per_unit is not None else ": arbitrary (SfM units)"))
+
+    # 2. levelling by the marker plane (z = 0, z towards the cameras) before cleanup, which then knows
+    # the ground; without markers, by the cleaned mesh's principal axes after it
+    levelled_by = "none"
+    R_T = np.eye(4)
+    up_hint = centres.mean(0) - v.mean(0)
+    if cfg.level and markers:
+        pts = np.concatenate([m["corners"] for m in markers.values()])
+        origin, normal, rms = fit_plane(pts)
+        first = markers[min(markers)]["corners"]
+        R_T = frame_from_axes(origin, normal if np.dot(normal, up_hint) >= 0 else -normal, first[1] - first[0])
+        levelled_by = "marker plane"
+        scale_info["marker_plane_rms"] = rms
+
+    # 3. cleanup, in the levelled SfM-unit frame
+    ground = None
+    if levelled_by == "marker plane" and cfg.close_to_ground:
+        voxel = json.loads((fuse_dir / "fuse.json").read_text())["voxel_size_sfm"]
+        ground = (cfg.ground_rim_voxels * voxel, voxel, mask_see_through(cams, rays_dir, np.linalg.inv(R_T)))
+    v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground)
+    v = apply_transform(np.linalg.inv(R_T), v)
+    if len(f) == 0:
+        raise StageError("cleanup removed every face (the fused surface was only small pieces); "
+                         "lower mesh.min_component_fraction or check the depth previews")
+    if cfg.level and not markers:  # the lowest point sits on z = 0
+        origin = 0.5 * (v.min(0) + v.max(0))
+        _, _, Vt = np.linalg.svd(v - v.mean(0), full_matrices=False)
+        normal = Vt[2] if np.dot(Vt[2], centres.mean(0) - v.mean(0)) >= 0 else -Vt[2]
+        R_T = frame_from_axes(origin, normal, Vt[0])
+        R_T[2, 3] -= apply_transform(R_T, v)[:, 2].min()
+        levelled_by = "principal axes"
+    output_from_world = np.diag([unit_scale] * 3 + [1.0]) @ R_T
+    v_out = apply_transform(output_from_world, v)
+
+    # 4. export and figures
+    files = export_mesh(ctx.out_dir, v_out, f, col, units)
+    (ctx.out_dir / "transforms.json").write_text(json.dumps(
+        nerfstudio_transforms(cams, output_from_world, "../rays/images/"), indent=1))
+    figures = mesh_measures(v_out, f)
+    figures.update({"units": units, "scale_source": scale_source, "metres_per_sfm_unit": metres_per_unit,
+                    "levelled_by": levelled_by, "cleanup": steps, "files": files,
+                    "markers": {str(k): m["views"] for k, m in markers.items()},
+                    "output_from_world": output_from_world.tolist(), **scale_info})
+    (ctx.out_dir / "mesh.json").write_text(json.dumps(figures, indent=1))
+    ctx.log(f"[mesh] {figures['vertices']} vertices, {figures['faces']} faces, watertight {figures['watertight']}, "
+            f"{figures['components']} piece(s); bbox {np.round(figures['bbox_size'], 3).tolist()} {units}")
+    return figures

@@ -1,0 +1,112 @@
+"""pymeshlab cleanup: duplicates, small pieces, non-manifold repair, hole closing, decimation."""
+from __future__ import annotations
+
+
+import numpy as np
+
+from .ground import boundary_loops, close_to_ground
+
+
+def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None):
+    """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
+    optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps).
+
+    ``ground``: (rim_tol, spacing, see_through) in a frame whose z = 0 is the ground the object stands
+    on: the underside is closed onto it (close_to_ground) before the remaining holes are capped."""
+    import pymeshlab as ml
+
+    ms = ml.MeshSet()
+    rgba = np.concatenate([np.asarray(colours, np.float64), np.ones((len(vertices), 1))], 1)
+    ms.add_mesh(ml.Mesh(vertex_matrix=np.asarray(vertices, np.float64), face_matrix=np.asarray(triangles, np.int32),
+                        v_color_matrix=rgba))
+    steps = {"faces_in": int(len(triangles))}
+    ms.meshing_remove_duplicate_vertices()
+    ms.meshing_remove_duplicate_faces()
+    ms.meshing_remove_null_faces()
+    ms.meshing_remove_unreferenced_vertices()
+    largest = _largest_component_faces(ms)
+    min_faces = max(1, int(cfg.min_component_fraction * largest))
+    before = ms.current_mesh().face_number()
+    ms.meshing_remove_connected_component_by_face_number(mincomponentsize=min_faces, removeunref=True)
+    steps["faces_in_small_pieces_removed"] = before - ms.current_mesh().face_number()
+    ms.meshing_repair_non_manifold_edges()
+    ms.meshing_repair_non_manifold_vertices()
+    if ground is not None:
+        m = ms.current_mesh()
+        gv, gf, gc, info = close_to_ground(m.vertex_matrix(), m.face_matrix(), m.vertex_color_matrix()[:, :3],
+                                           *ground)
+        steps["ground"] = info
+        if "skipped" in info:
+            if log:
+                log(f"[mesh] underside not closed onto the ground: {info['skipped']}; capping holes instead")
+        else:
+            ms = ml.MeshSet()
+            ms.add_mesh(ml.Mesh(vertex_matrix=gv, face_matrix=gf.astype(np.int32),
+                                v_color_matrix=np.concatenate([gc, np.ones((len(gv), 1))], 1)))
+            if log:
+                log(f"[mesh] underside closed onto the ground: {info['ground_loops']} rim(s) on it, "
+                    f"{info['through_loops']} through-hole rim(s) extended down to it")
+    if cfg.max_hole_edges > 0:
+        before = ms.current_mesh().face_number()
+        # new faces must not stay selected, or a later quadric decimation silently does nothing; a
+        # second pass without the self-intersection test closes the few tiny holes the first refuses
+        for self_check in (True, False, False, False):
+            if not self_check:  # what is left is usually a non-manifold rim: repair it, then retry
+                ms.meshing_repair_non_manifold_edges()
+                ms.meshing_repair_non_manifold_vertices()
+            try:
+                ms.meshing_close_holes(maxholesize=int(cfg.max_hole_edges), newfaceselected=False,
+                                       selfintersection=self_check)
+            except ml.PyMeshLabException as e:  # a non-manifold rim: keep the holes, say so
+                if log:
+                    log(f"[mesh] warning: holes not closed ({e})")
+            if ms.get_topological_measures()["boundary_edges"] == 0:
+                break
+        steps["faces_added_closing_holes"] = ms.current_mesh().face_number() - before
+    if cfg.smooth_steps > 0:
+        ms.apply_coord_taubin_smoothing(stepsmoothnum=int(cfg.smooth_steps))
+    if cfg.max_faces and ms.current_mesh().face_number() > cfg.max_faces:
+        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(cfg.max_faces), preservenormal=True,
+                                                    optimalplacement=True, autoclean=True)
+        steps["decimated_to"] = ms.current_mesh().face_number()
+    ms.meshing_remove_null_faces()
+    ms.meshing_remove_unreferenced_vertices()
+    m = ms.current_mesh()
+    col = m.vertex_color_matrix()[:, :3] if m.has_vertex_color() else np.full((m.vertex_number(), 3), 0.7)
+    v, f = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
+    if cfg.max_hole_edges > 0:
+        v, f, col, added = fill_small_loops(v, f, col, int(cfg.max_hole_edges))
+        steps["faces_added_fan_fill"] = added
+    return v, f, col, steps
+
+
+def _largest_component_faces(ms) -> int:
+    import open3d as o3d
+
+    m = ms.current_mesh()
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertex_matrix()),
+                                     o3d.utility.Vector3iVector(m.face_matrix()))
+    _, counts, _ = mesh.cluster_connected_triangles()
+    return int(np.max(counts)) if len(counts) else 0
+
+
+def fill_small_loops(vertices, triangles, colours, max_edges: int):
+    """Close the boundary loops pymeshlab left (it refuses some rims) with a fan around each loop's
+    centroid, oriented against the loop's own faces. Loops longer than ``max_edges`` stay open. A rim
+    vertex where two loops touch is shared by both fans: every edge then has two faces, though that
+    vertex stays a pinch."""
+    f = np.asarray(triangles, np.int64)
+    loops = boundary_loops(len(vertices), f)
+    if not loops:
+        return vertices, triangles, colours, 0
+    v, c, new_faces = list(np.asarray(vertices)), list(np.asarray(colours)), []
+    for loop in loops:
+        if len(loop) < 3 or len(loop) > max_edges:
+            continue
+        centre = len(v)
+        v.append(np.mean([vertices[i] for i in loop], 0))
+        c.append(np.mean([colours[i] for i in loop], 0))
+        new_faces += [[loop[(i + 1) % len(loop)], loop[i], centre] for i in range(len(loop))]
+    if not new_faces:
+        return vertices, triangles, colours, 0
+    return np.array(v), np.concatenate([f, np.array(new_faces)]), np.array(c), len(new_faces)

@@ -1,0 +1,83 @@
+"""Measures of the final mesh and its export (PLY, OBJ, STL with units; cameras for viewers)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.geometry import apply_transform
+
+
+def mesh_measures(vertices, triangles) -> dict:
+    """Topology and geometry figures (pymeshlab's measures)."""
+    import pymeshlab as ml
+
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=np.asarray(vertices, np.float64), face_matrix=np.asarray(triangles, np.int32)))
+    topo = ms.get_topological_measures()
+    geo = ms.get_geometric_measures()
+    lo, hi = np.min(vertices, 0), np.max(vertices, 0)
+    edge_manifold = int(topo.get("non_two_manifold_edges", 0)) == 0
+    vertex_manifold = int(topo.get("non_two_manifold_vertices", 0)) == 0
+    boundary = int(topo.get("boundary_edges", 0))
+    watertight = edge_manifold and boundary == 0
+    out = {
+        "vertices": int(topo["vertices_number"]), "faces": int(topo["faces_number"]),
+        "watertight": bool(watertight), "edge_manifold": edge_manifold, "vertex_manifold": vertex_manifold,
+        "components": int(topo.get("connected_components_number", 0)),
+        "boundary_edges": boundary, "boundary_loops": int(topo.get("number_holes", 0)) if boundary else 0,
+        "genus": int(topo["genus"]) if watertight and "genus" in topo else None,
+        "area": float(geo.get("surface_area", 0.0)),
+        "volume": float(geo["mesh_volume"]) if watertight and "mesh_volume" in geo else None,
+        "bbox_min": lo.tolist(), "bbox_max": hi.tolist(), "bbox_size": (hi - lo).tolist(),
+    }
+    return out
+
+
+def export_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
+    """mesh.ply (colours), mesh.obj, mesh.stl (binary), each saying its units where the format allows."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(triangles, np.int32)))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours, 0, 1))
+    mesh.compute_vertex_normals()
+    paths = {k: out_dir / f"mesh.{k}" for k in ("ply", "obj", "stl")}
+    note = f"units: {units}" if units != "sfm" else "units: arbitrary (SfM scale; no metric scale was found)"
+    o3d.io.write_triangle_mesh(str(paths["ply"]), mesh, write_ascii=False, write_vertex_normals=False)
+    _ply_comment(paths["ply"], f"{note}; made by the photogrammetry pipeline")
+    o3d.io.write_triangle_mesh(str(paths["obj"]), mesh, write_vertex_normals=True, write_vertex_colors=False)
+    text = paths["obj"].read_text()
+    paths["obj"].write_text(f"# {note}\n" + text)
+    mesh.compute_triangle_normals()
+    o3d.io.write_triangle_mesh(str(paths["stl"]), mesh, write_ascii=False)
+    with open(paths["stl"], "r+b") as f:  # the 80-byte header must not start with "solid" (ASCII STL)
+        f.write(f"binary STL, {note}"[:80].ljust(80).encode("ascii"))
+    return {k: p.name for k, p in paths.items()}
+
+
+def _ply_comment(path: Path, comment: str) -> None:
+    data = path.read_bytes()
+    end = data.index(b"end_header")
+    head = data[:end].decode("ascii")
+    lines = head.split("\n")
+    lines.insert(2, f"comment {comment}")
+    path.write_bytes("\n".join(lines).encode("ascii") + data[end:])
+
+
+def nerfstudio_transforms(cams: list, output_from_world: np.ndarray, image_prefix: str) -> dict:
+    """Cameras as nerfstudio's transforms.json (OpenGL c2w), in the mesh's frame and units."""
+    from pipeline.geometry import c2w_cv_to_gl
+
+    s = float(np.cbrt(np.linalg.det(output_from_world[:3, :3])))
+    frames = []
+    for c in cams:
+        c2w = np.asarray(c["c2w_world"], np.float64)
+        out = np.eye(4)
+        out[:3, :3] = output_from_world[:3, :3] @ c2w[:3, :3] / s
+        out[:3, 3] = apply_transform(output_from_world, c2w[:3, 3])
+        K = np.asarray(c["K"])
+        frames.append({"file_path": f"{image_prefix}{c['name']}.png", "transform_matrix": c2w_cv_to_gl(out).tolist(),
+                       "fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+                       "w": c["width"], "h": c["height"]})
+    return {"camera_model": "OPENCV", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames}
