@@ -145,7 +145,11 @@ def mesh_errors(vertices, triangles, ref_points, ref_triangles=None, threshold: 
     ``crop_margin`` (a fraction of the reference's diagonal), accuracy and precision count only the
     mesh inside the reference's bounding box grown by that margin, as DTU's observation mask and the
     Tanks and Temples crop do: a reference that covers only the object says nothing about the table
-    and the wall behind it. The share of the mesh left out is reported."""
+    and the wall behind it. The share of the mesh left out is reported. Against a point cloud with
+    ``cameras``, accuracy also counts only the mesh surface some camera sees (DTU's observation mask,
+    from our side): such a cloud is what its own method saw, so it holds nothing where no camera looked
+    (the top and underside of an object on a ring of cameras), while a closed mesh must have a surface
+    there. The figures over the whole cropped surface are reported beside (``*_all``)."""
     ref = np.asarray(ref_points, np.float64)
     diag = float(np.linalg.norm(ref.max(0) - ref.min(0)))
     threshold = 0.01 * diag if not threshold else float(threshold)
@@ -170,10 +174,17 @@ def mesh_errors(vertices, triangles, ref_points, ref_triangles=None, threshold: 
     else:
         ref_s = ref
         acc = distance_to_points(ours, ref)
+        if cameras:
+            seen = visible_from_cameras(ours, vertices, triangles, cameras)
+            crop["mesh_unseen_fraction"] = float(1.0 - seen.mean())
+            crop["accuracy_mean_all"] = float(acc.mean())
+            crop["precision_all"] = float(np.mean(acc < threshold))
+            if seen.any():
+                acc = acc[seen]
     comp = distance_to_mesh(ref_s, vertices, triangles)
     precision = float(np.mean(acc < threshold))
     recall = float(np.mean(comp < threshold))
-    return {
+    out = {
         "accuracy_mean": float(acc.mean()), "accuracy_median": float(np.median(acc)),
         "completeness_mean": float(comp.mean()), "completeness_median": float(np.median(comp)),
         "chamfer": float(0.5 * (acc.mean() + comp.mean())),
@@ -184,6 +195,9 @@ def mesh_errors(vertices, triangles, ref_points, ref_triangles=None, threshold: 
         **({"reference_observed_fraction": observed_fraction} if cameras and ref_triangles is not None else {}),
         **crop,
     }
+    if "accuracy_mean_all" in out:
+        out["chamfer_rel_diagonal_all"] = float(0.5 * (out["accuracy_mean_all"] + comp.mean()) / diag) if diag > 0 else None
+    return out
 
 
 def load_geometry(path: Path):

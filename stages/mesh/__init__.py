@@ -28,7 +28,7 @@ from .ground import _join_pinched, boundary_loops, close_to_ground, ground_outli
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 4
+VERSION = 5
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -36,6 +36,29 @@ UNIT_PER_METRE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
 
 
 # ------------------------------------------------------------------------------------------ stage
+
+
+def view_concentration(centres: np.ndarray, object_points: np.ndarray) -> float:
+    """Length of the mean unit vector from the object's centre to the cameras: 0 for cameras all around
+    it, 1 for cameras all on one side (a facade, a forward-facing capture)."""
+    c = 0.5 * (np.min(object_points, 0) + np.max(object_points, 0))
+    d = np.asarray(centres, np.float64) - c
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return float(np.linalg.norm(d.mean(0)))
+
+
+def choose_closing(setting: str, has_ground: bool, centres: np.ndarray, vertices: np.ndarray) -> tuple[str, str]:
+    """'poisson' or 'holes' for mesh.closing, and why."""
+    if setting not in ("auto", "holes", "poisson"):
+        raise StageError(f"mesh.closing must be 'auto', 'holes' or 'poisson', not {setting!r}")
+    if has_ground:
+        return "ground", "the marker plane gives the ground: the underside is closed onto it"
+    if setting != "auto":
+        return setting, "mesh.closing"
+    r = view_concentration(centres, vertices)
+    if r <= 0.7:
+        return "poisson", f"cameras all around the object (view concentration {r:.2f}): one closed surface"
+    return "holes", f"cameras on one side (view concentration {r:.2f}): an open scene, holes capped up to mesh.max_hole_edges"
 
 
 def run(ctx: StageContext) -> dict:
@@ -99,10 +122,14 @@ def run(ctx: StageContext) -> dict:
 
     # 3. cleanup, in the levelled SfM-unit frame
     ground = None
+    voxel = json.loads((fuse_dir / "fuse.json").read_text())["voxel_size_sfm"]
     if levelled_by == "marker plane" and cfg.close_to_ground:
-        voxel = json.loads((fuse_dir / "fuse.json").read_text())["voxel_size_sfm"]
         ground = (cfg.ground_rim_voxels * voxel, voxel, mask_see_through(cams, rays_dir, np.linalg.inv(R_T)))
-    v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground)
+    closing, why = choose_closing(cfg.closing, ground is not None, centres, v)
+    ctx.log(f"[mesh] closing: {closing} ({why})")
+    v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground,
+                                  poisson_voxel=voxel if closing == "poisson" else None)
+    steps["closing"] = {"method": closing, "why": why}
     v = apply_transform(np.linalg.inv(R_T), v)
     if len(f) == 0:
         raise StageError("cleanup removed every face (the fused surface was only small pieces); "

@@ -7,12 +7,46 @@ import numpy as np
 from .ground import boundary_loops, close_to_ground
 
 
-def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None):
+def poisson_depth(extent: float, voxel: float, lo: int = 5, hi: int = 10) -> int:
+    """Octree depth whose cells are about 1.5 fusion voxels across ``extent``: finer adds no detail the
+    fused surface has (measured on a walnut: depth 8 and 9 give the same Chamfer, 9 takes 60 % longer)."""
+    import math
+
+    return int(min(hi, max(lo, math.ceil(math.log2(max(extent / max(1.5 * voxel, 1e-12), 2.0))))))
+
+
+def poisson_surface(ms, depth: int, log=None) -> dict:
+    """Replace the current mesh with the screened Poisson surface of its vertices and normals: one
+    closed surface through what was fused, smooth where nothing was (the top and underside no camera
+    saw, holes where no view agreed on a depth). Colours come from the nearest input vertex."""
+    import pymeshlab as ml
+    from scipy.spatial import cKDTree
+
+    m = ms.current_mesh()
+    src_v, src_c = m.vertex_matrix().copy(), m.vertex_color_matrix()[:, :3].copy()
+    ms.compute_normal_per_vertex()
+    faces_before = m.face_number()
+    ms.generate_surface_reconstruction_screened_poisson(depth=int(depth), pointweight=4.0, preclean=True)
+    out = ms.current_mesh()
+    v, f = out.vertex_matrix().copy(), out.face_matrix().copy()
+    _, nearest = cKDTree(src_v).query(v, workers=-1)
+    rgba = np.concatenate([src_c[nearest], np.ones((len(v), 1))], 1)
+    ms.clear()
+    ms.add_mesh(ml.Mesh(vertex_matrix=v, face_matrix=f, v_color_matrix=rgba))
+    info = {"octree_depth": int(depth), "faces_in": int(faces_before), "faces_out": int(len(f))}
+    if log:
+        log(f"[mesh] closed by a screened Poisson surface (octree depth {depth}): {info['faces_out']} faces")
+    return info
+
+
+def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson_voxel: float | None = None):
     """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
     optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps).
 
     ``ground``: (rim_tol, spacing, see_through) in a frame whose z = 0 is the ground the object stands
-    on: the underside is closed onto it (close_to_ground) before the remaining holes are capped."""
+    on: the underside is closed onto it (close_to_ground) before the remaining holes are capped.
+    ``poisson_voxel``: close the surface with a screened Poisson reconstruction at about this voxel
+    instead (for an object seen from all around with no ground to close onto)."""
     import pymeshlab as ml
 
     ms = ml.MeshSet()
@@ -31,6 +65,13 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None):
     steps["faces_in_small_pieces_removed"] = before - ms.current_mesh().face_number()
     ms.meshing_repair_non_manifold_edges()
     ms.meshing_repair_non_manifold_vertices()
+    if poisson_voxel is not None and ground is None:
+        extent = float(np.max(np.ptp(ms.current_mesh().vertex_matrix(), axis=0)))
+        steps["poisson"] = poisson_surface(ms, poisson_depth(extent, poisson_voxel), log)
+        # the reconstruction can leave bubbles of its own: keep the main surface
+        largest = _largest_component_faces(ms)
+        ms.meshing_remove_connected_component_by_face_number(
+            mincomponentsize=max(1, int(cfg.min_component_fraction * largest)), removeunref=True)
     if ground is not None:
         m = ms.current_mesh()
         gv, gf, gc, info = close_to_ground(m.vertex_matrix(), m.face_matrix(), m.vertex_color_matrix()[:, :3],

@@ -1,0 +1,106 @@
+"""Matching, incremental or global mapping, the final principal-point adjustment, and the checks on the
+scene's geometry (baseline, planarity)."""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.runner import StageError
+
+
+def _match(db_path: Path, n_images: int, cfg) -> str:
+    import pycolmap
+
+    mopts = pycolmap.FeatureMatchingOptions()
+    mopts.num_threads = cfg.num_threads
+    if n_images <= cfg.exhaustive_max_images:
+        pycolmap.match_exhaustive(str(db_path), matching_options=mopts, device=pycolmap.Device.cpu)
+        return "exhaustive"
+    popts = pycolmap.SequentialPairingOptions()
+    popts.overlap = cfg.sequential_overlap
+    pycolmap.match_sequential(str(db_path), matching_options=mopts, pairing_options=popts,
+                              device=pycolmap.Device.cpu)
+    return "sequential"
+
+
+def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
+    import pycolmap
+
+    if cfg.mapper == "incremental":
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.min_num_matches = cfg.min_num_matches
+        if cfg.refine_principal_point not in ("auto", "always", "never"):
+            raise StageError(f"sfm.refine_principal_point is '{cfg.refine_principal_point}'; "
+                             "use 'auto', 'always' or 'never'")
+        opts.ba_refine_principal_point = cfg.refine_principal_point == "always"
+        opts.random_seed = cfg.seed
+        opts.num_threads = cfg.num_threads
+        opts.multiple_models = True
+        opts.min_model_size = 3
+        return pycolmap.incremental_mapping(str(db_path), str(image_dir), str(sparse_dir), opts)
+    if cfg.mapper == "global":
+        opts = pycolmap.GlobalPipelineOptions()
+        opts.min_num_matches = cfg.min_num_matches
+        opts.random_seed = cfg.seed
+        opts.num_threads = cfg.num_threads
+        return pycolmap.global_mapping(str(db_path), str(image_dir), str(sparse_dir), opts)
+    raise StageError(f"sfm.mapper is '{cfg.mapper}'; use 'incremental' or 'global'")
+
+
+def _refine_principal_point(rec, cfg, notes: list) -> float:
+    """Final bundle adjustment with the principal point free, where the view is wide enough."""
+    import pycolmap
+
+    if cfg.refine_principal_point != "auto":
+        return 0.0
+    fovs = [math.degrees(2 * math.atan(c.width / (2 * c.focal_length_x))) for c in rec.cameras.values()]
+    if min(fovs) < cfg.pp_refine_min_fov_deg:
+        notes.append(f"principal point kept fixed: field of view {min(fovs):.0f} deg is below "
+                     f"{cfg.pp_refine_min_fov_deg:.0f} deg, where it is poorly constrained")
+        return 0.0
+    t = time.perf_counter()
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_principal_point = True
+    opts.print_summary = False
+    opts.ceres.solver_options.num_threads = cfg.num_threads
+    before = {cid: (float(c.principal_point_x), float(c.principal_point_y)) for cid, c in rec.cameras.items()}
+    pycolmap.bundle_adjustment(rec, opts)
+    shifts = {cid: math.hypot(c.principal_point_x - before[cid][0], c.principal_point_y - before[cid][1])
+              / max(c.width, c.height) for cid, c in rec.cameras.items()}
+    worst = max(shifts.values())
+    if worst > cfg.pp_max_shift:
+        # real lenses sit within ~1-2 % of the centre; a larger move is the principal point trading off
+        # against the poses (measured: two 8-photo cameras, 0.13 -> 1.4 deg): put it back, re-adjust
+        for cid, c in rec.cameras.items():
+            c.principal_point_x, c.principal_point_y = before[cid]
+        opts.refine_principal_point = False
+        pycolmap.bundle_adjustment(rec, opts)
+        notes.append(f"principal point kept fixed: refining it moved it by {100 * worst:.1f} % of the image "
+                     f"(more than {100 * cfg.pp_max_shift:.0f} %), a sign it was trading off against the poses")
+    else:
+        notes.append(f"principal point refined in a final bundle adjustment (field of view {min(fovs):.0f} deg, "
+                     f"moved by up to {100 * worst:.2f} % of the image)")
+    return time.perf_counter() - t
+
+
+def scene_geometry(centres: np.ndarray, points: np.ndarray) -> dict:
+    """How well the cameras and points constrain depth: the span of the camera centres over the median
+    camera-to-point distance (0 for pure rotation), and the sparse points' thinnest principal spread
+    over their widest (0 when all lie on one plane). Robust to a few stray points (5-95 % trim)."""
+    out = {"baseline_ratio": None, "planar_ratio": None}
+    centres, points = np.asarray(centres, np.float64), np.asarray(points, np.float64)
+    if len(centres) >= 2 and len(points) >= 10:
+        span = float(np.max(np.linalg.norm(centres[:, None] - centres[None], axis=-1)))
+        sub = points[:: max(1, len(points) // 2000)]
+        dist = float(np.median(np.linalg.norm(sub[None] - centres[:, None], axis=-1)))
+        out["baseline_ratio"] = span / dist if dist > 0 else None
+    if len(points) >= 10:
+        lo, hi = np.percentile(points, [5, 95], axis=0)
+        core = points[np.all((points >= lo) & (points <= hi), axis=1)]
+        if len(core) >= 10:
+            sv = np.linalg.svd(core - core.mean(0), compute_uv=False)
+            out["planar_ratio"] = float(sv[2] / sv[0]) if sv[0] > 0 else None
+    return out
