@@ -29,6 +29,16 @@ class SfmConfig:
     """Photos of one camera (same size and EXIF make/model, or no EXIF) share one intrinsics model."""
     max_num_features: int = 8192
     """SIFT features kept per image."""
+    contrast_clip_limit: float = 2.0
+    """Features are detected on a contrast-normalised grey copy of each photo (CLAHE with this clip
+    limit; 0: the plain grey image). A dark walnut on a ring of cameras: 61 keypoints plain, 2287 so."""
+    min_features_per_photo: int = 2000
+    """SIFT's peak threshold is halved while a few probe photos give fewer keypoints than this (median) ..."""
+    max_threshold_halvings: int = 2
+    """... at most this many times."""
+    known_pose_epipolar_px: float = 4.0
+    """With --poses: a match is kept when it lies within this many pixels (COLMAP's RANSAC default) of the epipolar line the known
+    cameras give (instead of RANSAC's verdict); 0: RANSAC's."""
     exhaustive_max_images: int = 60
     """Exhaustive matching up to this many images, sequential matching above it."""
     sequential_overlap: int = 10

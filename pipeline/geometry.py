@@ -186,3 +186,29 @@ def frame_from_axes(origin: np.ndarray, z_axis: np.ndarray, x_hint: np.ndarray) 
 def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     T = np.asarray(T, np.float64)
     return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """3x3 cross-product matrix: skew(a) @ b == cross(a, b)."""
+    x, y, z = np.asarray(v, np.float64)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def essential_from_poses(c2w_1: np.ndarray, c2w_2: np.ndarray) -> np.ndarray:
+    """E with x2^T E x1 = 0 for normalised camera coordinates (x = (X/Z, Y/Z, 1)) of one point."""
+    w2c_1, w2c_2 = np.linalg.inv(np.asarray(c2w_1, np.float64)), np.linalg.inv(np.asarray(c2w_2, np.float64))
+    R = w2c_2[:3, :3] @ w2c_1[:3, :3].T
+    t = w2c_2[:3, 3] - R @ w2c_1[:3, 3]
+    return skew(t) @ R
+
+
+def sampson_distance(x1: np.ndarray, x2: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """First-order geometric distance of correspondences (N,2) x1 <-> x2 (normalised coordinates) to
+    the epipolar constraint of E, in the same normalised units (multiply by the focal length for pixels)."""
+    h1 = np.c_[np.asarray(x1, np.float64), np.ones(len(x1))]
+    h2 = np.c_[np.asarray(x2, np.float64), np.ones(len(x2))]
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    num = np.einsum("ij,ij->i", h2, Ex1)
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))

@@ -28,14 +28,14 @@ import numpy as np
 
 from pipeline.runner import StageContext, StageError
 
-from .features import _camera_groups, _extraction_options, _prior_params
+from .features import _camera_groups, _extraction_options, _prior_params, choose_peak_threshold, write_feature_images
 from .ingest import (IMAGE_EXTENSIONS, MAX_PIXELS, alpha_is_valid_region, content_hash, ingest, ingest_photo,  # noqa: F401
                      key_extra, list_photos)
 from .known_poses import _known_pose_model
 from .mapping import _map, _match, _refine_principal_point, scene_geometry
 
 NAME = "sfm"
-VERSION = 3
+VERSION = 4
 REQUIRES: tuple = ()
 SECTION = "sfm"
 
@@ -59,9 +59,18 @@ def run(ctx: StageContext) -> dict:
     if n_valid_region:
         notes.append(f"the alpha channel of {n_valid_region} photos is opaque along the image border: taken as the "
                      "region of valid pixels (as undistortion writes it), not as an object mask")
+    # features are found on contrast-normalised copies (deleted after extraction), at a peak threshold
+    # low enough for this photo set; every later stage reads the photos themselves
+    t = time.perf_counter()
+    feature_dir = ctx.out_dir / "_feature_images"
+    write_feature_images(image_dir, [k["name"] for k in kept], feature_dir, cfg.contrast_clip_limit)
+    peak_threshold, threshold_info = choose_peak_threshold(feature_dir, [k["name"] for k in kept], cfg)
+    timings["feature_images"] = time.perf_counter() - t
+    pose_verification = None
     if ctx.run.poses:
         t = time.perf_counter()
-        rec, matcher = _known_pose_model(ctx, kept, db_path, image_dir, sparse_dir)
+        rec, matcher, pose_verification = _known_pose_model(ctx, kept, db_path, image_dir, sparse_dir, feature_dir,
+                                                            peak_threshold)
         timings["features_matching_triangulation"] = time.perf_counter() - t
         models_found = 1
         pose_source = "given"
@@ -72,10 +81,10 @@ def run(ctx: StageContext) -> dict:
             ropts = pycolmap.ImageReaderOptions()
             ropts.camera_model = cfg.camera_model
             ropts.camera_params = _prior_params(cfg.camera_model, members[0])
-            pycolmap.extract_features(str(db_path), str(image_dir), image_names=[m["name"] for m in members],
+            pycolmap.extract_features(str(db_path), str(feature_dir), image_names=[m["name"] for m in members],
                                       camera_mode=pycolmap.CameraMode.SINGLE if cfg.share_intrinsics
                                       else pycolmap.CameraMode.PER_IMAGE,
-                                      reader_options=ropts, extraction_options=_extraction_options(cfg),
+                                      reader_options=ropts, extraction_options=_extraction_options(cfg, peak_threshold),
                                       device=pycolmap.Device.cpu)
         timings["features"] = time.perf_counter() - t
         db = pycolmap.Database.open(str(db_path))
@@ -119,6 +128,16 @@ def run(ctx: StageContext) -> dict:
         (sparse_dir / "0").mkdir(parents=True)
         rec.write(str(sparse_dir / "0"))
         pose_source = "sfm"
+    shutil.rmtree(feature_dir, ignore_errors=True)
+    db = pycolmap.Database.open(str(db_path))
+    keypoints = {im.name: db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()}
+    db.close()
+    counts = list(keypoints.values()) or [0]
+    features_per_photo = {"median": float(np.median(counts)), "min": int(np.min(counts)),
+                          "min_photo": min(keypoints, key=keypoints.get) if keypoints else None,
+                          "contrast_clip_limit": cfg.contrast_clip_limit, **threshold_info}
+    ctx.log(f"[sfm] features per photo: median {features_per_photo['median']:.0f}, min {features_per_photo['min']} "
+            f"(SIFT peak threshold {peak_threshold:.5f}, on contrast-normalised copies)")
     registered = {rec.image(i).name for i in rec.reg_image_ids()}
     unregistered = [k["source"] for k in kept if k["name"] not in registered]
     n_reg = len(registered)
@@ -158,6 +177,8 @@ def run(ctx: StageContext) -> dict:
         "images_registered": n_reg,
         "unregistered": unregistered,
         "skipped": skipped,
+        "features_per_photo": features_per_photo,
+        "pose_verified_matches": pose_verification,
         "reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "points": int(rec.num_points3D()),
         "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
