@@ -87,8 +87,8 @@ def choose_peak_threshold(feature_dir: Path, names: list[str], cfg, probes: int 
     images = [np.ascontiguousarray(cv2.imread(str(feature_dir / n), cv2.IMREAD_GRAYSCALE)) for n in pick]
     tried = {}
     for _ in range(cfg.max_threshold_halvings + 1):
-        extractor = pycolmap.Sift(_extraction_options(cfg, threshold), pycolmap.Device.cpu)
-        counts = [len(extractor.extract(img)[0]) for img in images]
+        extractor = pycolmap.FeatureExtractor.create(_extraction_options(cfg, threshold), pycolmap.Device.cpu)
+        counts = [len(extractor.extract_from_uint8_array(img)[0]) for img in images]
         tried[f"{threshold:.5f}"] = int(np.median(counts))
         if np.median(counts) >= cfg.min_features_per_photo or len(tried) > cfg.max_threshold_halvings:
             break
