@@ -118,10 +118,13 @@ class RaysConfig:
 
 @dataclass
 class NerfConfig:
-    model: str = "grid"
+    model: str = "auto"
     """'grid' (dense density + spherical-harmonics colour grids, sized by the scene), 'vanilla'
-    (the seed's positional-encoding MLP, the benchmark baseline) or 'none' (train nothing: for
-    depth.source=sweep, multi-view stereo without a radiance field)."""
+    (the seed's positional-encoding MLP, the benchmark baseline), 'none' (train nothing: the depth
+    stage's plane sweep alone), or 'auto': 'grid' when the photos come with object masks, 'none'
+    without. Measured: with masks the field earns its time (the sample: F 0.946 against 0.872 for the
+    sweep alone); without them it explains the background with density in the box and its geometry
+    loses to the sweep by far (robovision suite, BENCHMARKS.md), so by default none is trained."""
     seed: int = 0
     """Random seed for ray batches and initialisation."""
     time_budget_s: float = 120.0
@@ -178,6 +181,21 @@ class NerfConfig:
     """Total-variation weight on the density grid (random vertex subset per step)."""
     tv_colour: float = 0.0
     tv_vertices: int = 65536
+    background: str = "auto"
+    """What is behind the box: 'constant' (one learnt colour), 'envmap' (a colour per ray direction,
+    ``env_resolution``), or 'auto' (envmap without masks; with masks the background is known)."""
+    env_resolution: list[int] = field(default_factory=lambda: [64, 128])
+    """Latitude x longitude texels of the environment map (64 x 128: 2.8 degrees a texel)."""
+    env_lr: float = 0.05
+    depth_weight: float = 0.0
+    """Weight of the depth supervision (0: none): rays through pixels whose depth the photos agree on
+    (the rays stage's photo-consistent points and the sparse SfM points, training views only) have their
+    weight pulled into one opaque layer at that depth (DS-NeRF). Few views leave a field free to explain
+    the photos with the wrong geometry; this ties it to the geometry the photos show."""
+    depth_sigma_voxels: float = 2.0
+    """Spread allowed around a supervised depth, in grid voxels."""
+    depth_rays: int = 1024
+    """Supervised rays per training step (beside the ``batch_rays``)."""
     distortion_weight: float = 0.0
     """Weight of the distortion loss (weight spread along a ray, in normalised units: the box spans
     about 2), which pulls each ray's weight into one thin surface: fewer floaters, sharper depth."""
@@ -203,10 +221,11 @@ class NerfConfig:
 
 @dataclass
 class DepthConfig:
-    source: str = "nerf"
+    source: str = "auto"
     """Where each view's depth comes from: 'nerf' (the radiance field's rendered depth, refined along
-    each ray by the photos) or 'sweep' (a plane sweep of the photos over the object box, no radiance
-    field: classical multi-view stereo, and the benchmark's `mvs` ablation)."""
+    each ray by the photos), 'sweep' (a plane sweep of the photos over the object box, no radiance
+    field: classical multi-view stereo, the benchmark's `mvs` row), or 'auto': 'nerf' when the nerf
+    stage trained a field, 'sweep' when it did not."""
     fused_depth: str = "median"
     """Which rendered depth the `fuse` stage integrates: 'median' (where the accumulated weight
     crosses 0.5; sharp on bounded objects) or 'expected' (the weight-averaged distance)."""
@@ -239,10 +258,10 @@ class DepthConfig:
     """Keep the rendered depth where the best score is below this."""
     sweep_step_px: float = 1.0
     """depth.source=sweep: planes one pixel footprint times this apart along each ray."""
-    sweep_coarse_factor: int = 2
+    sweep_coarse_factor: int = 1
     """depth.source=sweep: the sweep runs on images this many times smaller, then each depth is searched
     again at full size along its ray (1: one full-size sweep, about 8 times the time)."""
-    sweep_aggregate_radius: int = 0
+    sweep_aggregate_radius: int = 2
     """depth.source=sweep: each plane's score is averaged over this radius before the winner is taken."""
     sweep_min_score: float = 0.5
     """depth.source=sweep: a depth is kept where its best NCC (mean of the best ``refine_top_k`` of
@@ -253,7 +272,7 @@ class DepthConfig:
     max_pixels_across_box: int = 320
     """Depth maps are made no finer than the object box's longest side / this at the box centre (the
     fusion voxel's default cap): a 1280x1024 photo of a small object is worked at the size fusion uses."""
-    consistency_min_views: int = 2
+    consistency_min_views: int = 1
     """A depth is fused only when this many other views confirm it (its point lands on a pixel of theirs
     whose own point comes back within ``consistency_reprojection_px`` and ``consistency_depth_px``): the
     check that removes stray matches and floaters; 0 turns it off."""

@@ -304,10 +304,10 @@ def view_cone_region(Ks: list, c2ws: list, sizes: list, lo: np.ndarray, hi: np.n
 def photo_consistent_points(grays: list, Ks: list, c2ws: list, box: np.ndarray, source_ids: list,
                             radius: int = 2, top_k: int = 2, min_score: float = 0.6, min_views: int = 2,
                             noise_factor: float = 2.5, max_relative_depth: float = 0.01,
-                            step_px: float = 1.0) -> tuple[np.ndarray, list]:
+                            step_px: float = 1.0) -> tuple[np.ndarray, list, np.ndarray]:
     """World points that the photos agree on inside ``box``: each view's plane sweep over the box
     (its ``source_ids``), depths scoring at least ``min_score``, confirmed by ``min_views`` other views.
-    Returns (N,3) points and, per view, how many of its pixels survived."""
+    Returns (N,3) points, per view how many of its pixels survived, and per point (view, row, col)."""
     depths = []
     for i, (gray, K, c2w) in enumerate(zip(grays, Ks, c2ws)):
         H, W = gray.shape
@@ -321,13 +321,17 @@ def photo_consistent_points(grays: list, Ks: list, c2ws: list, box: np.ndarray, 
         z, score = plane_sweep(gray, K, c2w, sources, planes, radius, top_k,
                                textured_threshold(gray, noise_factor), z_near, z_far)
         depths.append(np.where(score >= min_score, z, 0.0))
-    points, kept = [], []
+    points, kept, where = [], [], []
     for i in range(len(depths)):
         ok = (consistent_views(depths, Ks, c2ws, i, 1.0, max_relative_depth) >= min_views) & (depths[i] > 0)
         kept.append(int(ok.sum()))
         if ok.any():
             points.append(backproject(depths[i], Ks[i], c2ws[i])[ok])
-    return (np.concatenate(points) if points else np.zeros((0, 3))), kept
+            rows, cols = np.nonzero(ok)
+            where.append(np.stack([np.full(len(rows), i), rows, cols], 1))
+    if not points:
+        return np.zeros((0, 3)), kept, np.zeros((0, 3), np.int64)
+    return np.concatenate(points), kept, np.concatenate(where).astype(np.int64)
 
 
 def dense_cluster_bounds(points: np.ndarray, region: np.ndarray, res: int = 40, density_fraction: float = 0.1):
@@ -383,7 +387,8 @@ def depth_map_sweep(ref: np.ndarray, K_ref: np.ndarray, c2w_ref: np.ndarray, sou
     has = np.asarray(z_init) > 0
     z0 = np.where(has, z_init, 0.0).astype(np.float32)
     ref_mu, ref_sd = window_stats(ref, radius)
-    maps = [_source_maps(K_ref, c2w_ref, K, c2w, shape) + (np.ascontiguousarray(g, np.float32),) for g, K, c2w in sources]
+    maps = [_source_maps(K_ref, c2w_ref, K, c2w, shape) + (np.ascontiguousarray(g, np.float32),)
+            for g, K, c2w in sources]
     scores = np.full((len(steps),) + shape, NO_SCORE, np.float32)
     for k, step in enumerate(steps):
         z = z0 * np.float32(np.exp(step))

@@ -48,6 +48,10 @@ class SynthOptions:
     """'ring' (cameras around the object) or 'rotation' (all cameras within ``baseline_m`` of one
     point, panning across the object: no depth from motion when the baseline is 0)."""
     baseline_m: float = 0.0
+    exposure: float = 1.0
+    """Scales the rendered radiance before 8-bit quantisation (0.15: a dark, low-contrast capture)."""
+    noise_sigma: float = 0.0
+    """Standard deviation of Gaussian sensor noise added before quantisation, in 8-bit grey levels."""
 
 
 # ----------------------------------------------------------------------------------- meshes
@@ -364,9 +368,13 @@ def render_scene(name: str, out_dir: Path, opts: SynthOptions | None = None, pro
     frames = camera_ring(opts, spec.target_z)
     offset = np.asarray(opts.offset_m, dtype=np.float64)
     written = []
+    noise = np.random.default_rng(opts.seed + 1)
     for fr in tqdm(frames, desc=f"render {name}", disable=not progress, unit="view"):
         rgb, alpha, depth = render_view(scene, spec, fr, opts, markers, bitmaps)
-        bgr = (np.clip(rgb, 0, 1)[..., ::-1] * 255 + 0.5).astype(np.uint8)
+        levels = np.clip(rgb, 0, 1)[..., ::-1] * (255 * opts.exposure)
+        if opts.noise_sigma > 0:
+            levels = levels + noise.normal(0.0, opts.noise_sigma, levels.shape)
+        bgr = np.clip(levels + 0.5, 0, 255).astype(np.uint8)
         path = out_dir / "images" / fr.name
         if opts.image_format == "jpg":
             cv2.imwrite(str(path), bgr, [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality])

@@ -240,11 +240,16 @@ def run(ctx: StageContext) -> dict:
     cfg = ctx.config
     if cfg.fused_depth not in ("median", "expected"):
         raise StageError(f"depth.fused_depth must be 'median' or 'expected', not {cfg.fused_depth!r}")
-    if cfg.source not in ("nerf", "sweep"):
-        raise StageError(f"depth.source must be 'nerf' (the radiance field's depth, refined by the photos) or "
-                         f"'sweep' (a plane sweep of the photos over the object box, no radiance field), "
-                         f"not {cfg.source!r}")
+    if cfg.source not in ("auto", "nerf", "sweep"):
+        raise StageError(f"depth.source must be 'nerf' (the radiance field's depth, refined by the photos), "
+                         f"'sweep' (a plane sweep of the photos over the object box, no radiance field) or 'auto' "
+                         f"(nerf when a field was trained), not {cfg.source!r}")
     rays_dir, nerf_dir = ctx.inputs["rays"], ctx.inputs["nerf"]
+    trained = json.loads((nerf_dir / "model.json").read_text()).get("kind") != "none"
+    if cfg.source == "auto":
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, source="nerf" if trained else "sweep")
     cams = json.loads((rays_dir / "cameras.json").read_text())
     scene = json.loads((rays_dir / "scene.json").read_text())
     aabb = np.asarray(scene["aabb_norm"], np.float64)
@@ -253,7 +258,7 @@ def run(ctx: StageContext) -> dict:
     device = torch.device(ctx.device)
     model = spec = background = None
     if cfg.source == "nerf":
-        if json.loads((nerf_dir / "model.json").read_text()).get("kind") == "none":
+        if not trained:
             raise StageError("nerf.model is 'none' (no radiance field was trained): set depth.source=sweep, "
                              "or train one (nerf.model=grid)")
         model, spec = load_model(nerf_dir, device)

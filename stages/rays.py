@@ -128,6 +128,44 @@ def _read(path: Path, flags):
     return img
 
 
+def depth_prior(views: list, cams: list, consistent: tuple | None, sfm_points: dict, min_track: int,
+                norm_from_world: np.ndarray, aabb_norm: np.ndarray) -> dict:
+    """Rays whose depth the photos agree on: each photo-consistent point (seen from the view it came
+    from) and each sparse point with a long enough track (from every view in its track), as
+    (ray index into the bundle, distance along that ray in normalised units, source: 0 photo-consistency,
+    1 SfM), only inside the object box."""
+    idx, dist, src = [], [], []
+
+    def add(view_i: int, world: np.ndarray, source: int):
+        if len(world) == 0:
+            return
+        v, c = views[view_i], cams[view_i]
+        p = world @ norm_from_world[:3, :3].T + norm_from_world[:3, 3]
+        inside = np.all((p >= aabb_norm[0]) & (p <= aabb_norm[1]), axis=1)
+        p = p[inside]
+        w2c = np.linalg.inv(v["c2w_norm"])
+        pc = p @ w2c[:3, :3].T + w2c[:3, 3]
+        uv = pc @ np.asarray(v["K"]).T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, vv = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+        ok = (pc[:, 2] > 0) & (u >= 0) & (u < c["width"]) & (vv >= 0) & (vv < c["height"])
+        col, row = np.floor(u[ok]).astype(np.int64), np.floor(vv[ok]).astype(np.int64)
+        ok_valid = v["valid"][row, col] > 0
+        idx.append(c["offset"] + row[ok_valid] * c["width"] + col[ok_valid])
+        dist.append(np.linalg.norm(p[ok][ok_valid] - v["c2w_norm"][:3, 3], axis=1))
+        src.append(np.full(int(ok_valid.sum()), source, np.int8))
+
+    if consistent is not None and len(consistent[0]):
+        pts, view_of = consistent
+        for i in np.unique(view_of):
+            add(int(i), pts[view_of == i], 0)
+    for i, v in enumerate(views):
+        ids = [pid for pid in v["point_ids"] if sfm_points[pid].track.length() >= min_track]
+        add(i, np.array([sfm_points[pid].xyz for pid in ids]).reshape(-1, 3), 1)
+    cat = (lambda a, dt: np.concatenate(a).astype(dt) if a else np.zeros(0, dt))
+    return {"ray_index": cat(idx, np.int64), "t": cat(dist, np.float32), "source": cat(src, np.int8)}
+
+
 def object_box(cfg, views: list, sparse: np.ndarray, has_masks: bool, log=print):
     """The object box in the world frame and how it was found: ``(lo, hi, source, info, notes)``.
 
@@ -185,9 +223,11 @@ def object_box(cfg, views: list, sparse: np.ndarray, has_masks: bool, log=print)
 
         t = time.perf_counter()
         box = np.stack([cones[0], cones[1]])
-        pts, kept = stereo.photo_consistent_points(grays, Ks_small, c2w_small, box, sources,
-                                                   min_score=cfg.box_min_score,
-                                                   noise_factor=cfg.texture_noise_factor)
+        pts, kept, where = stereo.photo_consistent_points(grays, Ks_small, c2w_small, box, sources,
+                                                          min_score=cfg.box_min_score,
+                                                          noise_factor=cfg.texture_noise_factor)
+        # where each point was seen, in the full-size views: the nerf stage's depth supervision
+        info["_points"] = (pts, np.array(pick)[where[:, 0]] if len(where) else np.zeros(0, np.int64))
         info["photo_consistency"] = {"views": len(pick), "points": int(len(pts)), "seconds": round(time.perf_counter() - t, 2),
                                      "max_side": cfg.box_sweep_max_side}
         log(f"[rays] photo-consistency over the view cones' meeting region: {len(pts)} points agreed on by "
@@ -281,6 +321,7 @@ def run(ctx: StageContext) -> dict:
     pts_all = {pid: p for pid, p in rec.points3D.items()}
     good = np.array([p.xyz for p in pts_all.values() if p.track.length() >= cfg.min_track_length]).reshape(-1, 3)
     lo, hi, box_source, box_info, notes = object_box(cfg, views, good, has_masks, ctx.log)
+    consistent_points = box_info.pop("_points", None)
     centre, scale, norm_from_world, half = normalisation(lo, hi, cfg.box_margin, cfg.scene_radius)
     world_from_norm = np.linalg.inv(norm_from_world)
     aabb_norm = np.stack([-half * scale, half * scale])
@@ -338,6 +379,8 @@ def run(ctx: StageContext) -> dict:
         a.flush()
     del rays_o, rays_d, rgb_all, mask_all, valid_all
 
+    prior = depth_prior(views, cams, consistent_points, pts_all, cfg.min_track_length, norm_from_world, aabb_norm)
+    np.savez(ctx.out_dir / "depth_prior.npz", **prior)
     pts_norm = (np.array([p.xyz for p in pts_all.values()]).reshape(-1, 3) - centre) * scale
     np.save(ctx.out_dir / "points.npy", pts_norm.astype(np.float32))
     scene = {
@@ -362,4 +405,5 @@ def run(ctx: StageContext) -> dict:
         "near_range": [float(nf[:, 0].min()), float(nf[:, 0].max())],
         "far_range": [float(nf[:, 1].min()), float(nf[:, 1].max())],
         "has_masks": bool(has_masks), "notes": notes,
+        "depth_prior_rays": int(len(prior["ray_index"])),
     }

@@ -87,3 +87,27 @@ def test_pose_errors_zero_after_random_sim3_and_known_rotation_error():
     est2 = est.copy()
     est2[:, :3, :3] = est[:, :3, :3] @ Rz
     assert abs(pose_errors(est2, true)["rotation_error_deg_median"] - 1.0) < 1e-6
+
+
+def test_epipolar_geometry_of_known_poses():
+    """Projections of one point satisfy x2^T E x1 = 0; a match moved off its epipolar line by d (in
+    normalised units) has a Sampson distance of about d."""
+    from pipeline.geometry import essential_from_poses, look_at, sampson_distance
+
+    rng = np.random.default_rng(0)
+    c1 = look_at(np.array([1.0, 0.2, 0.3]), np.zeros(3))
+    c2 = look_at(np.array([0.3, 1.0, 0.1]), np.zeros(3))
+    X = rng.uniform(-0.3, 0.3, (50, 3))
+
+    def normalised(c2w):
+        p = (X - c2w[:3, 3]) @ c2w[:3, :3]
+        return p[:, :2] / p[:, 2:]
+
+    x1, x2 = normalised(c1), normalised(c2)
+    E = essential_from_poses(c1, c2)
+    assert np.max(sampson_distance(x1, x2, E)) < 1e-9
+    # off the epipolar line: the line through x2 has normal E x1 (first two components)
+    line = np.c_[x1, np.ones(len(x1))] @ E.T
+    n = line[:, :2] / np.linalg.norm(line[:, :2], axis=1, keepdims=True)
+    d = sampson_distance(x1, x2 + 0.01 * n, E)
+    assert np.all((d > 0.005) & (d < 0.0101))  # the error shared by both views: between d/2 and d

@@ -179,3 +179,59 @@ def test_metrics_known_answers():
     assert psnr(a, a) == math.inf and abs(ssim(a, a) - 1) < 1e-12
     assert abs(psnr(torch.zeros(4, 4, 3, dtype=torch.float64), torch.full((4, 4, 3), 0.1, dtype=torch.float64)) - 20.0) < 1e-9
     assert ssim(a, 1 - a) < 0.0
+
+
+def test_environment_map_gives_each_direction_its_own_background():
+    """A field with an environment map composites the map's colour in the ray's direction behind it,
+    whatever constant background is passed; two directions far apart get independent colours."""
+    f = GridField(torch.tensor([[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]]), (5, 5, 5), env_res=(8, 16))
+    with torch.no_grad():
+        f.density.fill_(-30.0)  # empty box: the background is all a ray sees
+        f.env.zero_()
+        # longitude 0 (+x) red, longitude pi/2 (+y) blue
+        f.env[0, :, 7:9] = 5.0
+        f.env[2, :, 11:13] = 5.0
+    o = torch.zeros(2, 3)
+    d = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    out = render_grid(f.eval(), o, d, torch.zeros(2), torch.full((2,), 10.0), torch.zeros(3))
+    red, blue = out["rgb"].detach()
+    assert red[0] > 0.95 and red[2] < 0.6 and blue[2] > 0.95 and blue[0] < 0.6
+    spec = f.spec()
+    g = GridField.from_spec(spec)
+    g.load_state_dict(f.state_dict())
+    assert torch.allclose(g.background_rgb(d), f.background_rgb(d))
+
+
+def test_depth_loss_is_zero_for_an_opaque_layer_at_the_target_and_pulls_towards_it():
+    """sum_i w_i (t_i - t*)^2 / sigma^2 + (1 - opacity)^2: small for a thin opaque layer at t*, large for
+    one elsewhere or for a transparent field; its gradient raises density near t* and lowers it away."""
+    box = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    f = GridField(box, (41, 41, 41), step_voxels=0.5)
+    x = torch.linspace(-1, 1, 41)
+    o = torch.tensor([[-3.0, 0.0, 0.0]])
+    d = torch.tensor([[1.0, 0.0, 0.0]])
+
+    def loss_for(layer_x, target_t):
+        with torch.no_grad():
+            raw = torch.where((x - layer_x).abs() < 0.06, 40.0, -40.0)
+            f.density.copy_(raw[:, None, None].expand(41, 41, 41).reshape(-1, 1))
+        out = render_grid(f, o, d, torch.zeros(1), torch.full((1,), 10.0), torch.ones(3),
+                          depth_target=torch.tensor([target_t]), depth_sigma=0.2)
+        return out["depth_loss"][0]
+
+    at = float(loss_for(0.0, 3.0).detach())  # layer at x = 0, i.e. t = 3
+    away = float(loss_for(0.5, 3.0).detach())  # layer at t = 3.5: 2.5 sigma off
+    assert at < 0.2 and away > 10 * max(at, 0.1)
+    with torch.no_grad():
+        f.density.fill_(-40.0)
+    empty = render_grid(f, o, d, torch.zeros(1), torch.full((1,), 10.0), torch.ones(3),
+                        depth_target=torch.tensor([3.0]), depth_sigma=0.1)["depth_loss"][0]
+    assert float(empty) == pytest.approx(1.0, abs=1e-3)  # nothing opaque: the (1 - opacity)^2 term
+    # from a half-transparent field, descending the loss raises density at the target, not far from it
+    with torch.no_grad():
+        f.density.fill_(0.0)
+    f.density.grad = None
+    render_grid(f, o, d, torch.zeros(1), torch.full((1,), 10.0), torch.ones(3),
+                depth_target=torch.tensor([3.0]), depth_sigma=0.1)["depth_loss"][0].backward()
+    g = f.density.grad.view(41, 41, 41)[:, 20, 20]
+    assert g[20] < 0 and g[20] < g[35]  # x = 0 (t = 3) wants more density; x = 0.75 (behind) less so

@@ -17,7 +17,7 @@ import numpy as np
 from pipeline.runner import StageContext, StageError
 
 NAME = "nerf"
-VERSION = 2
+VERSION = 3
 REQUIRES = ("rays",)
 SECTION = "nerf"
 
@@ -48,6 +48,25 @@ def load_model(nerf_dir, device="cpu"):
     return model.to(device).eval(), spec
 
 
+def training_depth_prior(path, cams_train: list):
+    """The rays stage's depth prior restricted to the training views, as (indices into the training
+    Views' rays, distances): a held-out view's depths never reach training."""
+    import torch
+
+    if not path.exists():
+        return None
+    with np.load(path) as f:
+        g, t = f["ray_index"], f["t"]
+    local, dist, start = [], [], 0
+    for c in cams_train:
+        n = c["width"] * c["height"]
+        m = (g >= c["offset"]) & (g < c["offset"] + n)
+        local.append(g[m] - c["offset"] + start)
+        dist.append(t[m])
+        start += n
+    return torch.from_numpy(np.concatenate(local)), torch.from_numpy(np.concatenate(dist).astype(np.float32))
+
+
 def run(ctx: StageContext) -> dict:
     import torch
 
@@ -65,6 +84,13 @@ def run(ctx: StageContext) -> dict:
     except TrainingError as e:
         raise StageError(str(e)) from None
     has_masks = bool(scene.get("has_masks"))
+    if cfg.model == "auto":
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, model="grid" if has_masks else "none")
+        why = ("object masks: the background is known" if has_masks else
+               "no object masks: the depth stage sweeps the photos instead (nerf.model=grid trains a field anyway)")
+        ctx.log(f"[nerf] nerf.model auto: {cfg.model} ({why})")
     if cfg.model == "none":
         # no field: the split is still written, so that later stages know which views are which
         (ctx.out_dir / "model.json").write_text(json.dumps({"kind": "none"}))
@@ -95,7 +121,10 @@ def run(ctx: StageContext) -> dict:
     aabb = np.asarray(scene["aabb_norm"], dtype=np.float64)
     checkpoint = ctx.resume_dir / "checkpoint.pt" if ctx.resume_dir is not None else None
     try:
+        prior = training_depth_prior(rays_dir / "depth_prior.npz", [by_name[n] for n in train_names]) \
+            if cfg.depth_weight > 0 else None
         trainer = Trainer(cfg, train, held, [by_name[n] for n in train_names], aabb, has_masks, device, ctx.log,
+                          depth_prior=prior,
                           masks_train=masks, checkpoint=checkpoint)
         fit = trainer.fit()
     except TrainingError as e:

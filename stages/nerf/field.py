@@ -21,7 +21,7 @@ class GridField(torch.nn.Module):
     kind = "grid"
 
     def __init__(self, aabb: torch.Tensor, res: tuple[int, int, int], sh_degree: int = 0,
-                 alpha_init: float = 1e-2, step_voxels: float = 0.5):
+                 alpha_init: float = 1e-2, step_voxels: float = 0.5, env_res: tuple[int, int] | None = None):
         super().__init__()
         self.register_buffer("aabb", aabb.clone().double().float())
         self.res = tuple(int(r) for r in res)
@@ -34,6 +34,12 @@ class GridField(torch.nn.Module):
         self.register_buffer("occupancy", torch.ones([r - 1 for r in self.res], dtype=torch.bool))
         self.touched: tuple[list, list] | None = None
         """While training: the corner indices read from (density, colour) this step."""
+        self.env_res = tuple(int(r) for r in env_res) if env_res else None
+        self.env = torch.nn.Parameter(torch.zeros(3, *self.env_res)) if self.env_res else None
+        """Without masks: the colour behind the box by ray direction (an equirectangular map), so that what
+        the photos show beyond the object (the far side of a camera ring, a wall) need not be explained
+        by density inside the box. Cameras on a ring look in different directions, so each one's
+        background lands on its own part of the map."""
 
     # ------------------------------------------------------------------ geometry of the grid
     @property
@@ -68,6 +74,15 @@ class GridField(torch.nn.Module):
         coef = trilinear(self.colour, self.res, self.to_grid(x), self.touched[1] if self.touched else None).view(len(x), 3, num_coeffs(self.sh_degree))
         basis = sh_basis(dirs, self.sh_degree)
         return torch.sigmoid((coef * basis[:, None, :]).sum(-1))
+
+    def background_rgb(self, dirs: torch.Tensor) -> torch.Tensor:
+        """(R,3) colour of the environment map in the (R,3) ray directions."""
+        d = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        lon = torch.atan2(d[:, 1], d[:, 0]) / math.pi  # -1..1
+        lat = torch.asin(d[:, 2].clamp(-1.0, 1.0)) / (0.5 * math.pi)  # -1..1
+        grid = torch.stack([lon, lat], -1).view(1, -1, 1, 2).to(self.env.dtype)
+        out = F.grid_sample(self.env[None], grid, mode="bilinear", padding_mode="border", align_corners=False)
+        return torch.sigmoid(out[0, :, :, 0].T)
 
     # ------------------------------------------------------------------ capacity changes
     @torch.no_grad()
@@ -119,12 +134,13 @@ class GridField(torch.nn.Module):
     # ------------------------------------------------------------------ serialisation
     def spec(self) -> dict:
         return {"kind": self.kind, "res": list(self.res), "sh_degree": self.sh_degree,
-                "aabb": self.aabb.tolist(), "alpha_init": self.alpha_init, "step_voxels": self.step_voxels}
+                "aabb": self.aabb.tolist(), "alpha_init": self.alpha_init, "step_voxels": self.step_voxels,
+                "env_res": list(self.env_res) if self.env_res else None}
 
     @classmethod
     def from_spec(cls, spec: dict) -> "GridField":
         return cls(torch.tensor(spec["aabb"]), tuple(spec["res"]), spec["sh_degree"], spec["alpha_init"],
-                   spec["step_voxels"])
+                   spec["step_voxels"], spec.get("env_res"))
 
 
 # ---------------------------------------------------------------------------------- marching
@@ -168,13 +184,19 @@ def march(field: GridField, rays_o: torch.Tensor, rays_d: torch.Tensor, near: to
 
 
 def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=None,
-                colour_weight_threshold: float = 1e-4, want_depth: bool = False, want_distortion: bool = False):
+                colour_weight_threshold: float = 1e-4, want_depth: bool = False, want_distortion: bool = False,
+                depth_target: torch.Tensor | None = None, depth_sigma: float = 1.0):
     """Volume-render a batch of rays through the grid field.
 
     Colour is evaluated only where the weight exceeds ``colour_weight_threshold`` (this is where
-    early ray termination happens: behind T < 1e-4 every weight is below it).
+    early ray termination happens: behind T < 1e-4 every weight is below it). A field with an
+    environment map takes the background from it, whatever ``background`` says. With ``depth_target``
+    (R,) ray distances, out["depth_loss"] (R,) is sum_i w_i (t_i - t*)^2 / sigma^2 + (1 - opacity)^2:
+    the weight pulled into one opaque layer at t* (DS-NeRF's aim, in a form without a log).
     """
     R = rays_o.shape[0]
+    if field.env is not None:
+        background = field.background_rgb(rays_d)
     ray_ids, ts, pos, K = march(field, rays_o, rays_d, near, far, jitter)
     pts = rays_o[ray_ids] + ts[:, None] * rays_d[ray_ids]
     sigma = field.sigma(pts) if len(pts) else torch.zeros(0, device=rays_o.device)
@@ -190,6 +212,11 @@ def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=
     opacity = render.accumulated_opacity(weights)
     rgb = rgb + (1.0 - opacity)[:, None] * background
     out = {"rgb": rgb, "opacity": opacity, "samples": len(ts), "colour_samples": int(live.sum())}
+    if depth_target is not None:
+        err = (ts - depth_target[ray_ids]) ** 2 / (depth_sigma ** 2)
+        spread = torch.zeros(R, device=rays_o.device, dtype=err.dtype).index_add(0, ray_ids,
+                                                                               weights.reshape(-1)[pos] * err)
+        out["depth_loss"] = spread + (1.0 - opacity) ** 2
     if want_distortion:
         t_mid = torch.zeros(R * K, device=rays_o.device, dtype=ts.dtype).index_put((pos,), ts).view(R, K)
         out["distortion"] = render.distortion_loss(weights, t_mid, delta)

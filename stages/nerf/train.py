@@ -331,7 +331,7 @@ def build_model(spec: dict):
 
 class Trainer:
     def __init__(self, cfg, train: Views, held: Views, cams_train: list, aabb: np.ndarray, has_masks: bool,
-                 device, log, masks_train=None, checkpoint: Path | None = None):
+                 device, log, masks_train=None, checkpoint: Path | None = None, depth_prior=None):
         self.cfg, self.train, self.held, self.device, self.log = cfg, train, held, device, log
         self.has_masks = has_masks
         self.checkpoint = checkpoint
@@ -341,6 +341,15 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
         self.bg_raw = torch.zeros(3, device=device, requires_grad=not has_masks)
+        if cfg.background not in ("auto", "constant", "envmap"):
+            raise TrainingError(f"nerf.background must be 'auto', 'constant' or 'envmap', not {cfg.background!r}")
+        use_env = cfg.model == "grid" and not has_masks and cfg.background in ("auto", "envmap")
+        env_res = tuple(cfg.env_resolution) if use_env else None
+        if use_env:
+            self.bg_raw.requires_grad_(False)
+        self.depth_prior = None
+        if depth_prior is not None and cfg.depth_weight > 0 and len(depth_prior[0]):
+            self.depth_prior = (depth_prior[0].to(device), depth_prior[1].to(device))
         aabb_t = torch.tensor(aabb, dtype=torch.float32, device=device)
         if cfg.model == "vanilla":
             self.model = VanillaNeRF(aabb_t, cfg.vanilla_coarse_samples, cfg.vanilla_fine_samples,
@@ -358,7 +367,13 @@ class Trainer:
             self.decide(f"grid resolution {res[0]}x{res[1]}x{res[2]} from {why['resolution_limited_by']} "
                         f"(pixel footprint {why['pixel_footprint']:.4f}, voxel {why['voxel_size_target']:.4f} "
                         f"normalised units); coarse-to-fine levels {[list(l) for l in self.levels]}")
-            self.model = GridField(aabb_t, self.levels[0], 0, cfg.alpha_init, cfg.step_voxels).to(device)
+            self.model = GridField(aabb_t, self.levels[0], 0, cfg.alpha_init, cfg.step_voxels, env_res).to(device)
+            if env_res:
+                self.decide(f"background: an environment map of {env_res[0]}x{env_res[1]} directions (no masks: the "
+                            "photos show more than the object)")
+            if self.depth_prior is not None:
+                self.decide(f"depth supervision: {len(self.depth_prior[0])} rays with a photo-consistent depth, weight "
+                            f"{cfg.depth_weight:g}, {cfg.depth_rays} a step")
             self.visibility = Visibility(cams_train, masks_train, device)
             self.refresh_seen()
         self.step = 0
@@ -455,8 +470,11 @@ class Trainer:
             from .grid import RowAdam
 
             self.opt = RowAdam([self.model.density, self.model.colour], [cfg.lr_density, cfg.lr_colour])
-            if self.bg_raw.requires_grad:
-                self.aux_opt = torch.optim.Adam([self.bg_raw], lr=1e-2)
+            aux = [{"params": [self.bg_raw], "lr": 1e-2}] if self.bg_raw.requires_grad else []
+            if self.model.env is not None:
+                aux.append({"params": [self.model.env], "lr": cfg.env_lr})
+            if aux:
+                self.aux_opt = torch.optim.Adam(aux)
         else:
             params = list(self.model.parameters()) + ([self.bg_raw] if self.bg_raw.requires_grad else [])
             self.opt = torch.optim.Adam(params, lr=cfg.vanilla_lr)
@@ -489,6 +507,14 @@ class Trainer:
         target = tr.rgb[idx]
         mse = torch.mean((out["rgb"] - target) ** 2)
         loss = mse
+        if grid and self.depth_prior is not None:
+            rays, t_star = self.depth_prior
+            pick = torch.randint(0, len(rays), (cfg.depth_rays,), generator=self.gen).to(self.device)
+            di, dt = rays[pick], t_star[pick]
+            dout = render_grid(self.model, tr.origins[di], tr.directions[di], tr.near_far[di, 0], tr.near_far[di, 1],
+                               self.background(), jitter=torch.rand(len(di), generator=self.gen).to(self.device),
+                               depth_target=dt, depth_sigma=cfg.depth_sigma_voxels * self.model.voxel_size)
+            loss = loss + cfg.depth_weight * dout["depth_loss"].mean() + torch.mean((dout["rgb"] - tr.rgb[di]) ** 2)
         if "rgb_coarse" in out:
             loss = loss + torch.mean((out["rgb_coarse"] - target) ** 2)
         if self.has_masks and cfg.opacity_weight > 0:
