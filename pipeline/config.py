@@ -29,9 +29,14 @@ class SfmConfig:
     """Photos of one camera (same size and EXIF make/model, or no EXIF) share one intrinsics model."""
     max_num_features: int = 8192
     """SIFT features kept per image."""
+    contrast_normalise: str = "auto"
+    """always | never | auto: features are detected on a contrast-normalised grey copy of each photo
+    (CLAHE) when the photos as they are give fewer than half of ``min_features_per_photo`` even at the
+    lowest peak threshold. A dark walnut on a ring of cameras: 61 keypoints plain, 2287 so. Not always:
+    CLAHE's tiles follow the image, not the surface, so the same patch is remapped differently in each
+    view (a flat textured plane: 9 of 12 photos registered plain, 2 of 12 on CLAHE copies)."""
     contrast_clip_limit: float = 2.0
-    """Features are detected on a contrast-normalised grey copy of each photo (CLAHE with this clip
-    limit; 0: the plain grey image). A dark walnut on a ring of cameras: 61 keypoints plain, 2287 so."""
+    """CLAHE's clip limit for the contrast-normalised copies."""
     min_features_per_photo: int = 2000
     """SIFT's peak threshold is halved while a few probe photos give fewer keypoints than this (median) ..."""
     max_threshold_halvings: int = 2
@@ -272,10 +277,12 @@ class DepthConfig:
     max_pixels_across_box: int = 320
     """Depth maps are made no finer than the object box's longest side / this at the box centre (the
     fusion voxel's default cap): a 1280x1024 photo of a small object is worked at the size fusion uses."""
-    consistency_min_views: int = 1
+    consistency_min_views: int = -1
     """A depth is fused only when this many other views confirm it (its point lands on a pixel of theirs
     whose own point comes back within ``consistency_reprojection_px`` and ``consistency_depth_px``): the
-    check that removes stray matches and floaters; 0 turns it off."""
+    check that removes stray matches and floaters; 0 turns it off. -1: 1 for the plane sweep's depths,
+    0 for a field's, which one field already makes consistent (on the sample the check cost the field's
+    depths completeness: Chamfer 0.50 -> 0.93 % of the diagonal)."""
     consistency_reprojection_px: float = 1.0
     consistency_depth_px: float = 2.0
     """Depth agreement, in pixel footprints (depth / focal length) of the view."""

@@ -28,14 +28,14 @@ import numpy as np
 
 from pipeline.runner import StageContext, StageError
 
-from .features import _camera_groups, _extraction_options, _prior_params, choose_peak_threshold, write_feature_images
+from .features import _camera_groups, _extraction_options, _prior_params, choose_feature_images
 from .ingest import (IMAGE_EXTENSIONS, MAX_PIXELS, alpha_is_valid_region, content_hash, ingest, ingest_photo,  # noqa: F401
                      key_extra, list_photos)
 from .known_poses import _known_pose_model
 from .mapping import _map, _match, _refine_principal_point, scene_geometry
 
 NAME = "sfm"
-VERSION = 4
+VERSION = 5
 REQUIRES: tuple = ()
 SECTION = "sfm"
 
@@ -59,12 +59,12 @@ def run(ctx: StageContext) -> dict:
     if n_valid_region:
         notes.append(f"the alpha channel of {n_valid_region} photos is opaque along the image border: taken as the "
                      "region of valid pixels (as undistortion writes it), not as an object mask")
-    # features are found on contrast-normalised copies (deleted after extraction), at a peak threshold
-    # low enough for this photo set; every later stage reads the photos themselves
+    # features are found at a peak threshold low enough for this photo set, on contrast-normalised copies
+    # (deleted after extraction) where the photos are too dark or flat; every later stage reads the photos
     t = time.perf_counter()
-    feature_dir = ctx.out_dir / "_feature_images"
-    write_feature_images(image_dir, [k["name"] for k in kept], feature_dir, cfg.contrast_clip_limit)
-    peak_threshold, threshold_info = choose_peak_threshold(feature_dir, [k["name"] for k in kept], cfg)
+    names = [k["name"] for k in kept]
+    feature_dir, peak_threshold, threshold_info = choose_feature_images(image_dir, names, ctx.out_dir / "_feature_images",
+                                                                        cfg)
     timings["feature_images"] = time.perf_counter() - t
     pose_verification = None
     if ctx.run.poses:
@@ -128,16 +128,17 @@ def run(ctx: StageContext) -> dict:
         (sparse_dir / "0").mkdir(parents=True)
         rec.write(str(sparse_dir / "0"))
         pose_source = "sfm"
-    shutil.rmtree(feature_dir, ignore_errors=True)
+    shutil.rmtree(ctx.out_dir / "_feature_images", ignore_errors=True)
     db = pycolmap.Database.open(str(db_path))
     keypoints = {im.name: db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()}
     db.close()
     counts = list(keypoints.values()) or [0]
     features_per_photo = {"median": float(np.median(counts)), "min": int(np.min(counts)),
                           "min_photo": min(keypoints, key=keypoints.get) if keypoints else None,
-                          "contrast_clip_limit": cfg.contrast_clip_limit, **threshold_info}
+                          **threshold_info}
     ctx.log(f"[sfm] features per photo: median {features_per_photo['median']:.0f}, min {features_per_photo['min']} "
-            f"(SIFT peak threshold {peak_threshold:.5f}, on contrast-normalised copies)")
+            f"(SIFT peak threshold {peak_threshold:.5f}"
+                + (", on contrast-normalised copies)" if threshold_info["contrast_normalised"] else ")"))
     registered = {rec.image(i).name for i in rec.reg_image_ids()}
     unregistered = [k["source"] for k in kept if k["name"] not in registered]
     n_reg = len(registered)

@@ -1,4 +1,4 @@
-"""Camera groups and SIFT feature extraction on contrast-normalised copies of the photos."""
+"""Camera groups, and where and how SIFT finds features: the peak threshold, contrast-normalised copies."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -75,7 +75,7 @@ def write_feature_images(image_dir: Path, names: list[str], out_dir: Path, clip_
         (out_dir / n).write_bytes(buf.tobytes())
 
 
-def choose_peak_threshold(feature_dir: Path, names: list[str], cfg, probes: int = 3) -> tuple[float, dict]:
+def choose_peak_threshold(image_dir: Path, names: list[str], cfg, probes: int = 3) -> tuple[float, dict]:
     """SIFT's peak threshold for this photo set: COLMAP's default, halved (at most ``max_threshold_halvings``
     times) while the median keypoint count of a few evenly spread photos stays below
     ``min_features_per_photo``."""
@@ -84,7 +84,7 @@ def choose_peak_threshold(feature_dir: Path, names: list[str], cfg, probes: int 
 
     threshold = float(pycolmap.SiftExtractionOptions().peak_threshold)
     pick = [names[i] for i in sorted(set(np.linspace(0, len(names) - 1, min(probes, len(names))).round().astype(int)))]
-    images = [np.ascontiguousarray(cv2.imread(str(feature_dir / n), cv2.IMREAD_GRAYSCALE)) for n in pick]
+    images = [np.ascontiguousarray(cv2.imread(str(image_dir / n), cv2.IMREAD_GRAYSCALE)) for n in pick]
     tried = {}
     for _ in range(cfg.max_threshold_halvings + 1):
         extractor = pycolmap.FeatureExtractor.create(_extraction_options(cfg, threshold), pycolmap.Device.cpu)
@@ -94,3 +94,23 @@ def choose_peak_threshold(feature_dir: Path, names: list[str], cfg, probes: int 
             break
         threshold /= 2.0
     return threshold, {"peak_threshold": threshold, "probe_median_keypoints": tried, "probe_photos": pick}
+
+
+def choose_feature_images(image_dir: Path, names: list[str], copy_dir: Path, cfg) -> tuple[Path, float, dict]:
+    """Grey copies of the photos for SIFT, written to ``copy_dir`` (contrast-normalised by
+    ``contrast_normalise``), and the peak threshold to read them at."""
+    if cfg.contrast_normalise not in ("auto", "always", "never"):
+        raise StageError(f"sfm.contrast_normalise must be auto, always or never, not {cfg.contrast_normalise!r}")
+    plain = None
+    if cfg.contrast_normalise != "always":
+        # grey copies by our conversion even when plain: which grey image SIFT sees decides marginal sets
+        # (the flat plane: 9 of 12 photos registered from these copies, 2 from COLMAP's own conversion)
+        write_feature_images(image_dir, names, copy_dir, 0.0)
+        threshold, info = choose_peak_threshold(copy_dir, names, cfg)
+        plain = info["probe_median_keypoints"][f"{threshold:.5f}"]  # at the threshold it settled on
+        if cfg.contrast_normalise == "never" or plain >= cfg.min_features_per_photo / 2:
+            return copy_dir, threshold, {**info, "contrast_normalised": False}
+    write_feature_images(image_dir, names, copy_dir, cfg.contrast_clip_limit)
+    threshold, info = choose_peak_threshold(copy_dir, names, cfg)
+    return copy_dir, threshold, {**info, "contrast_normalised": True, "contrast_clip_limit": cfg.contrast_clip_limit,
+                                 "plain_median_keypoints": plain}
