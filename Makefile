@@ -9,7 +9,7 @@ OUT    ?=
 PRESET ?= balanced
 POSES  ?=
 
-.PHONY: reconstruct test test-all venv clean-runs bench bench-quick bench-peer
+.PHONY: reconstruct test test-all venv clean-runs bench bench-quick bench-peer bench-suite
 
 $(STAMP): requirements.txt scripts/system-deps.sh
 	bash scripts/system-deps.sh
@@ -43,6 +43,10 @@ bench-peer: bench/.venv-ns/.installed
 
 bench: $(STAMP) bench-peer
 	$(PY) -m bench.run --list standard --fresh
+
+# The Robovision suite's rows of the standard list alone (kept beside the other scenes' rows).
+bench-suite: $(STAMP)
+	$(PY) -m bench.run --list standard --only robovision-suite
 
 bench-quick: $(STAMP)
 	$(PY) -m bench.run --list quick --fresh

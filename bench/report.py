@@ -140,6 +140,77 @@ def _short_error(text: str) -> str:
     return last.replace("|", "/")[:300]
 
 
+SUITE_METHOD_ORDER = ["ours", "sgbm", "nerf", "nerf-ds", "fixed"]
+
+
+def _median(xs):
+    xs = sorted(x for x in xs if x is not None)
+    if not xs:
+        return None
+    n = len(xs)
+    return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
+
+
+def suite_tables(res: dict) -> list[str]:
+    """The Robovision suite: one row per capture and method, then each method's median and worst."""
+    from bench.run import SUITE_METHODS, SUITE_SCENES
+
+    runs = [r for r in res.get("runs", []) if r.get("list") == res.get("list") and r["scene"] in SUITE_SCENES]
+    if not runs:
+        return []
+    L = ["## robovision suite", "",
+         "Eight real objects on one calibrated 12-camera ring (photos 1280x1024, no masks), each with its PMVS "
+         "reference cloud; judged by the median over the eight. Methods: " + "; ".join(
+             f"`{m}`: {' '.join(SUITE_METHODS[m]) or 'the defaults'}" for m in SUITE_METHODS if m != "fixed")
+         + "; `fixed`: the nerf row with a fixed 192³ grid; `sgbm`: OpenCV semi-global matching on rectified "
+         "neighbour pairs, fused the same way. Without masks `ours` trains no field (`nerf.model=auto`): it is "
+         "the `mvs` row, the plane sweep from the object box. Chamfer is % of the reference's diagonal over the "
+         "mesh surface some camera sees (the reference cloud has only what PMVS saw); `all` counts every part of "
+         "the mesh. `to mesh` is nerf + depth + fuse + mesh seconds. Gap = training-view PSNR − held-out PSNR.", ""]
+    methods = [m for m in SUITE_METHOD_ORDER if any(r["method"] == m for r in runs)]
+    for m in methods:
+        rows = {r["scene"]: r for r in runs if r["method"] == m}
+        L += [f"### {m}", "",
+              "| capture | to mesh s | Chamfer % | Chamfer % (all) | F@1% | held-out PSNR dB | gap dB | watertight | "
+              "units | box from |",
+              "|---|---:|---:|---:|---:|---:|---:|---|---|---|"]
+        ok = []
+        for scene in SUITE_SCENES:
+            r = rows.get(scene)
+            if r is None:
+                L.append(f"| {scene[3:]} | not run |" + " |" * 8)
+                continue
+            if r.get("status") != "ok":
+                L.append(f"| {scene[3:]} | failed: {_short_error(r.get('error', ''))} |" + " |" * 8)
+                continue
+            ok.append(r)
+            gap = (r["psnr_train_db"] - r["psnr_heldout_db"]) if r.get("psnr_train_db") is not None and \
+                r.get("psnr_heldout_db") is not None else None
+            L.append("| " + " | ".join([
+                scene[3:], _f(r.get("seconds_to_mesh_after_rays"), "{:.0f}"),
+                _f(_pct(r.get("chamfer_rel_diagonal"))), _f(_pct(r.get("chamfer_rel_diagonal_all"))),
+                _f(r.get("fscore"), "{:.3f}"), _f(r.get("psnr_heldout_db")), _f(gap),
+                {True: "yes", False: "no"}.get(r.get("watertight"), "–"), r.get("units") or "–",
+                r.get("box_source") or "–"]) + " |")
+        if ok:
+            ch = [r.get("chamfer_rel_diagonal") for r in ok]
+            worst = max((c for c in ch if c is not None), default=None)
+            L.append("| **median** | " + " | ".join([
+                _f(_median([r.get("seconds_to_mesh_after_rays") for r in ok]), "{:.0f}"),
+                _f(_pct(_median(ch))), _f(_pct(_median([r.get("chamfer_rel_diagonal_all") for r in ok]))),
+                _f(_median([r.get("fscore") for r in ok]), "{:.3f}"),
+                _f(_median([r.get("psnr_heldout_db") for r in ok])), "", f"{sum(bool(r.get('watertight')) for r in ok)}"
+                f"/{len(ok)}", "", ""]) + " |")
+            L.append(f"| **worst** | {_f(max((r.get('seconds_to_mesh_after_rays') or 0) for r in ok), '{:.0f}')} | "
+                     f"{_f(_pct(worst))} |" + " |" * 7)
+        L += [_measured_when(list(rows.values())), ""]
+    return L
+
+
+def _pct(x):
+    return None if x is None else 100 * x
+
+
 def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
     import os
 
@@ -176,7 +247,10 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
 
     order = list(SCENES)
     scenes.sort(key=lambda n: order.index(n) if n in order else len(order))
+    L += suite_tables(res)
     for scene in scenes:
+        if scene.startswith("rv-"):
+            continue  # in the suite's tables
         rows = _rows(res, scene)
         L += [f"## {scene}", "", SCENES[scene].description if scene in SCENES else "", ""]
         L += ["| method | budget s | sfm s | rays s | nerf s | depth s | fuse s | mesh s | to mesh s | peak MB | "

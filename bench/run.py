@@ -81,6 +81,32 @@ SCENES = {
                         "Robovision MVS object, 12 photos 1280x1024 (used at 320x256), calibrated cameras, "
                         "PMVS reference cloud (metres)"),
 }
+ROBOVISION_SUITE = ["robovision_mvs_2016_10_24__17_43_02", "robovision_mvs_2016_10_24__17_44_51",
+                    "robovision_mvs_2016_10_24__18_25_52", "robovision_mvs_2016_10_24__18_26_46",
+                    "robovision_mvs_2016_10_24__18_27_23", "robovision_mvs_2016_10_25__12_11_32",
+                    "robovision_mvs_2016_10_25__12_12_50", "robovision_mvs_2016_10_25__12_57_06"]
+"""Eight real objects (five walnuts, three textured objects) on one calibrated 12-camera ring: one suite,
+judged by its median, never a capture at a time."""
+for _folder in ROBOVISION_SUITE:
+    SCENES["rv-" + _folder.split("mvs_")[1]] = Scene(
+        "rv-" + _folder.split("mvs_")[1], "robovision", _folder, [],
+        "Robovision MVS capture, 12 photos 1280x1024 at full size, calibrated cameras, PMVS reference cloud (m)")
+SUITE_SCENES = [n for n in SCENES if n.startswith("rv-")]
+
+NERF_ON_SUITE = ["nerf.model=grid", "depth.source=nerf", "rays.downscale=4", "nerf.max_resolution=128"]
+"""The field on the suite, as an ablation: the photos at 320x256 (at full size one step takes ~2 s on
+2 cores), its depths fused the same way as the plane sweep's."""
+SUITE_METHODS = {
+    "ours": [],
+    "nerf": NERF_ON_SUITE,
+    "nerf-ds": NERF_ON_SUITE + ["nerf.depth_weight=0.1"],
+    "fixed": NERF_ON_SUITE + FIXED_CAPACITY,
+}
+"""Rows of the suite table. Without masks `ours` trains no field (nerf.model=auto → none): it is the
+`mvs` row the issue asks for, the plane sweep over the object box fused like every other depth; the nerf
+rows put the field back (with an environment map behind the box; nerf-ds: with the sparse and
+photo-consistent points as depth supervision;
+fixed: the field at a fixed 192³)."""
 
 
 def J(scene, method, budget, preset="balanced"):
@@ -104,6 +130,11 @@ LISTS = {
         J("fountain", "nerfacto", 60), J("robovision", "nerfacto", 60),
     ],
 }
+SUITE_JOBS = ([J(s, "ours", 0) for s in SUITE_SCENES] + [J(s, "sgbm", 0) for s in SUITE_SCENES]
+                       + [J(s, "nerf", 60) for s in SUITE_SCENES] + [J(s, "nerf-ds", 60) for s in SUITE_SCENES]
+                       + [J(s, "fixed", 60) for s in SUITE_SCENES])
+"""Cheapest rows first, so a cut-short run still fills the suite's main columns."""
+LISTS["standard"] = LISTS["standard"] + SUITE_JOBS
 LISTS["full"] = LISTS["standard"] + [
     J(s, m, b, p) for s in ("synthetic", "fountain", "temple", "robovision") for m in ("ours", "fixed")
     for b in (15, 30, 60, 120, 300) for p in ("fast", "balanced", "quality")]
@@ -197,6 +228,10 @@ def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
         "seconds_to_mesh_after_rays": round(sum(stage_s.get(k) or 0 for k in ("nerf", "depth", "fuse", "mesh")), 2),
         "peak_rss_mb": max([s.get("peak_rss_mb") or 0 for s in report.get("stages", {}).values()] or [0]),
         "psnr_heldout_db": nerf.get("holdout_psnr_db"), "ssim_heldout": nerf.get("holdout_ssim"),
+        "psnr_train_db": nerf.get("train_psnr_db"), "nerf_model": nerf.get("model"),
+        "depth_source": report.get("depth", {}).get("source"),
+        "box_source": report.get("rays", {}).get("box_source"),
+        "mesh_unseen_fraction": err.get("mesh_unseen_fraction"), "chamfer_rel_diagonal_all": err.get("chamfer_rel_diagonal_all"),
         "nerf_steps": nerf.get("steps"), "nerf_params": nerf.get("params"), "nerf_param_mb": nerf.get("param_mb"),
         "nerf_train_seconds": nerf.get("train_seconds"), "nerf_stopped_by": nerf.get("stopped_by"),
         "samples_per_ray": nerf.get("samples_per_ray"),
@@ -227,15 +262,31 @@ def _config(scene: Scene, job: dict, extra: list[str]):
     return load_config(job["preset"], overrides=sets), sets
 
 
+def _share_sfm(scene_dir: Path, ws: Path) -> None:
+    """A new workspace starts from another method's sfm folder of the same scene: the same photos, poses
+    and sfm config make the same cache key, so the runner takes it as cached (a different key recomputes)."""
+    if (ws / "sfm").exists() or not scene_dir.is_dir():
+        return
+    for other in sorted(scene_dir.iterdir()):
+        if other != ws and (other / "sfm" / "manifest.json").exists():
+            ws.mkdir(parents=True, exist_ok=True)
+            shutil.copytree(other / "sfm", ws / "sfm")
+            return
+
+
 def run_pipeline_job(scene: Scene, prep: dict, job: dict) -> dict:
     from pipeline.runner import RunInputs, reconstruct
 
     method = job["method"]
-    extra = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY,
-             "vanilla": ["nerf.model=vanilla", "nerf.eval_max_views=1",
-                         "nerf.train_probe_views=0"]}[method]
+    if scene.name in SUITE_SCENES:
+        extra = SUITE_METHODS[method]
+    else:
+        extra = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY,
+                 "vanilla": ["nerf.model=vanilla", "nerf.eval_max_views=1",
+                             "nerf.train_probe_views=0"]}[method]
     cfg, sets = _config(scene, job, extra)
     ws = WORK / scene.name / f"{method}-{job['preset']}"
+    _share_sfm(WORK / scene.name, ws)
     posed = method != "ours-sfm"
     run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"] if posed else None,
                     truth=prep["poses"], truth_mesh=prep["truth_mesh"])
@@ -266,6 +317,7 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
 
     cfg, sets = _config(scene, job, [])
     ws = WORK / scene.name / "sgbm"
+    _share_sfm(WORK / scene.name, ws)
     run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"],
                     truth=prep["poses"], truth_mesh=prep["truth_mesh"])
     report = reconstruct(run, ws, cfg, until="rays", log=lambda s: None)
@@ -415,7 +467,7 @@ def save_results(res: dict, path: Path = RESULTS) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--list", default="standard", choices=sorted(LISTS))
-    ap.add_argument("--only", nargs="*", help="run only these scenes")
+    ap.add_argument("--only", nargs="*", help="run only these scenes (robovision-suite: its eight captures)")
     ap.add_argument("--fresh", action="store_true", help="drop earlier results and workspaces first")
     ap.add_argument("--report-only", action="store_true", help="rewrite BENCHMARKS.md from results.json")
     ap.add_argument("--job", help=argparse.SUPPRESS)  # internal: run one job (JSON) and print its row
@@ -429,7 +481,8 @@ def main(argv=None) -> int:
     if args.report_only:
         write_benchmarks(load_results(results_path), page)
         return 0
-    jobs = [j for j in LISTS[args.list] if not args.only or j["scene"] in args.only]
+    only = [n for o in (args.only or []) for n in (SUITE_SCENES if o == "robovision-suite" else [o])]
+    jobs = [j for j in LISTS[args.list] if not only or j["scene"] in only]
     if args.fresh:
         # only this list's results and its scenes' workspaces: the other list's figures stay
         for name in sorted({j["scene"] for j in jobs}):
