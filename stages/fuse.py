@@ -72,7 +72,15 @@ def fuse_depth_maps(views, voxel_size: float, truncation_voxels: float = 4.0, we
         w2c = o3c.Tensor(np.linalg.inv(np.asarray(v["c2w"], np.float64)), o3c.float64)
         depth_max = float(v.get("depth_max", z.max() * 1.01 + 1e-6))
         depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(z)[..., None]))
-        coords = vbg.compute_unique_block_coordinates(depth_img, K, w2c, 1.0, depth_max, truncation_voxels)
+        try:
+            coords = vbg.compute_unique_block_coordinates(depth_img, K, w2c, 1.0, depth_max, truncation_voxels)
+        except RuntimeError as e:  # open3d refuses a view whose depths all lie beyond depth_max
+            if "No block is touched" not in str(e):
+                raise
+            skipped.append(v.get("name", "?"))
+            if log:
+                log(f"[fuse] warning: view {v.get('name', '?')} has no depth within {depth_max:.3g}; skipped")
+            continue
         if with_colour:
             rgb = np.ascontiguousarray(np.asarray(v["rgb"], np.float32) / 255.0)
             vbg.integrate(coords, depth_img, o3d.t.geometry.Image(o3c.Tensor(rgb)), K, K, w2c, 1.0, depth_max,

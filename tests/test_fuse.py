@@ -98,9 +98,12 @@ def test_invalid_depths_are_never_fused_and_empty_views_are_skipped():
         dirty.append(dict(v, z_depth=z))
     dirty.append({"name": "empty", "z_depth": np.full((H, W), np.nan), "K": K, "c2w": _ring()[0], "depth_max": 4.0,
                   "rgb": np.zeros((H, W, 3), np.uint8)})
+    # every depth beyond the view's depth_max: open3d touches no block and refuses the view
+    dirty.append({"name": "beyond", "z_depth": np.full((H, W), 9.0), "K": K, "c2w": _ring()[0], "depth_max": 4.0,
+                  "rgb": np.zeros((H, W, 3), np.uint8)})
     logs = []
     verts, tris, _, info = fuse_depth_maps(dirty, voxel, 4.0, 1.0, 16, box, logs.append)
-    assert info["views_skipped"] == ["empty"] and any("empty has no valid depth" in s for s in logs)
+    assert info["views_skipped"] == ["empty", "beyond"] and any("empty has no valid depth" in s for s in logs)
     assert len(tris) == len(ref_t)
     np.testing.assert_allclose(np.sort(verts, 0), np.sort(ref, 0), atol=1e-6)
 
