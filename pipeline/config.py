@@ -186,9 +186,12 @@ class NerfConfig:
     """Total-variation weight on the density grid (random vertex subset per step)."""
     tv_colour: float = 0.0
     tv_vertices: int = 65536
-    background: str = "auto"
-    """What is behind the box: 'constant' (one learnt colour), 'envmap' (a colour per ray direction,
-    ``env_resolution``), or 'auto' (envmap without masks; with masks the background is known)."""
+    background: str = "constant"
+    """What is behind the box: 'constant' (one learnt colour) or 'envmap' (a colour per ray direction,
+    ``env_resolution``; without masks only). Not the envmap by default: on a ring of cameras looking in,
+    every training pixel has a direction of its own, so the map learns the photos and the field stays
+    empty (a walnut, 10 training views at 320x256: held-out 7.9 dB with the map, 9.1 dB with an 8x16
+    map, 23.5 dB with a constant background, whose training views are at 24.2 dB). 'auto' is 'constant'."""
     env_resolution: list[int] = field(default_factory=lambda: [64, 128])
     """Latitude x longitude texels of the environment map (64 x 128: 2.8 degrees a texel)."""
     env_lr: float = 0.05

@@ -107,9 +107,16 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     if cfg.smooth_steps > 0:
         ms.apply_coord_taubin_smoothing(stepsmoothnum=int(cfg.smooth_steps))
     if cfg.max_faces and ms.current_mesh().face_number() > cfg.max_faces:
+        # preservetopology: without it a collapse can pinch two sheets into one edge (a walnut's Poisson
+        # surface came out of decimation with non-manifold edges and no longer watertight)
         ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(cfg.max_faces), preservenormal=True,
-                                                    optimalplacement=True, autoclean=True)
+                                                    preservetopology=True, optimalplacement=True, autoclean=True)
         steps["decimated_to"] = ms.current_mesh().face_number()
+        if ms.get_topological_measures()["non_two_manifold_edges"] > 0:
+            ms.meshing_repair_non_manifold_edges()
+            ms.meshing_repair_non_manifold_vertices()
+            if cfg.max_hole_edges > 0:
+                ms.meshing_close_holes(maxholesize=int(cfg.max_hole_edges), newfaceselected=False, selfintersection=False)
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
     m = ms.current_mesh()

@@ -343,7 +343,7 @@ class Trainer:
         self.bg_raw = torch.zeros(3, device=device, requires_grad=not has_masks)
         if cfg.background not in ("auto", "constant", "envmap"):
             raise TrainingError(f"nerf.background must be 'auto', 'constant' or 'envmap', not {cfg.background!r}")
-        use_env = cfg.model == "grid" and not has_masks and cfg.background in ("auto", "envmap")
+        use_env = cfg.model == "grid" and not has_masks and cfg.background == "envmap"
         env_res = tuple(cfg.env_resolution) if use_env else None
         if use_env:
             self.bg_raw.requires_grad_(False)
