@@ -163,7 +163,7 @@ def suite_tables(res: dict) -> list[str]:
          "reference cloud; judged by the median over the eight. Methods: " + "; ".join(
              f"`{m}`: {' '.join(SUITE_METHODS[m]) or 'the defaults'}" for m in SUITE_METHODS if m != "fixed")
          + "; `fixed`: the nerf row with a fixed 192³ grid; `sgbm`: OpenCV semi-global matching on rectified "
-         "neighbour pairs, fused the same way. Without masks `ours` trains no field (`nerf.model=auto`): it is "
+         "neighbour pairs at 320x256, fused the same way. Without masks `ours` trains no field (`nerf.model=auto`): it is "
          "the `mvs` row, the plane sweep from the object box. Chamfer is % of the reference's diagonal over the "
          "mesh surface some camera sees (the reference cloud has only what PMVS saw); `all` counts every part of "
          "the mesh. `to mesh` is nerf + depth + fuse + mesh seconds. Gap = training-view PSNR − held-out PSNR.", ""]

@@ -104,8 +104,7 @@ SUITE_METHODS = {
 }
 """Rows of the suite table. Without masks `ours` trains no field (nerf.model=auto → none): it is the
 `mvs` row the issue asks for, the plane sweep over the object box fused like every other depth; the nerf
-rows put the field back (with an environment map behind the box; nerf-ds: with the sparse and
-photo-consistent points as depth supervision;
+rows put the field back (nerf-ds: with the sparse and photo-consistent points as depth supervision;
 fixed: the field at a fixed 192³)."""
 
 
@@ -315,7 +314,8 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
 
     from bench.classical import stereo_depth_maps
 
-    cfg, sets = _config(scene, job, [])
+    # on the suite at the field's 320x256: at 1280x1024 its fixed disparity range found no depth (every view empty)
+    cfg, sets = _config(scene, job, ["rays.downscale=4"] if scene.name in SUITE_SCENES else [])
     ws = WORK / scene.name / "sgbm"
     _share_sfm(WORK / scene.name, ws)
     run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"],
