@@ -359,12 +359,13 @@ def run(ctx: StageContext) -> dict:
 
     # depths no other view confirms are dropped (the forward-backward check of COLMAP's fusion)
     n_consistent = 0
-    if cfg.consistency_min_views > 0 and len(names) > 1:
+    min_views = cfg.consistency_min_views if cfg.consistency_min_views >= 0 else (0 if model is not None else 1)
+    if min_views > 0 and len(names) > 1:
         Ks = [np.asarray(w["K"], np.float64) for w in work]
         c2ws = [np.asarray(by_name[n]["c2w"], np.float64) for n in names]
         f_mean = float(np.mean([np.sqrt(k[0, 0] * k[1, 1]) for k in Ks]))
         confirmed = [stereo.consistent_views(depths, Ks, c2ws, i, cfg.consistency_reprojection_px,
-                                             cfg.consistency_depth_px / f_mean) >= cfg.consistency_min_views
+                                             cfg.consistency_depth_px / f_mean) >= min_views
                      for i in range(len(names))]
         for i, name in enumerate(names):
             lost = (depths[i] > 0) & ~confirmed[i]
@@ -409,6 +410,7 @@ def run(ctx: StageContext) -> dict:
         ctx.log(f"[depth] photometric refinement: {100 * report['refined_fraction']:.1f} % of the depths moved to "
                 f"where the photos agree, {100 * report['rejected_fraction']:.1f} % dropped as disagreeing "
                 f"({refine_s:.1f} s)")
-    if cfg.consistency_min_views > 0:
-        ctx.log(f"[depth] {n_consistent} depths dropped: fewer than {cfg.consistency_min_views} other views confirm them")
+    report["consistency_min_views"] = min_views
+    if min_views > 0:
+        ctx.log(f"[depth] {n_consistent} depths dropped: fewer than {min_views} other views confirm them")
     return report
