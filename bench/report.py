@@ -163,7 +163,8 @@ def suite_tables(res: dict) -> list[str]:
          "reference cloud; judged by the median over the eight. Methods: " + "; ".join(
              f"`{m}`: {' '.join(SUITE_METHODS[m]) or 'the defaults'}" for m in SUITE_METHODS if m != "fixed")
          + "; `fixed`: the nerf row with a fixed 192³ grid; `sgbm`: OpenCV semi-global matching on rectified "
-         "neighbour pairs at 320x256, fused the same way. Without masks `ours` trains no field (`nerf.model=auto`): it is "
+         "neighbour pairs at 320x256, fused the same way (it finds no depth on this ring: neighbouring cameras "
+         "are 30° apart, so at the object's distance the disparities exceed the image width). Without masks `ours` trains no field (`nerf.model=auto`): it is "
          "the `mvs` row, the plane sweep from the object box. Chamfer is % of the reference's diagonal over the "
          "mesh surface some camera sees (the reference cloud has only what PMVS saw); `all` counts every part of "
          "the mesh. `to mesh` is nerf + depth + fuse + mesh seconds. Gap = training-view PSNR − held-out PSNR.", ""]
@@ -181,7 +182,7 @@ def suite_tables(res: dict) -> list[str]:
                 L.append(f"| {scene[3:]} | not run |" + " |" * 8)
                 continue
             if r.get("status") != "ok":
-                L.append(f"| {scene[3:]} | failed: {_short_error(r.get('error', ''))} |" + " |" * 8)
+                L.append(f"| {scene[3:]} | failed: {_short_error(r.get('error', ''))[:110]} |" + " |" * 8)
                 continue
             ok.append(r)
             gap = (r["psnr_train_db"] - r["psnr_heldout_db"]) if r.get("psnr_train_db") is not None and \

@@ -314,7 +314,7 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
 
     from bench.classical import stereo_depth_maps
 
-    # on the suite at the field's 320x256: at 1280x1024 its fixed disparity range found no depth (every view empty)
+    # on the suite at the field's 320x256 (its rows fail at any size: see the suite's note)
     cfg, sets = _config(scene, job, ["rays.downscale=4"] if scene.name in SUITE_SCENES else [])
     ws = WORK / scene.name / "sgbm"
     _share_sfm(WORK / scene.name, ws)

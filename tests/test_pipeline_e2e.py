@@ -24,6 +24,9 @@ def test_sample_ends_with_a_watertight_metric_mesh_close_to_the_truth(posed_full
     # measured (tiny preset, 14 training views of 320x240): Chamfer 0.49-0.54 % of the diagonal, F-score 0.87-0.89 at 1 %
     # (before the photometric refinement and the closing onto the ground: 1.34 % and 0.76)
     assert err["chamfer_rel_diagonal"] < 0.008, err
+    # the cross-view consistency check is the plane sweep's: on the field's depths it cost completeness
+    # (Chamfer 0.50 -> 0.93 %)
+    assert report["depth"]["consistency_min_views"] == 0
     assert err["fscore"] > 0.8, err
     assert err["metric_scale_error_rel"] < 0.01
     # the through-hole stays one, closed onto the ground with the rest of the underside
