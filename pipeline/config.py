@@ -57,9 +57,11 @@ class SfmConfig:
     point and the rotation trade off). 'always' or 'never' force it."""
     pp_refine_min_fov_deg: float = 40.0
     """Narrowest horizontal field of view at which 'auto' refines the principal point."""
-    pp_max_shift: float = 0.03
+    pp_max_shift: float = 0.02
     """'auto' keeps a refined principal point only if it moved less than this fraction of the image's
-    longer side; farther, it is trading off against the poses and is put back."""
+    longer side; farther, it is trading off against the poses and is put back. Measured: fountain-P11
+    moves 1.1 %, Herz-Jesus 0.75 %; two 8-photo synthetic cameras with the truth at the centre move
+    2.9-3.4 % (then 1.1 deg rotation error against 0.13 deg fixed), so 2 % leaves margin on both sides."""
     min_num_matches: int = 15
     """Fewest verified matches for an image pair to count."""
     min_registered_fraction: float = 0.5
