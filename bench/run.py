@@ -257,7 +257,9 @@ def _config(scene: Scene, job: dict, extra: list[str]):
 
     sets = list(scene.overrides) + list(extra)
     if job["budget_s"]:
-        sets += [f"nerf.time_budget_s={job['budget_s']}", "nerf.max_steps=1000000"]
+        # quality at a given training time: every phase fitted into the budget (not the product's
+        # step schedule, whose result does not depend on the machine's speed)
+        sets += [f"nerf.time_budget_s={job['budget_s']}", "nerf.max_steps=1000000", "nerf.schedule=time"]
     return load_config(job["preset"], overrides=sets), sets
 
 

@@ -134,10 +134,16 @@ class NerfConfig:
     loses to the sweep by far (robovision suite, BENCHMARKS.md), so by default none is trained."""
     seed: int = 0
     """Random seed for ray batches and initialisation."""
-    time_budget_s: float = 120.0
-    """Training stops when this many seconds of training have passed (evaluation not counted)."""
-    max_steps: int = 4000
-    """Training stops after this many steps (whichever limit comes first)."""
+    max_steps: int = 2000
+    """Length of the schedule: learning-rate decay, coarse-to-fine and the colour checks run on
+    step / max_steps, and training ends here unless the held-out PSNR converged first."""
+    time_budget_s: float = 600.0
+    """A cap, not a schedule: training that reaches it stops, warns, and reports ``stopped_by: time
+    budget`` (the one outcome that depends on the machine's speed). Evaluation is not counted."""
+    schedule: str = "steps"
+    """'steps': the schedule runs on step / max_steps, so the same photos and config give the same field
+    on a quiet or a busy machine. 'time': on max(step / max_steps, seconds / time_budget_s), every phase
+    fitted into the budget: for benchmarks of quality at a given training time, not repeatable."""
     batch_rays: int = 4096
     """Rays per training step (grid model)."""
     holdout_every: int = 8

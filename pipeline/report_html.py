@@ -140,8 +140,8 @@ def write_report_html(workspace: Path) -> Path:
     # NeRF
     nerf = report.get("nerf")
     if nerf:
-        keys = ("model", "steps", "train_seconds", "stopped_by", "params", "param_mb", "samples_per_ray", "resolution",
-                "sh_degree", "holdout_psnr_db", "holdout_ssim", "train_psnr_db", "device")
+        keys = ("model", "steps", "max_steps", "train_seconds", "stopped_by", "converged", "stop_reason", "params",
+                "param_mb", "samples_per_ray", "resolution", "sh_degree", "holdout_psnr_db", "holdout_ssim", "train_psnr_db", "device")
         parts.append("<h2>Radiance field</h2>" + _table([(k, nerf.get(k)) for k in keys if k in nerf]))
         parts.append("<ul>" + "".join(f"<li>{html.escape(d)}</li>" for d in nerf.get("decisions", [])) + "</ul>")
         curve_path = ws / "nerf" / "curve.json"

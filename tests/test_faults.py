@@ -74,7 +74,15 @@ def test_crash_in_a_stage_keeps_the_finished_ones_and_the_rerun_matches(stage, p
     finished = ["sfm", "rays"] + LATER[:LATER.index(stage)]
     assert all(read_manifest(ws / s) is not None for s in finished)
     monkeypatch.setattr(mod, "run", real)
-    report = reconstruct(run, ws, _cfg(), log=lambda s: None)
+    # the rerun of training with a busy process beside it: the same photos and config give the same mesh
+    # on a loaded machine (the schedule runs on steps, never on seconds)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if stage == "nerf" else None
+    try:
+        report = reconstruct(run, ws, _cfg(), log=lambda s: None)
+    finally:
+        if busy is not None:
+            busy.kill()
+            busy.wait()
     assert [s for s, e in report["stages"].items() if e["cached"]] == finished
     _same_mesh(ws, posed_full_run[0])
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -136,6 +137,45 @@ def test_fixed_seed_gives_the_same_field_on_cpu(views):
     other = _trainer(views, _small_cfg(max_steps=25, seed=1))
     other.fit()
     assert not torch.equal(_params(other)["density"], runs[0]["density"])
+
+
+def test_a_slow_machine_gives_the_same_field(views, monkeypatch):
+    """The schedule runs on steps: a clock that runs 200x faster than the work (a loaded machine, as
+    seen by the trainer) changes nothing in the field, coarse-to-fine and learning-rate decay included."""
+    import stages.nerf.train as train_mod
+
+    cfg = _small_cfg(max_steps=30, coarse_to_fine_levels=2, upsample_at=[0.5], time_budget_s=1e6)
+    quiet = _trainer(views, cfg)
+    quiet.fit()
+    real = time.perf_counter
+    start = real()
+    monkeypatch.setattr(train_mod.time, "perf_counter", lambda: start + 200 * (real() - start))
+    busy = _trainer(views, cfg)
+    busy.fit()
+    assert busy.seconds > 50 * quiet.seconds and busy.stopped_by == quiet.stopped_by == "step cap"
+    for k, v in _params(quiet).items():
+        assert torch.equal(v, _params(busy)[k]), k
+
+
+def test_the_time_budget_only_caps_and_says_so(views):
+    logs = []
+    t = _trainer(views, _small_cfg(max_steps=10**6, time_budget_s=0.5), log=logs.append)
+    t.fit()
+    assert t.stopped_by == "time budget" and t.step < 10**6
+    assert any("WARNING" in line and "depends on how fast the machine" in line for line in logs), logs
+    # the schedule was the steps', not stretched to the budget: the learning rate barely decayed
+    assert t.progress() < 0.01
+
+
+def test_the_convergence_stop_ends_a_plateaued_run_and_reports_it(views):
+    """Learning rates of zero: the held-out PSNR cannot improve, so after the patience (3 checks of 5
+    steps past the first) the run ends at step 20 of 400, stopped_by 'converged'."""
+    cfg = _small_cfg(max_steps=400, eval_every=5, early_stop_patience=3, early_stop_after=0.0,
+                     lr_density=0.0, lr_colour=0.0)
+    t = _trainer(views, cfg)
+    t.fit()
+    assert t.stopped_by == "converged" and t.step == 20, (t.stopped_by, t.step)
+    assert "held-out PSNR stopped improving" in t.stop_reason
 
 
 def test_interrupted_training_resumes_to_the_uninterrupted_result(views, tmp_path):

@@ -143,19 +143,20 @@ WALNUT_F = 0.7
 def test_a_set_nothing_can_be_made_of_ends_with_a_clear_error(tmp_path, turntable):
     """Known cameras, photos of nothing (an even grey with sensor noise only): no view can judge any
     depth, so there is no surface; the run stops with a message that says so and what to check, never a
-    traceback."""
+    traceback. (Eight of the sixteen views, through the CLI as a user runs it.)"""
     photos = tmp_path / "photos"
     photos.mkdir()
     rng = np.random.default_rng(0)
-    for p in sorted((turntable / "images").iterdir()):
+    transforms = json.loads((turntable / "transforms.json").read_text())
+    transforms["frames"] = transforms["frames"][::2]
+    for frame in transforms["frames"]:
+        p = turntable / frame["file_path"]
         h, w = cv2.imread(str(p)).shape[:2]
         grey = np.clip(128 + rng.normal(0, 1.0, (h, w, 3)), 0, 255).astype(np.uint8)
         cv2.imwrite(str(photos / p.name), grey, [cv2.IMWRITE_JPEG_QUALITY, 95])
-    with pytest.raises(PipelineError) as e:
-        reconstruct(RunInputs(image_dir=photos, poses=turntable / "transforms.json"), tmp_path / "ws",
-                    load_config("tiny"), log=lambda s: None)
-    assert "no surface" in str(e.value) and "depth/preview" in str(e.value), str(e.value)
+    (tmp_path / "transforms.json").write_text(json.dumps(transforms))
     out = subprocess.run([sys.executable, "-m", "pipeline", "reconstruct", str(photos), "--out",
-                          str(tmp_path / "ws2"), "--preset", "tiny", "--poses", str(turntable / "transforms.json")],
+                          str(tmp_path / "ws"), "--preset", "tiny", "--poses", str(tmp_path / "transforms.json")],
                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert "no surface" in out.stderr and "depth/preview" in out.stderr, out.stderr[-800:]
     assert out.returncode != 0 and "Traceback" not in out.stderr and "error:" in out.stderr, out.stderr[-800:]

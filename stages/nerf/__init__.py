@@ -97,6 +97,8 @@ def run(ctx: StageContext) -> dict:
         (ctx.out_dir / "split.json").write_text(json.dumps({"train": train_names, "holdout": held_names}, indent=1))
         ctx.log("[nerf] nerf.model is 'none': no radiance field trained")
         return {"model": "none", "train_views": len(train_names), "holdout_views": len(held_names)}
+    if cfg.schedule not in ("steps", "time"):
+        raise StageError(f"nerf.schedule must be 'steps' or 'time', not {cfg.schedule!r}")
     if cfg.model not in ("grid", "vanilla"):
         raise StageError(f"nerf.model must be 'grid', 'vanilla' or 'none', not {cfg.model!r}")
     device = torch.device(ctx.device)
@@ -151,7 +153,8 @@ def run(ctx: StageContext) -> dict:
     params = model.params()
     figures = {
         "model": cfg.model, "steps": trainer.step, "train_seconds": round(trainer.seconds, 2),
-        "stopped_by": trainer.stopped_by, "params": int(params),
+        "stopped_by": trainer.stopped_by, "stop_reason": trainer.stop_reason,
+        "converged": trainer.stopped_by == "converged", "max_steps": cfg.max_steps, "params": int(params),
         "param_mb": round(params * 4 / 2**20, 2),
         "samples_per_ray": round(fit["samples_per_ray"], 1),
         "train_views": len(train_names), "holdout_views": len(held_names),

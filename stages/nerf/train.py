@@ -1,8 +1,9 @@
 """Training of the radiance field: data, capacity decisions, the loop, evaluation, checkpoints.
 
-Progress is max(step / max_steps, seconds / time_budget_s): every schedule (learning-rate decay,
-coarse-to-fine, colour capacity) runs on it, so a run cut short by its time budget still goes through
-every phase, and a run limited by steps is bit-for-bit repeatable on the CPU.
+Progress is step / max_steps: every schedule (learning-rate decay, coarse-to-fine, colour capacity,
+the convergence check) runs on steps, never on seconds, so the same rays and config give the same field
+on a quiet or a busy machine (bit-for-bit on the CPU). The time budget only caps: a run it cuts short
+says so (``stopped_by`` 'time budget', ``converged`` false) and is the one result that depends on speed.
 """
 from __future__ import annotations
 
@@ -383,6 +384,7 @@ class Trainer:
         self.lr_scale = 1.0
         self.best = (-math.inf, 0)
         self.stopped_by = None
+        self.stop_reason = None
         self.make_optimizer()
         val = torch.Generator().manual_seed(cfg.seed + 1)
         pool = held.valid_idx.cpu() if held.valid_idx is not None else None
@@ -489,7 +491,10 @@ class Trainer:
 
     # -------------------------------------------------------------- steps
     def progress(self) -> float:
-        return max(self.step / max(self.cfg.max_steps, 1), self.seconds / max(self.cfg.time_budget_s, 1e-9))
+        by_steps = self.step / max(self.cfg.max_steps, 1)
+        if self.cfg.schedule == "time":
+            return max(by_steps, self.seconds / max(self.cfg.time_budget_s, 1e-9))
+        return by_steps
 
     def train_step(self):
         cfg = self.cfg
@@ -626,8 +631,18 @@ class Trainer:
             while True:
                 stop.check()  # Ctrl-C / SIGTERM take effect here, between steps, so the checkpoint is whole
                 p = self.progress()
-                if p >= 1.0:
-                    self.stopped_by = "time budget" if self.seconds >= cfg.time_budget_s else "step cap"
+                if self.step >= cfg.max_steps:
+                    self.stopped_by, self.stop_reason = "step cap", f"reached nerf.max_steps = {cfg.max_steps}"
+                    break
+                if self.seconds >= cfg.time_budget_s:
+                    self.stopped_by = "time budget"
+                    if cfg.schedule == "time":
+                        self.stop_reason = f"the {cfg.time_budget_s:g} s schedule (nerf.schedule = time) ended"
+                    else:
+                        self.stop_reason = (f"nerf.time_budget_s = {cfg.time_budget_s:g} s ran out at step "
+                                            f"{self.step} of {cfg.max_steps} ({100 * p:.0f} % of the schedule)")
+                        self.log(f"[nerf] WARNING: {self.stop_reason}: this result depends on how fast the machine "
+                                 "was; raise nerf.time_budget_s or lower nerf.max_steps for a repeatable one")
                     break
                 t0 = time.perf_counter()
                 if isinstance(self.model, GridField):
@@ -655,8 +670,9 @@ class Trainer:
                             self.best = (hp, self.step)
                         elif (p >= cfg.early_stop_after and
                               self.step - self.best[1] >= cfg.early_stop_patience * cfg.eval_every):
-                            self.stopped_by = (f"held-out PSNR stopped improving (best {self.best[0]:.2f} dB at "
-                                               f"step {self.best[1]})")
+                            self.stopped_by = "converged"
+                            self.stop_reason = (f"held-out PSNR stopped improving (best {self.best[0]:.2f} dB at "
+                                                f"step {self.best[1]})")
                             break
                 if self.checkpoint is not None and time.perf_counter() - last_ckpt > cfg.checkpoint_every_s:
                     save_checkpoint(self.checkpoint, self.state())
@@ -671,7 +687,7 @@ class Trainer:
         finally:
             stop.restore()
             bar.close()
-        self.decide(f"stopped after {self.step} steps, {self.seconds:.1f} s: {self.stopped_by}")
+        self.decide(f"stopped after {self.step} steps, {self.seconds:.1f} s: {self.stop_reason}")
         return {"samples_per_ray": float(np.mean(samples[-200:])) if samples else 0.0}
 
 

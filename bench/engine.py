@@ -1,0 +1,119 @@
+"""The NeRF engine's throughput alone and beside a busy neighbour (issue 15): training steps/s and
+samples/s (forward + backward), and render-only rays/s, on the sample's rays at the balanced preset's
+grid, for each thread policy.
+
+    python -m bench.engine            # writes bench/engine.json; `python -m bench.run --report-only` adds
+                                      # its table to BENCHMARKS.md
+
+Each measurement runs in its own process (the OpenMP wait policy is read when torch loads), with or
+without one busy-loop process beside it; timings are only compared within one run of this script.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+WORK = ROOT / "bench" / "runs" / "engine"
+OUT = ROOT / "bench" / "engine.json"
+
+
+def prepare() -> Path:
+    """The sample's rays (24 views 400x300, masks, true poses), made once."""
+    from pipeline.config import load_config
+    from pipeline.runner import RunInputs, reconstruct
+    from pipeline.synth import SynthOptions, render_scene
+
+    data = WORK / "data"
+    if not (data / "transforms.json").exists():
+        render_scene("turntable", data, SynthOptions(), progress=False)
+    ws = WORK / "ws"
+    reconstruct(RunInputs(image_dir=data / "images", mask_dir=data / "masks", poses=data / "transforms.json"),
+                ws, load_config("balanced"), until="rays", log=lambda s: None)
+    return ws
+
+
+def measure(ws: Path, steps: int, threads: int) -> dict:
+    """In this process: `steps` training steps at the finest level, then one held-out view rendered."""
+    import dataclasses
+
+    import numpy as np
+    import torch
+
+    from pipeline.config import load_config
+    from stages.nerf.train import Trainer, holdout_split, load_views, render_views
+
+    torch.set_num_threads(threads)
+    cams = json.loads((ws / "rays" / "cameras.json").read_text())
+    scene = json.loads((ws / "rays" / "scene.json").read_text())
+    train_n, held_n = holdout_split([c["name"] for c in cams], 8)
+    by = {c["name"]: c for c in cams}
+    train = load_views(ws / "rays", cams, train_n, "cpu", True)
+    held = load_views(ws / "rays", cams, held_n, "cpu", True)
+    # one level, no growth or SH checks: every step costs the same, so steps/s is the engine's figure
+    cfg = dataclasses.replace(load_config("balanced").nerf, max_steps=10**9, time_budget_s=1e9,
+                              coarse_to_fine_levels=1, upsample_at=[], sh_check_at=[], eval_every=10**9)
+    t = Trainer(cfg, train, held, [by[n] for n in train_n], np.asarray(scene["aabb_norm"]), True,
+                torch.device("cpu"), lambda s: None)
+    for _ in range(20):  # warm-up: the occupancy grid carves out empty space
+        t.update_occupancy()
+        t.train_step()
+    samples, t0 = 0.0, time.perf_counter()
+    for i in range(steps):
+        if i % cfg.occupancy_every == 0:
+            t.update_occupancy()
+        r = t.train_step()
+        samples += r[1] * cfg.batch_rays
+    train_s = time.perf_counter() - t0
+    one = load_views(ws / "rays", cams, held_n[:1], "cpu", True)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        render_views(t.model.eval(), one, t.background(), chunk=cfg.render_chunk)
+    render_s = time.perf_counter() - t0
+    return {"steps_per_s": steps / train_s, "train_samples_per_s": samples / train_s,
+            "train_rays_per_s": steps * cfg.batch_rays / train_s, "render_rays_per_s": len(one) / render_s,
+            "resolution": list(t.model.res), "batch_rays": cfg.batch_rays}
+
+
+def _busy():
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--measure", nargs=2, help=argparse.SUPPRESS)  # internal: WS THREADS
+    args = ap.parse_args(argv)
+    if args.measure:
+        print(json.dumps(measure(Path(args.measure[0]), args.steps, int(args.measure[1]))))
+        return 0
+    ws = prepare()
+    rows = []
+    cases = [(wait, threads, load) for wait in ("ACTIVE", "PASSIVE") for threads in (2, 1) for load in (0, 1)]
+    for wait, threads, load in cases:
+        env = dict(os.environ, OMP_WAIT_POLICY=wait)
+        env.pop("PIPELINE_THREADS", None)
+        busy = _busy() if load else None
+        try:
+            out = subprocess.run([sys.executable, "-m", "bench.engine", "--steps", str(args.steps),
+                                  "--measure", str(ws), str(threads)], env=env, cwd=ROOT, capture_output=True,
+                                 text=True, check=True)
+        finally:
+            if busy is not None:
+                busy.kill()
+        row = dict(json.loads(out.stdout.strip().splitlines()[-1]), omp_wait_policy=wait, threads=threads,
+                   busy_neighbours=load)
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    OUT.write_text(json.dumps({"measured": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(),
+                               "steps": args.steps, "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
