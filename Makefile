@@ -17,6 +17,7 @@ $(STAMP): requirements.txt scripts/system-deps.sh
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.txt
 	$(PY) -c "import open3d, pymeshlab, pycolmap, cv2, torch; print('environment ready: torch', torch.__version__)"
+	$(PY) -m stages.nerf.kernels || echo "grid kernels not built: the pure-torch path runs instead (about half the speed)"
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -16,8 +16,10 @@ import numpy as np
 
 from pipeline.runner import StageContext, StageError
 
+from .kernels import status as kernels_status
+
 NAME = "nerf"
-VERSION = 3
+VERSION = 4
 REQUIRES = ("rays",)
 SECTION = "nerf"
 
@@ -118,6 +120,8 @@ def run(ctx: StageContext) -> dict:
         if any(m is None for m in masks):
             masks = None
     by_name = {c["name"]: c for c in cams}
+    if device.type == "cpu":
+        ctx.log(f"[nerf] grid kernels: {kernels_status()}")
     ctx.log(f"[nerf] {len(train_names)} training views ({len(train)} rays), {len(held_names)} held out, "
             f"loaded in {time.perf_counter() - t_load:.1f} s, device {device}")
     aabb = np.asarray(scene["aabb_norm"], dtype=np.float64)
@@ -165,6 +169,7 @@ def run(ctx: StageContext) -> dict:
         "holdout": rows, "eval_seconds": round(eval_seconds, 2),
         "decisions": trainer.decisions, "nonfinite_steps": trainer.events["nonfinite_steps"],
         "device": str(device),
+        "kernels": kernels_status() if device.type == "cpu" else "pure torch on " + device.type,
     }
     if isinstance(model, GridField):
         figures.update({"resolution": list(model.res), "sh_degree": model.sh_degree,

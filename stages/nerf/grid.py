@@ -28,19 +28,47 @@ def _corners(xyz: torch.Tensor, res: tuple[int, int, int]):
     return idx, w, frac, offs
 
 
+def _fused(*tensors):
+    """The compiled kernels, where they apply (CPU float32), else None."""
+    if not all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors):
+        return None
+    from .kernels import load
+
+    return load()
+
+
 class _Trilinear(torch.autograd.Function):
     @staticmethod
     def forward(ctx, grid, xyz, res, touched):
+        ctx.res = res
+        k = _fused(grid, xyz)
+        if k is not None:
+            xyz = xyz.detach().contiguous()
+            out, idx = k.trilinear_forward(grid.detach(), xyz, *res)
+            if touched is not None:
+                touched.append(idx)
+            ctx.fused = True
+            ctx.save_for_backward(grid, xyz)
+            return out
+        ctx.fused = False
         idx, w, frac, offs = _corners(xyz.detach(), res)
         if touched is not None:
             touched.append(idx)
         out = torch.einsum("mk,mkc->mc", w, grid[idx])
         ctx.save_for_backward(grid, idx, w, frac, offs)
-        ctx.res = res
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
+        if ctx.fused:
+            from .kernels import load
+
+            k = load()
+            grid, xyz = ctx.saved_tensors
+            g = grad_out.contiguous()
+            grad_grid = k.trilinear_backward_grid(g, xyz, *ctx.res) if ctx.needs_input_grad[0] else None
+            grad_xyz = k.trilinear_backward_xyz(grid.detach(), g, xyz, *ctx.res) if ctx.needs_input_grad[1] else None
+            return grad_grid, grad_xyz, None, None
         grid, idx, w, frac, offs = ctx.saved_tensors
         grad_grid = grad_xyz = None
         C = grid.shape[1]
@@ -90,6 +118,9 @@ class RowAdam:
 
     @torch.no_grad()
     def step(self, touched: list[list]) -> bool:
+        k = _fused(*self.params)
+        if k is not None and all(p.grad is None or p.grad.dtype == torch.float32 for p in self.params):
+            return self._step_fused(k, touched)
         rows_all, grads = [], []
         for p, tl in zip(self.params, touched):
             if p.grad is None or not tl:
@@ -116,6 +147,24 @@ class RowAdam:
             self.m[i][rows] = m
             self.v[i][rows] = v
             p[rows] -= self.lrs[i] * (m / c1) / ((v / c2).sqrt_() + self.eps)
+        return True
+
+    def _step_fused(self, k, touched: list[list]) -> bool:
+        marks = []
+        for p, tl in zip(self.params, touched):
+            if p.grad is None or not tl:
+                marks.append(None)
+                continue
+            mark, finite = k.touched_rows(p.grad, list(tl))
+            if not bool(finite):
+                return False
+            marks.append(mark)
+        self.t += 1
+        b1, b2 = self.betas
+        c1, c2 = 1 - b1 ** self.t, 1 - b2 ** self.t
+        for i, (p, mark) in enumerate(zip(self.params, marks)):
+            if mark is not None:
+                k.row_adam_update(p.data, p.grad, self.m[i], self.v[i], mark, self.lrs[i], b1, b2, c1, c2, self.eps)
         return True
 
     def state_dict(self) -> dict:

@@ -1,0 +1,70 @@
+"""Fused C++ kernels for the grid field (trilinear reads and their backward, the row-sparse Adam step),
+compiled once with g++ at install time (`make` runs ``python -m stages.nerf.kernels``) into the virtual
+environment, and loaded from there.
+
+The pure-torch code in ``stages/nerf/grid.py`` stays the reference: tests/test_kernels.py checks these
+against it, CUDA tensors always take it, and so does any machine where the build fails (the reason is
+logged once and put in the nerf report as ``kernels``). ``PIPELINE_KERNELS=torch`` forces it.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from pathlib import Path
+
+SOURCE = Path(__file__).with_name("grid_ops.cpp")
+_state: dict = {}
+
+
+def build_dir() -> Path:
+    return Path(sys.prefix) / "pipeline-kernels"
+
+
+def load(verbose: bool = False):
+    """The compiled module, or None (with the reason in ``status()``)."""
+    if "module" in _state:
+        return _state["module"]
+    _state["module"], _state["why"] = None, ""
+    if os.environ.get("PIPELINE_KERNELS", "").lower() == "torch":
+        _state["why"] = "PIPELINE_KERNELS=torch"
+        return None
+    try:
+        from torch.utils import cpp_extension
+
+        out = build_dir()
+        out.mkdir(parents=True, exist_ok=True)
+        _state["module"] = cpp_extension.load(
+            name="pipeline_grid_ops", sources=[str(SOURCE)], build_directory=str(out),
+            extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=verbose)
+        _state["why"] = f"compiled ({out})"
+    except Exception as e:  # no compiler, no headers, read-only prefix: the torch path still works
+        _state["why"] = f"not available ({type(e).__name__}: {str(e).strip().splitlines()[-1][:200] if str(e).strip() else ''})"
+    return _state["module"]
+
+
+@contextlib.contextmanager
+def pure_torch():
+    """Within: every grid op takes the pure-torch reference path (for comparing the two)."""
+    load()
+    saved = _state["module"]
+    _state["module"] = None
+    try:
+        yield
+    finally:
+        _state["module"] = saved
+
+
+def status() -> str:
+    load()
+    return ("fused C++ " if _state["module"] is not None else "pure torch: ") + _state["why"]
+
+
+def main() -> int:
+    mod = load(verbose="-v" in sys.argv)
+    print(f"grid kernels: {status()}")
+    return 0 if mod is not None else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,236 @@
+// Fused CPU kernels for the grid field: trilinear reads of a flat (N, C) vertex grid with their
+// backward, and the row-sparse Adam step. The pure-torch versions in stages/nerf/grid.py are the
+// reference these are tested against (tests/test_kernels.py); they are used where this does not build.
+//
+// Why fused: the torch path gathers (M, 8, C) corner values, multiplies, reduces, and in the backward
+// builds (M*8, C) contributions before one index_add_; here each sample reads its 8 corners once and
+// nothing of size M*8*C is ever materialised.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <cmath>
+#include <vector>
+
+namespace {
+
+struct Cell {
+  int64_t base;     // flat index of corner (0, 0, 0)
+  float f[3];       // fractions inside the cell
+};
+
+inline Cell locate(const float* x, int64_t rx, int64_t ry, int64_t rz) {
+  const int64_t r[3] = {rx, ry, rz};
+  const int64_t stride[3] = {ry * rz, rz, 1};
+  Cell c;
+  c.base = 0;
+  for (int d = 0; d < 3; ++d) {
+    const float hi = static_cast<float>(r[d] - 1);
+    float v = x[d];
+    v = v < 0.f ? 0.f : v;  // NaN stays NaN here and lands on corner 0 below, as in the torch path
+    v = v > hi ? hi : v;
+    float b = std::floor(v);
+    const float bmax = r[d] >= 2 ? static_cast<float>(r[d] - 2) : 0.f;
+    b = b > bmax ? bmax : b;
+    if (!(b >= 0.f)) b = 0.f;
+    c.f[d] = v - b;
+    c.base += static_cast<int64_t>(b) * stride[d];
+  }
+  return c;
+}
+
+// corner k = 4 i + 2 j + l at offset (i, j, l), as grid.py orders them
+inline void corner_weights(const Cell& c, float w[8]) {
+  for (int k = 0; k < 8; ++k) {
+    const int i = (k >> 2) & 1, j = (k >> 1) & 1, l = k & 1;
+    const float wx = i ? c.f[0] : 1.f - c.f[0];
+    const float wy = j ? c.f[1] : 1.f - c.f[1];
+    const float wz = l ? c.f[2] : 1.f - c.f[2];
+    w[k] = wx * wy * wz;
+  }
+}
+
+inline void corner_offsets(int64_t ry, int64_t rz, int64_t off[8]) {
+  for (int k = 0; k < 8; ++k) {
+    const int i = (k >> 2) & 1, j = (k >> 1) & 1, l = k & 1;
+    off[k] = i * ry * rz + j * rz + l;
+  }
+}
+
+void check(const torch::Tensor& grid, const torch::Tensor& xyz) {
+  TORCH_CHECK(grid.device().is_cpu() && xyz.device().is_cpu(), "grid_ops: CPU tensors only");
+  TORCH_CHECK(grid.scalar_type() == torch::kFloat32 && xyz.scalar_type() == torch::kFloat32,
+              "grid_ops: float32 only");
+  TORCH_CHECK(grid.dim() == 2 && xyz.dim() == 2 && xyz.size(1) == 3, "grid_ops: grid (N,C), xyz (M,3)");
+}
+
+}  // namespace
+
+// out (M, C) and the corner indices (M, 8) the read touched
+std::vector<torch::Tensor> trilinear_forward(torch::Tensor grid, torch::Tensor xyz, int64_t rx, int64_t ry,
+                                             int64_t rz) {
+  check(grid, xyz);
+  grid = grid.contiguous();
+  xyz = xyz.contiguous();
+  const int64_t M = xyz.size(0), C = grid.size(1);
+  TORCH_CHECK(grid.size(0) == rx * ry * rz, "grid_ops: grid rows do not match the resolution");
+  auto out = torch::empty({M, C}, grid.options());
+  auto idx = torch::empty({M, 8}, grid.options().dtype(torch::kInt64));
+  const float* g = grid.data_ptr<float>();
+  const float* x = xyz.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  int64_t* id = idx.data_ptr<int64_t>();
+  int64_t off[8];
+  corner_offsets(ry, rz, off);
+  at::parallel_for(0, M, 2048, [&](int64_t begin, int64_t end) {
+    float w[8];
+    for (int64_t m = begin; m < end; ++m) {
+      const Cell cell = locate(x + 3 * m, rx, ry, rz);
+      corner_weights(cell, w);
+      float* om = o + m * C;
+      for (int64_t c = 0; c < C; ++c) om[c] = 0.f;
+      for (int k = 0; k < 8; ++k) {
+        const int64_t row = cell.base + off[k];
+        id[m * 8 + k] = row;
+        const float* gr = g + row * C;
+        for (int64_t c = 0; c < C; ++c) om[c] += w[k] * gr[c];
+      }
+    }
+  });
+  return {out, idx};
+}
+
+// d loss / d grid (N, C) from d loss / d out (M, C). Serial: scattered writes from two threads would
+// need atomics, and one thread already streams the samples faster than the torch path's index_add_.
+torch::Tensor trilinear_backward_grid(torch::Tensor grad_out, torch::Tensor xyz, int64_t rx, int64_t ry,
+                                      int64_t rz) {
+  check(grad_out, xyz);
+  grad_out = grad_out.contiguous();
+  xyz = xyz.contiguous();
+  const int64_t M = xyz.size(0), C = grad_out.size(1);
+  auto grad = torch::zeros({rx * ry * rz, C}, grad_out.options());
+  const float* go = grad_out.data_ptr<float>();
+  const float* x = xyz.data_ptr<float>();
+  float* gg = grad.data_ptr<float>();
+  int64_t off[8];
+  corner_offsets(ry, rz, off);
+  float w[8];
+  for (int64_t m = 0; m < M; ++m) {
+    const Cell cell = locate(x + 3 * m, rx, ry, rz);
+    corner_weights(cell, w);
+    const float* gm = go + m * C;
+    for (int k = 0; k < 8; ++k) {
+      float* gr = gg + (cell.base + off[k]) * C;
+      for (int64_t c = 0; c < C; ++c) gr[c] += w[k] * gm[c];
+    }
+  }
+  return grad;
+}
+
+// d loss / d xyz (M, 3): the derivative of the trilinear weights, clamping ignored (as in grid.py)
+torch::Tensor trilinear_backward_xyz(torch::Tensor grid, torch::Tensor grad_out, torch::Tensor xyz, int64_t rx,
+                                     int64_t ry, int64_t rz) {
+  check(grid, xyz);
+  grid = grid.contiguous();
+  grad_out = grad_out.contiguous();
+  xyz = xyz.contiguous();
+  const int64_t M = xyz.size(0), C = grid.size(1);
+  auto gx = torch::empty({M, 3}, xyz.options());
+  const float* g = grid.data_ptr<float>();
+  const float* go = grad_out.data_ptr<float>();
+  const float* x = xyz.data_ptr<float>();
+  float* o = gx.data_ptr<float>();
+  int64_t off[8];
+  corner_offsets(ry, rz, off);
+  at::parallel_for(0, M, 2048, [&](int64_t begin, int64_t end) {
+    for (int64_t m = begin; m < end; ++m) {
+      const Cell cell = locate(x + 3 * m, rx, ry, rz);
+      float acc[3] = {0.f, 0.f, 0.f};
+      for (int k = 0; k < 8; ++k) {
+        const int b[3] = {(k >> 2) & 1, (k >> 1) & 1, k & 1};
+        const float* gr = g + (cell.base + off[k]) * C;
+        float val = 0.f;
+        for (int64_t c = 0; c < C; ++c) val += gr[c] * go[m * C + c];
+        for (int d = 0; d < 3; ++d) {
+          float dw = b[d] ? 1.f : -1.f;
+          for (int e = 0; e < 3; ++e) {
+            if (e == d) continue;
+            dw *= b[e] ? cell.f[e] : 1.f - cell.f[e];
+          }
+          acc[d] += dw * val;
+        }
+      }
+      for (int d = 0; d < 3; ++d) o[3 * m + d] = acc[d];
+    }
+  });
+  return gx;
+}
+
+// Rows read this step (a mask over N) and whether all their gradients are finite.
+std::vector<torch::Tensor> touched_rows(torch::Tensor grad, std::vector<torch::Tensor> indices) {
+  TORCH_CHECK(grad.device().is_cpu() && grad.scalar_type() == torch::kFloat32 && grad.dim() == 2,
+              "grid_ops: float32 (N,C) CPU gradient only");
+  grad = grad.contiguous();
+  const int64_t N = grad.size(0), C = grad.size(1);
+  auto mark = torch::zeros({N}, grad.options().dtype(torch::kBool));
+  bool* mk = mark.data_ptr<bool>();
+  for (auto& t : indices) {
+    auto ti = t.contiguous().to(torch::kInt64);
+    const int64_t* p = ti.data_ptr<int64_t>();
+    const int64_t n = ti.numel();
+    for (int64_t i = 0; i < n; ++i) {
+      TORCH_CHECK(p[i] >= 0 && p[i] < N, "grid_ops: a touched row is outside the grid");
+      mk[p[i]] = true;
+    }
+  }
+  const float* g = grad.data_ptr<float>();
+  bool finite = true;
+  for (int64_t r = 0; r < N && finite; ++r) {
+    if (!mk[r]) continue;
+    for (int64_t c = 0; c < C; ++c) {
+      if (!std::isfinite(g[r * C + c])) {
+        finite = false;
+        break;
+      }
+    }
+  }
+  return {mark, torch::tensor(finite)};
+}
+
+// Adam on the marked rows, in place; the same arithmetic, in the same order, as grid.RowAdam.
+void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, torch::Tensor v, torch::Tensor mark,
+                     double lr, double beta1, double beta2, double c1, double c2, double eps) {
+  TORCH_CHECK(param.is_contiguous() && m.is_contiguous() && v.is_contiguous(), "grid_ops: contiguous state");
+  grad = grad.contiguous();
+  const int64_t N = param.size(0), C = param.size(1);
+  float* p = param.data_ptr<float>();
+  const float* g = grad.data_ptr<float>();
+  float* mm = m.data_ptr<float>();
+  float* vv = v.data_ptr<float>();
+  const bool* mk = mark.data_ptr<bool>();
+  const float b1 = static_cast<float>(beta1), b2 = static_cast<float>(beta2);
+  const float a1 = static_cast<float>(1.0 - beta1), a2 = static_cast<float>(1.0 - beta2);
+  const float fc1 = static_cast<float>(c1), fc2 = static_cast<float>(c2);
+  const float flr = static_cast<float>(lr), feps = static_cast<float>(eps);
+  at::parallel_for(0, N, 4096, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      if (!mk[r]) continue;
+      for (int64_t c = 0; c < C; ++c) {
+        const int64_t i = r * C + c;
+        const float gi = g[i];
+        const float mi = mm[i] * b1 + a1 * gi;
+        const float vi = vv[i] * b2 + a2 * gi * gi;
+        mm[i] = mi;
+        vv[i] = vi;
+        p[i] -= flr * (mi / fc1) / (std::sqrt(vi / fc2) + feps);
+      }
+    }
+  });
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
+  mod.def("trilinear_forward", &trilinear_forward);
+  mod.def("trilinear_backward_grid", &trilinear_backward_grid);
+  mod.def("trilinear_backward_xyz", &trilinear_backward_xyz);
+  mod.def("touched_rows", &touched_rows);
+  mod.def("row_adam_update", &row_adam_update);
+}

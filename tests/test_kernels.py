@@ -1,0 +1,159 @@
+"""The fused C++ grid kernels against the pure-torch reference (stages/nerf/grid.py): forward values and
+gradients to 1e-5 on random inputs, points outside and on the faces of the grid, whole volume renders
+with the hard cases of test_render.py (huge and zero densities, rays that miss, far-from-origin boxes),
+and the row-sparse Adam step. Skips only where the kernels cannot be built, and says why."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from stages.nerf import kernels
+from stages.nerf.field import GridField, render_grid
+from stages.nerf.grid import RowAdam, trilinear
+
+pytestmark = pytest.mark.skipif(kernels.load() is None, reason=f"grid kernels: {kernels.status()}")
+
+
+def _both(fn):
+    """fn() with the fused kernels, then with the pure-torch path."""
+    fused = fn()
+    with kernels.pure_torch():
+        ref = fn()
+    return fused, ref
+
+
+def _close(a, b, tol=1e-5):
+    scale = max(1.0, float(b.abs().max())) if b.numel() else 1.0
+    assert a.shape == b.shape
+    assert torch.allclose(a, b, atol=tol * scale, rtol=tol), float((a - b).abs().max())
+
+
+@pytest.mark.parametrize("channels", [1, 3, 27])
+def test_trilinear_values_and_gradients_match_the_reference(channels):
+    g = torch.Generator().manual_seed(channels)
+    res = (7, 5, 9)
+    grid0 = torch.randn(math.prod(res), channels, generator=g)
+    # inside, outside on every side, exactly on vertices and on the far faces
+    xyz0 = torch.cat([torch.rand(3000, 3, generator=g) * torch.tensor([6.0, 4.0, 8.0]),
+                      torch.rand(500, 3, generator=g) * 20 - 7,
+                      torch.randint(0, 5, (200, 3), generator=g).float(),
+                      torch.tensor([[6.0, 4.0, 8.0], [0.0, 0.0, 0.0], [6.0, 0.0, 8.0]])])
+    upstream = torch.randn(len(xyz0), channels, generator=g)
+
+    def run():
+        grid = grid0.clone().requires_grad_(True)
+        xyz = xyz0.clone().requires_grad_(True)
+        touched = []
+        out = trilinear(grid, res, xyz, touched)
+        (out * upstream).sum().backward()
+        return out.detach(), grid.grad, xyz.grad, touched[0]
+
+    (o, gg, gx, idx), (o_ref, gg_ref, gx_ref, idx_ref) = _both(run)
+    _close(o, o_ref)
+    _close(gg, gg_ref)
+    _close(gx, gx_ref)
+    assert torch.equal(idx, idx_ref)
+
+
+def test_trilinear_gradcheck_through_the_kernels():
+    """The kernels are float32; their gradient still agrees with finite differences of themselves."""
+    res = (4, 4, 4)
+    grid = torch.randn(64, 2, requires_grad=True)
+    xyz = torch.rand(20, 3) * 3
+
+    def f(gr):
+        return trilinear(gr, res, xyz)
+
+    eps = 1e-2
+    out = f(grid)
+    (out.sum()).backward()
+    for row in (0, 21, 42, 63):
+        for c in range(2):
+            bumped = grid.detach().clone()
+            bumped[row, c] += eps
+            with torch.no_grad():
+                numeric = (f(bumped).sum() - out.sum()) / eps
+            assert float(grid.grad[row, c]) == pytest.approx(float(numeric), abs=2e-3)
+
+
+def _field(res=(24, 20, 16), offset=0.0, scale=1.0, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    aabb = torch.tensor([[-1.0, -0.8, -0.6], [1.0, 0.8, 0.6]]) * scale + offset
+    f = GridField(aabb, res, sh_degree=1)
+    with torch.no_grad():
+        f.density.copy_(torch.randn(f.density.shape, generator=g) * 3)
+        f.colour.copy_(torch.randn(f.colour.shape, generator=g))
+    return f
+
+
+def _rays(n, offset=0.0, scale=1.0, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    o = torch.randn(n, 3, generator=g) * 0.2 * scale + torch.tensor([0.0, 0.0, -3.0]) * scale + offset
+    target = (torch.rand(n, 3, generator=g) - 0.5) * 1.6 * scale + offset
+    d = target - o
+    d = d / d.norm(dim=-1, keepdim=True)
+    near, far = torch.full((n,), 0.1 * scale), torch.full((n,), 10.0 * scale)
+    return o, d, near, far
+
+
+@pytest.mark.parametrize("case", ["random", "huge", "zero", "miss", "far-from-origin"])
+def test_a_render_and_its_gradients_match_the_reference(case):
+    offset, scale = (1e4, 1.0) if case == "far-from-origin" else (0.0, 1.0)
+    field0 = _field(offset=offset, scale=scale)
+    with torch.no_grad():
+        if case == "huge":
+            field0.density.fill_(60.0)
+        elif case == "zero":
+            field0.density.fill_(-60.0)
+    o, d, near, far = _rays(512, offset=offset, scale=scale)
+    if case == "miss":
+        d = -d  # every ray points away from the box
+    bg = torch.tensor([0.2, 0.4, 0.6])
+
+    def run():
+        f = _field(offset=offset, scale=scale)
+        f.load_state_dict(field0.state_dict())
+        out = render_grid(f, o, d, near, far, bg, want_depth=True)
+        loss = (out["rgb"] ** 2).sum() + out["opacity"].sum()
+        loss.backward()
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in (f.density, f.colour)]
+        return out["rgb"].detach(), out["opacity"].detach(), out["depth_median"].detach(), grads
+
+    (rgb, op, dm, grads), (rgb_r, op_r, dm_r, grads_r) = _both(run)
+    assert torch.isfinite(rgb).all() and torch.isfinite(grads[0]).all()
+    _close(rgb, rgb_r)
+    _close(op, op_r)
+    _close(dm, dm_r, tol=1e-4 * (1e4 if case == "far-from-origin" else 1.0))
+    for a, b in zip(grads, grads_r):
+        _close(a, b, tol=1e-4)
+    if case == "miss":
+        assert torch.allclose(rgb, bg.expand_as(rgb)) and float(op.abs().max()) == 0.0
+
+
+def test_row_adam_matches_the_reference_and_refuses_a_non_finite_row():
+    def run(steps=5, poison=False):
+        a = torch.nn.Parameter(torch.randn(500, 1, generator=torch.Generator().manual_seed(0)))
+        b = torch.nn.Parameter(torch.randn(500, 9, generator=torch.Generator().manual_seed(1)))
+        opt = RowAdam([a, b], [0.1, 0.05])
+        ok = True
+        for step in range(steps):
+            rows = torch.randint(0, 500, (64, 8), generator=torch.Generator().manual_seed(step))
+            a.grad = torch.randn(500, 1, generator=torch.Generator().manual_seed(10 + step))
+            b.grad = torch.randn(500, 9, generator=torch.Generator().manual_seed(20 + step))
+            if poison and step == steps - 1:
+                b.grad[int(rows[3, 2])] = math.nan  # a touched row of the second grid
+            ok = opt.step([[rows], [rows[:32]]])
+        return a.detach().clone(), b.detach().clone(), opt.m[1].clone(), ok
+
+    (a, b, m, ok), (a_r, b_r, m_r, ok_r) = _both(run)
+    assert ok and ok_r
+    _close(a, a_r, 1e-6)
+    _close(b, b_r, 1e-6)
+    _close(m, m_r, 1e-6)
+    # a non-finite touched gradient: the step is refused and neither grid moves
+    (pa, pb, _, pok), (_, _, _, pok_r) = _both(lambda: run(poison=True))
+    four = run(steps=4)
+    assert not pok and not pok_r
+    assert torch.equal(pa, four[0]) and torch.equal(pb, four[1])
