@@ -157,3 +157,41 @@ def test_row_adam_matches_the_reference_and_refuses_a_non_finite_row():
     four = run(steps=4)
     assert not pok and not pok_r
     assert torch.equal(pa, four[0]) and torch.equal(pb, four[1])
+
+
+@pytest.mark.parametrize("tv", [0.0, 0.1])
+def test_training_steps_through_the_gradient_buffers_match_the_reference(tv):
+    """Three optimiser steps on a render loss (and a total-variation term, whose gradient arrives
+    densely beside the kernels' buffer): the same grids as the pure-torch path."""
+    from stages.nerf.grid import total_variation
+
+    field0 = _field(seed=4)
+    o, d, near, far = _rays(256, seed=5)
+    target = torch.rand(256, 3, generator=torch.Generator().manual_seed(6))
+    bg = torch.tensor([1.0, 1.0, 1.0])
+
+    def run():
+        f = _field(seed=4)
+        f.load_state_dict(field0.state_dict())
+        opt = RowAdam([f.density, f.colour], [0.1, 0.1])
+        for step in range(3):
+            touched = ([], [])
+            f.touched = touched
+            out = render_grid(f, o, d, near, far, bg)
+            loss = ((out["rgb"] - target) ** 2).mean()
+            if tv:
+                ids = torch.randint(0, f.density.shape[0], (500,), generator=torch.Generator().manual_seed(step))
+                loss = loss + tv * total_variation(f.density, f.res, ids)
+                strides = torch.tensor([f.res[1] * f.res[2], f.res[2], 1])
+                near_ids = (ids[:, None] + strides[None]).clamp(max=f.density.shape[0] - 1)
+                for lst in touched:
+                    lst.extend([ids, near_ids])
+            opt.zero_grad()
+            loss.backward()
+            f.touched = None
+            assert opt.step(list(touched))
+        return f.density.detach().clone(), f.colour.detach().clone()
+
+    (dens, col), (dens_r, col_r) = _both(run)
+    _close(dens, dens_r, 1e-4)
+    _close(col, col_r, 1e-4)

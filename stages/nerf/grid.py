@@ -48,6 +48,8 @@ class _Trilinear(torch.autograd.Function):
             if touched is not None:
                 touched.append(idx)
             ctx.fused = True
+            # a grid that a RowAdam optimises takes its gradient in the optimiser's persistent buffer
+            ctx.row_grad = getattr(grid, "row_grad", None)
             ctx.save_for_backward(grid, xyz)
             return out
         ctx.fused = False
@@ -66,7 +68,11 @@ class _Trilinear(torch.autograd.Function):
             k = load()
             grid, xyz = ctx.saved_tensors
             g = grad_out.contiguous()
-            grad_grid = k.trilinear_backward_grid(g, xyz, *ctx.res) if ctx.needs_input_grad[0] else None
+            grad_grid = None
+            if ctx.needs_input_grad[0] and ctx.row_grad is not None:
+                k.trilinear_backward_grid_into(ctx.row_grad, g, xyz, *ctx.res)
+            elif ctx.needs_input_grad[0]:
+                grad_grid = k.trilinear_backward_grid(g, xyz, *ctx.res)
             grad_xyz = k.trilinear_backward_xyz(grid.detach(), g, xyz, *ctx.res) if ctx.needs_input_grad[1] else None
             return grad_grid, grad_xyz, None, None
         grid, idx, w, frac, offs = ctx.saved_tensors
@@ -103,6 +109,11 @@ class RowAdam:
     vertices, not the whole grid. Rows are found from the corner indices the reads recorded.
 
     ``step`` returns False, and changes nothing, when a touched gradient is not finite.
+
+    With the compiled kernels, trilinear reads put their gradient in a buffer per grid (``p.row_grad``)
+    instead of a fresh dense (N, C) tensor each step, and the step clears the rows it used: a step
+    then costs what it touched, not N (the dense tensor's allocation and zeroing was the largest
+    single cost of a small batch). Other losses on the grid (total variation) still arrive in p.grad.
     """
 
     def __init__(self, params: list, lrs: list, betas=(0.9, 0.99), eps=1e-15):
@@ -111,6 +122,9 @@ class RowAdam:
         self.t = 0
         self.m = [torch.zeros_like(p) for p in self.params]
         self.v = [torch.zeros_like(p) for p in self.params]
+        if _fused(*self.params) is not None:
+            for p in self.params:
+                p.row_grad = torch.zeros_like(p, memory_format=torch.contiguous_format).detach()
 
     def zero_grad(self):
         for p in self.params:
@@ -119,7 +133,7 @@ class RowAdam:
     @torch.no_grad()
     def step(self, touched: list[list]) -> bool:
         k = _fused(*self.params)
-        if k is not None and all(p.grad is None or p.grad.dtype == torch.float32 for p in self.params):
+        if k is not None and all(getattr(p, "row_grad", None) is not None for p in self.params):
             return self._step_fused(k, touched)
         rows_all, grads = [], []
         for p, tl in zip(self.params, touched):
@@ -150,21 +164,25 @@ class RowAdam:
         return True
 
     def _step_fused(self, k, touched: list[list]) -> bool:
-        marks = []
+        marks, dense = [], []
         for p, tl in zip(self.params, touched):
-            if p.grad is None or not tl:
-                marks.append(None)
-                continue
-            mark, finite = k.touched_rows(p.grad, list(tl))
-            if not bool(finite):
-                return False
-            marks.append(mark)
+            dense.append(p.grad is not None)
+            if p.grad is not None:
+                p.row_grad += p.grad
+            marks.append(k.touched_rows(p.row_grad, list(tl)) if tl else None)
+        if not all(bool(m[1]) for m in marks if m is not None):
+            for p in self.params:
+                p.row_grad.zero_()
+            return False
         self.t += 1
         b1, b2 = self.betas
         c1, c2 = 1 - b1 ** self.t, 1 - b2 ** self.t
         for i, (p, mark) in enumerate(zip(self.params, marks)):
             if mark is not None:
-                k.row_adam_update(p.data, p.grad, self.m[i], self.v[i], mark, self.lrs[i], b1, b2, c1, c2, self.eps)
+                k.row_adam_update(p.data, p.row_grad, self.m[i], self.v[i], mark[0], self.lrs[i], b1, b2, c1, c2,
+                                  self.eps, True)
+            if dense[i] or mark is None:
+                p.row_grad.zero_()  # a dense gradient may have rows no read touched: none may carry over
         return True
 
     def state_dict(self) -> dict:

@@ -101,13 +101,14 @@ std::vector<torch::Tensor> trilinear_forward(torch::Tensor grid, torch::Tensor x
 
 // d loss / d grid (N, C) from d loss / d out (M, C). Serial: scattered writes from two threads would
 // need atomics, and one thread already streams the samples faster than the torch path's index_add_.
-torch::Tensor trilinear_backward_grid(torch::Tensor grad_out, torch::Tensor xyz, int64_t rx, int64_t ry,
-                                      int64_t rz) {
+void trilinear_backward_grid_into(torch::Tensor grad, torch::Tensor grad_out, torch::Tensor xyz, int64_t rx,
+                                  int64_t ry, int64_t rz) {
   check(grad_out, xyz);
+  TORCH_CHECK(grad.is_contiguous() && grad.size(0) == rx * ry * rz && grad.size(1) == grad_out.size(1),
+              "grid_ops: the gradient buffer does not match the grid");
   grad_out = grad_out.contiguous();
   xyz = xyz.contiguous();
   const int64_t M = xyz.size(0), C = grad_out.size(1);
-  auto grad = torch::zeros({rx * ry * rz, C}, grad_out.options());
   const float* go = grad_out.data_ptr<float>();
   const float* x = xyz.data_ptr<float>();
   float* gg = grad.data_ptr<float>();
@@ -123,6 +124,13 @@ torch::Tensor trilinear_backward_grid(torch::Tensor grad_out, torch::Tensor xyz,
       for (int64_t c = 0; c < C; ++c) gr[c] += w[k] * gm[c];
     }
   }
+}
+
+// The same into a fresh zero (N, C) tensor.
+torch::Tensor trilinear_backward_grid(torch::Tensor grad_out, torch::Tensor xyz, int64_t rx, int64_t ry,
+                                      int64_t rz) {
+  auto grad = torch::zeros({rx * ry * rz, grad_out.size(1)}, grad_out.options());
+  trilinear_backward_grid_into(grad, grad_out, xyz, rx, ry, rz);
   return grad;
 }
 
@@ -197,13 +205,15 @@ std::vector<torch::Tensor> touched_rows(torch::Tensor grad, std::vector<torch::T
 }
 
 // Adam on the marked rows, in place; the same arithmetic, in the same order, as grid.RowAdam.
+// With zero_grad_rows the gradient is a persistent buffer (see grid.RowAdam): its rows are cleared
+// once used, so that the next step's backward accumulates into zeros without touching all N rows.
 void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, torch::Tensor v, torch::Tensor mark,
-                     double lr, double beta1, double beta2, double c1, double c2, double eps) {
-  TORCH_CHECK(param.is_contiguous() && m.is_contiguous() && v.is_contiguous(), "grid_ops: contiguous state");
-  grad = grad.contiguous();
+                     double lr, double beta1, double beta2, double c1, double c2, double eps, bool zero_grad_rows) {
+  TORCH_CHECK(param.is_contiguous() && m.is_contiguous() && v.is_contiguous() && grad.is_contiguous(),
+              "grid_ops: contiguous state");
   const int64_t N = param.size(0), C = param.size(1);
   float* p = param.data_ptr<float>();
-  const float* g = grad.data_ptr<float>();
+  float* g = grad.data_ptr<float>();
   float* mm = m.data_ptr<float>();
   float* vv = v.data_ptr<float>();
   const bool* mk = mark.data_ptr<bool>();
@@ -222,6 +232,7 @@ void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, t
         mm[i] = mi;
         vv[i] = vi;
         p[i] -= flr * (mi / fc1) / (std::sqrt(vi / fc2) + feps);
+        if (zero_grad_rows) g[i] = 0.f;
       }
     }
   });
@@ -230,6 +241,7 @@ void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, t
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
   mod.def("trilinear_forward", &trilinear_forward);
   mod.def("trilinear_backward_grid", &trilinear_backward_grid);
+  mod.def("trilinear_backward_grid_into", &trilinear_backward_grid_into);
   mod.def("trilinear_backward_xyz", &trilinear_backward_xyz);
   mod.def("touched_rows", &touched_rows);
   mod.def("row_adam_update", &row_adam_update);
