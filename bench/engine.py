@@ -46,6 +46,7 @@ def measure(ws: Path, steps: int, threads: int) -> dict:
     import torch
 
     from pipeline.config import load_config
+    from stages.nerf.kernels import status as kernels_status
     from stages.nerf.train import Trainer, holdout_split, load_views, render_views
 
     torch.set_num_threads(threads)
@@ -77,7 +78,7 @@ def measure(ws: Path, steps: int, threads: int) -> dict:
     render_s = time.perf_counter() - t0
     return {"steps_per_s": steps / train_s, "train_samples_per_s": samples / train_s,
             "train_rays_per_s": steps * cfg.batch_rays / train_s, "render_rays_per_s": len(one) / render_s,
-            "resolution": list(t.model.res), "batch_rays": cfg.batch_rays}
+            "resolution": list(t.model.res), "batch_rays": cfg.batch_rays, "kernels_status": kernels_status()}
 
 
 def _busy():
@@ -94,10 +95,13 @@ def main(argv=None) -> int:
         return 0
     ws = prepare()
     rows = []
-    cases = [(wait, threads, load) for wait in ("ACTIVE", "PASSIVE") for threads in (2, 1) for load in (0, 1)]
-    for wait, threads, load in cases:
-        env = dict(os.environ, OMP_WAIT_POLICY=wait)
-        env.pop("PIPELINE_THREADS", None)
+    # before (the torch path, spinning threads), each change alone, and after; quiet and beside a busy process
+    cases = [(kern, wait, threads, load)
+             for kern, wait, threads in (("torch", "ACTIVE", 2), ("torch", "PASSIVE", 2), ("fused", "ACTIVE", 2),
+                                         ("fused", "PASSIVE", 2), ("fused", "PASSIVE", 1))
+             for load in (0, 1)]
+    for kern, wait, threads, load in cases:
+        env = dict(os.environ, OMP_WAIT_POLICY=wait, PIPELINE_KERNELS=kern)
         busy = _busy() if load else None
         try:
             out = subprocess.run([sys.executable, "-m", "bench.engine", "--steps", str(args.steps),
@@ -106,8 +110,8 @@ def main(argv=None) -> int:
         finally:
             if busy is not None:
                 busy.kill()
-        row = dict(json.loads(out.stdout.strip().splitlines()[-1]), omp_wait_policy=wait, threads=threads,
-                   busy_neighbours=load)
+        row = dict(json.loads(out.stdout.strip().splitlines()[-1]), kernels=kern, omp_wait_policy=wait,
+                   threads=threads, busy_neighbours=load)
         print(json.dumps(row), flush=True)
         rows.append(row)
     OUT.write_text(json.dumps({"measured": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(),

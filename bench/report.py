@@ -1,6 +1,8 @@
 """BENCHMARKS.md and the speed-against-error plots, written from bench/results.json only."""
 from __future__ import annotations
 
+import json
+
 import math
 from pathlib import Path
 
@@ -205,11 +207,68 @@ def suite_tables(res: dict) -> list[str]:
             L.append(f"| **worst** | {_f(max((r.get('seconds_to_mesh_after_rays') or 0) for r in ok), '{:.0f}')} | "
                      f"{_f(_pct(worst))} |" + " |" * 7)
         L += [_measured_when(list(rows.values())), ""]
-    return L
+    return L + ablation_table(res)
+
+
+def ablation_table(res: dict) -> list[str]:
+    """The regulariser ablation on the suite: per capture, the field alone and with each regulariser."""
+    from bench.run import ABLATION_SCENES, SUITE_METHODS
+
+    methods = [m for m in SUITE_METHODS if m.startswith("abl-")]
+    runs = {(r["scene"], r["method"]): r for r in res.get("runs", [])
+            if r.get("list") == res.get("list") and r["method"] in methods and r.get("status") == "ok"}
+    if not runs:
+        return []
+    L = ["### regulariser ablation", "",
+         "The `nerf` row's field (photos at 320x256, 60 s) alone and with each regulariser, side by side in one "
+         "run, on four of the eight captures: " + "; ".join(
+             f"`{m}`: {' '.join(SUITE_METHODS[m][len(SUITE_METHODS['abl-none']):]) or 'none'}" for m in methods)
+         + ". Chamfer % of the diagonal (mesh from the field's depths); held-out PSNR dB; gap = training − held-out.",
+         "", "| capture | " + " | ".join(f"{m[4:]} Chamfer % | {m[4:]} PSNR | {m[4:]} gap" for m in methods) + " |",
+         "|---|" + "---:|" * (3 * len(methods))]
+    cols = {m: [] for m in methods}
+    for scene in ABLATION_SCENES:
+        cells = []
+        for m in methods:
+            r = runs.get((scene, m))
+            gap = (r["psnr_train_db"] - r["psnr_heldout_db"]) if r and r.get("psnr_train_db") is not None \
+                and r.get("psnr_heldout_db") is not None else None
+            cells += [_f(_pct(r.get("chamfer_rel_diagonal"))) if r else "–",
+                      _f(r.get("psnr_heldout_db")) if r else "–", _f(gap)]
+            if r:
+                cols[m].append((r.get("chamfer_rel_diagonal"), r.get("psnr_heldout_db"), gap))
+        L.append(f"| {scene[3:]} | " + " | ".join(cells) + " |")
+    L.append("| **median** | " + " | ".join(
+        f"{_f(_pct(_median([c[0] for c in cols[m]])))} | {_f(_median([c[1] for c in cols[m]]))} | "
+        f"{_f(_median([c[2] for c in cols[m]]))}" for m in methods) + " |")
+    return L + [""]
 
 
 def _pct(x):
     return None if x is None else 100 * x
+
+
+def engine_table(path: Path | None = None) -> list[str]:
+    """The NeRF engine's throughput from bench/engine.json (`python -m bench.engine`), if measured."""
+    path = Path(path or ROOT / "bench" / "engine.json")
+    if not path.exists():
+        return []
+    e = json.loads(path.read_text())
+    rows = e.get("rows", [])
+    L = ["## NeRF engine throughput", "",
+         f"`python -m bench.engine` ({e.get('measured')}, {e.get('cpus')} CPUs): the sample's rays (24 views 400x300, "
+         f"masks), the balanced grid at its finest level, {e.get('steps')} training steps after 20 of warm-up, then one "
+         "held-out view rendered; every row in its own process, in one run of the script (this machine's speed drifts "
+         "by up to 1.7x within an hour: compare rows, not runs). `kernels`: torch = the pure-torch reference, fused "
+         "= the compiled C++ grid kernels. `busy` = one busy-loop process beside it.", "",
+         "| kernels | OpenMP wait | threads | busy | steps/s | train samples/s | train rays/s | render rays/s | "
+         "render / train rays |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        L.append(f"| {r.get('kernels', 'torch')} | {r['omp_wait_policy'].lower()} | {r['threads']} | "
+                 f"{r['busy_neighbours']} | {r['steps_per_s']:.2f} | {r['train_samples_per_s'] / 1e3:.0f} k | "
+                 f"{r['train_rays_per_s'] / 1e3:.1f} k | {r['render_rays_per_s'] / 1e3:.1f} k | "
+                 f"{r['render_rays_per_s'] / r['train_rays_per_s']:.1f}x |")
+    return L + [""]
 
 
 def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
@@ -249,6 +308,7 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
     order = list(SCENES)
     scenes.sort(key=lambda n: order.index(n) if n in order else len(order))
     L += suite_tables(res)
+    L += engine_table()
     for scene in scenes:
         if scene.startswith("rv-"):
             continue  # in the suite's tables

@@ -81,6 +81,9 @@ SCENES = {
                         "Robovision MVS object, 12 photos 1280x1024 (used at 320x256), calibrated cameras, "
                         "PMVS reference cloud (metres)"),
 }
+SCENES["chair"] = Scene("chair", "nerf_synthetic", "nerf_synthetic_chair_subset", [],
+                        "NeRF-synthetic chair: 25 training views 200x200 with true poses and alpha masks (composited "
+                        "on white), its 13 held-out views; PSNR only (field and held-out evaluation, no mesh)")
 ROBOVISION_SUITE = ["robovision_mvs_2016_10_24__17_43_02", "robovision_mvs_2016_10_24__17_44_51",
                     "robovision_mvs_2016_10_24__18_25_52", "robovision_mvs_2016_10_24__18_26_46",
                     "robovision_mvs_2016_10_24__18_27_23", "robovision_mvs_2016_10_25__12_11_32",
@@ -101,7 +104,15 @@ SUITE_METHODS = {
     "nerf": NERF_ON_SUITE,
     "nerf-ds": NERF_ON_SUITE + ["nerf.depth_weight=0.1"],
     "fixed": NERF_ON_SUITE + FIXED_CAPACITY,
+    # the regulariser ablation: the nerf row again, side by side in one run, then with each regulariser
+    "abl-none": NERF_ON_SUITE,
+    "abl-tv": NERF_ON_SUITE + ["nerf.tv_density=0.05"],
+    "abl-distortion": NERF_ON_SUITE + ["nerf.distortion_weight=0.1"],
 }
+ABLATION_SCENES = ["rv-2016_10_24__17_43_02", "rv-2016_10_24__18_26_46", "rv-2016_10_25__12_12_50",
+                   "rv-2016_10_25__12_57_06"]
+"""Four of the eight (two walnuts, the worst granule capture, one textured object): three field runs
+each cost ~3 min, so the ablation is judged on these four, side by side."""
 """Rows of the suite table. Without masks `ours` trains no field (nerf.model=auto → none): it is the
 `mvs` row the issue asks for, the plane sweep over the object box fused like every other depth; the nerf
 rows put the field back (nerf-ds: with the sparse and photo-consistent points as depth supervision;
@@ -118,6 +129,7 @@ LISTS = {
               J("synthetic-quick", "sgbm", 0)],
     "standard": [
         J("sample", "ours-sfm", 0),
+        J("chair", "ours", 30), J("chair", "ours", 120), J("chair", "ours", 0),
         J("synthetic", "ours", 15), J("synthetic", "ours", 30), J("synthetic", "ours", 60), J("synthetic", "ours", 120),
         J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
         J("synthetic", "fixed", 15), J("synthetic", "fixed", 60),
@@ -131,7 +143,8 @@ LISTS = {
 }
 SUITE_JOBS = ([J(s, "ours", 0) for s in SUITE_SCENES] + [J(s, "sgbm", 0) for s in SUITE_SCENES]
                        + [J(s, "nerf", 60) for s in SUITE_SCENES] + [J(s, "nerf-ds", 60) for s in SUITE_SCENES]
-                       + [J(s, "fixed", 60) for s in SUITE_SCENES])
+                       + [J(s, "fixed", 60) for s in SUITE_SCENES]
+                       + [J(s, m, 60) for s in ABLATION_SCENES for m in ("abl-none", "abl-tv", "abl-distortion")])
 """Cheapest rows first, so a cut-short run still fills the suite's main columns."""
 LISTS["standard"] = LISTS["standard"] + SUITE_JOBS
 LISTS["full"] = LISTS["standard"] + [
@@ -159,6 +172,8 @@ def prepare_scene(scene: Scene) -> dict:
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder} is absent (../shared/data not on this machine)")
     data.mkdir(parents=True, exist_ok=True)
+    if scene.kind == "nerf_synthetic":
+        return prepare_nerf_synthetic(folder, data)
     if scene.kind == "strecha":
         frames, image_dir, ref = load_strecha(folder), folder / "images", None
     elif scene.kind == "middlebury":
@@ -169,6 +184,42 @@ def prepare_scene(scene: Scene) -> dict:
     tj = data / "transforms.json"
     write_transforms_json(tj, frames, prefix="")
     return {"image_dir": image_dir, "mask_dir": None, "poses": tj, "truth_mesh": ref}
+
+
+def prepare_nerf_synthetic(folder: Path, data: Path) -> dict:
+    """Blender-format training and held-out frames -> photos composited on white (the usual evaluation),
+    masks from alpha, an OpenCV transforms.json and the held-out list, all under ``data``."""
+    import cv2
+
+    from pipeline.cameras import Frame, write_transforms_json
+
+    images, masks = data / "images", data / "masks"
+    images.mkdir(exist_ok=True)
+    masks.mkdir(exist_ok=True)
+    frames, held = [], []
+    for split in ("train", "test"):
+        meta = json.loads((folder / f"transforms_{split}.json").read_text())
+        for fr in meta["frames"]:
+            src = folder / (fr["file_path"].lstrip("./") + ".png")
+            name = f"{split}_{src.stem}.png"
+            rgba = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+            h, w = rgba.shape[:2]
+            if not (images / name).exists():
+                a = rgba[..., 3:4].astype(np.float64) / 255.0
+                rgb = rgba[..., :3].astype(np.float64) * a + 255.0 * (1.0 - a)
+                cv2.imwrite(str(images / name), np.clip(rgb + 0.5, 0, 255).astype(np.uint8))
+                cv2.imwrite(str(masks / name), np.where(rgba[..., 3] > 127, 255, 0).astype(np.uint8))
+            f = 0.5 * w / np.tan(0.5 * float(meta["camera_angle_x"]))
+            K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+            c2w = np.asarray(fr["transform_matrix"], dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])
+            frames.append(Frame(name=name, K=K, width=w, height=h, c2w=c2w))
+            if split == "test":
+                held.append(name)
+    tj = data / "transforms.json"
+    write_transforms_json(tj, frames, prefix="")
+    (data / "holdout.txt").write_text("\n".join(held) + "\n")
+    return {"image_dir": images, "mask_dir": masks, "poses": tj, "truth_mesh": None, "holdout": data / "holdout.txt",
+            "until": "nerf"}
 
 
 # ---------------------------------------------------------------------------------------- figures
@@ -290,8 +341,8 @@ def run_pipeline_job(scene: Scene, prep: dict, job: dict) -> dict:
     _share_sfm(WORK / scene.name, ws)
     posed = method != "ours-sfm"
     run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"] if posed else None,
-                    truth=prep["poses"], truth_mesh=prep["truth_mesh"])
-    until = "nerf" if method == "vanilla" else None  # see VANILLA_NOTE
+                    truth=prep["poses"], truth_mesh=prep["truth_mesh"], holdout=prep.get("holdout"))
+    until = "nerf" if method == "vanilla" else prep.get("until")  # see VANILLA_NOTE
     report = reconstruct(run, ws, cfg, until=until, log=lambda s: None)
     row = _summarise(report, ws, prep, job)
     row["overrides"] = sets

@@ -178,6 +178,39 @@ def test_the_convergence_stop_ends_a_plateaued_run_and_reports_it(views):
     assert "held-out PSNR stopped improving" in t.stop_reason
 
 
+def _held_weights_spread(t, n=2048):
+    """Mean distortion (weight spread along the ray) and mean density TV of a trained field."""
+    from stages.nerf.grid import total_variation
+    from stages.nerf.field import render_grid
+
+    h = t.held
+    idx = torch.arange(0, len(h), max(1, len(h) // n))[:n]
+    with torch.no_grad():
+        out = render_grid(t.model, h.origins[idx], h.directions[idx], h.near_far[idx, 0], h.near_far[idx, 1],
+                          t.background(), want_distortion=True)
+        ids = torch.arange(0, t.model.density.shape[0], 7)
+        tv = total_variation(t.model.density, t.model.res, ids)
+    return float(out["distortion"].mean()), float(tv)
+
+
+@pytest.mark.parametrize("key", ["tv_density", "distortion_weight"])
+def test_each_regulariser_does_what_it_is_for(views, key):
+    """nerf.tv_density makes the density grid smoother (lower total variation); nerf.distortion_weight
+    pulls each ray's weight together (lower distortion loss). Same seed and steps, with and without.
+    Measured (60 steps, 48³): TV 0.061 -> 0.0095 at 0.05 (held-out 20.0 -> 20.5 dB); distortion
+    0.028 -> 0.016 at 1.0 (held-out 20.0 -> 18.8 dB: tighter, not better, this early)."""
+    base = _small_cfg(max_steps=60)
+    plain = _trainer(views, base)
+    plain.fit()
+    reg = _trainer(views, dataclasses.replace(base, **{key: 0.05 if key == "tv_density" else 1.0}))
+    reg.fit()
+    (d0, tv0), (d1, tv1) = _held_weights_spread(plain), _held_weights_spread(reg)
+    if key == "tv_density":
+        assert tv1 < 0.7 * tv0, (tv0, tv1, d0, d1)
+    else:
+        assert d1 < 0.8 * d0, (d0, d1, tv0, tv1)
+
+
 def test_interrupted_training_resumes_to_the_uninterrupted_result(views, tmp_path):
     cfg = _small_cfg(max_steps=30)
     ref = _trainer(views, cfg)
