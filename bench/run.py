@@ -521,6 +521,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--list", default="standard", choices=sorted(LISTS))
     ap.add_argument("--only", nargs="*", help="run only these scenes (robovision-suite: its eight captures)")
+    ap.add_argument("--methods", nargs="*", help="run only these methods (e.g. abl-none abl-tv abl-distortion)")
     ap.add_argument("--fresh", action="store_true", help="drop earlier results and workspaces first")
     ap.add_argument("--report-only", action="store_true", help="rewrite BENCHMARKS.md from results.json")
     ap.add_argument("--job", help=argparse.SUPPRESS)  # internal: run one job (JSON) and print its row
@@ -535,7 +536,8 @@ def main(argv=None) -> int:
         write_benchmarks(load_results(results_path), page)
         return 0
     only = [n for o in (args.only or []) for n in (SUITE_SCENES if o == "robovision-suite" else [o])]
-    jobs = [j for j in LISTS[args.list] if not only or j["scene"] in only]
+    jobs = [j for j in LISTS[args.list] if (not only or j["scene"] in only)
+            and (not args.methods or j["method"] in args.methods)]
     if args.fresh:
         # only this list's results and its scenes' workspaces: the other list's figures stay
         for name in sorted({j["scene"] for j in jobs}):

@@ -191,7 +191,9 @@ class NerfConfig:
     lr_decay: float = 0.1
     """Learning rates fall by this factor over the schedule."""
     tv_density: float = 0.0
-    """Total-variation weight on the density grid (random vertex subset per step)."""
+    """Total-variation weight on the density grid (random vertex subset per step). Off by default: its
+    gradient reaches the grid densely through autograd, which made a chair step 8x slower (53 M values)
+    and, at equal steps, behind (held-out 26.0 dB at step 850 against 29.4-29.9 dB without); see BENCHMARKS.md."""
     tv_colour: float = 0.0
     tv_vertices: int = 65536
     background: str = "constant"

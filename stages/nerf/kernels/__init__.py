@@ -39,7 +39,8 @@ def load(verbose: bool = False):
             extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=verbose)
         _state["why"] = f"compiled ({out})"
     except Exception as e:  # no compiler, no headers, read-only prefix: the torch path still works
-        _state["why"] = f"not available ({type(e).__name__}: {str(e).strip().splitlines()[-1][:200] if str(e).strip() else ''})"
+        last = str(e).strip().splitlines()[-1][:200] if str(e).strip() else ""
+        _state["why"] = f"not available ({type(e).__name__}: {last})"
     return _state["module"]
 
 
