@@ -2,7 +2,7 @@
 import os
 
 # OpenMP threads that finish a parallel region sleep instead of spinning for the next one. With a busy
-# process beside a 2-thread run, a spinning thread takes the core its partner needs (bench/engine.py:
-# 2.2 steps/s spinning against 3.3 sleeping, 5.0 and 4.6 on a quiet machine). Read when torch loads,
-# so it is set here, before any stage imports torch; a user's own setting wins.
+# process beside a 2-thread run, a spinning thread takes the core its partner needs (bench/engine.json,
+# fused kernels: 2.92 steps/s spinning, 2.17 with libgomp's default, 5.21 sleeping; quiet 8.35 / 6.82 /
+# 6.60). Read when torch loads, so it is set here, before any stage imports torch; a user's setting wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -4,7 +4,7 @@ environment, and loaded from there.
 
 The pure-torch code in ``stages/nerf/grid.py`` stays the reference: tests/test_kernels.py checks these
 against it, CUDA tensors always take it, and so does any machine where the build fails (the reason is
-logged once and put in the nerf report as ``kernels``). ``PIPELINE_KERNELS=torch`` forces it.
+in the nerf stage's log and its report, ``kernels``). ``PIPELINE_KERNELS=torch`` forces it.
 """
 from __future__ import annotations
 
