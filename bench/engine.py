@@ -1,6 +1,6 @@
 """The NeRF engine's throughput alone and beside a busy neighbour (issue 15): training steps/s and
-samples/s (forward + backward), and render-only rays/s, on the sample's rays at the balanced preset's
-grid, for each thread policy.
+samples/s (forward + backward), render-only rays/s (colour, and the depth stage's render: both depths and
+the surface normal), on the sample's rays at the balanced preset's grid, for each thread policy.
 
     python -m bench.engine            # writes bench/engine.json; `python -m bench.run --report-only` adds
                                       # its table to BENCHMARKS.md
@@ -76,8 +76,16 @@ def measure(ws: Path, steps: int, threads: int) -> dict:
     with torch.no_grad():
         render_views(t.model.eval(), one, t.background(), chunk=cfg.render_chunk)
     render_s = time.perf_counter() - t0
+    # as the depth stage renders: both depths, and the density's normal where the ray meets the surface
+    from stages.depth import render_view
+
+    t0 = time.perf_counter()
+    render_view(t.model.eval(), one.origins, one.directions, one.near_far, t.background(), cfg.render_chunk,
+                normals=True)
+    depth_s = time.perf_counter() - t0
     return {"steps_per_s": steps / train_s, "train_samples_per_s": samples / train_s,
             "train_rays_per_s": steps * cfg.batch_rays / train_s, "render_rays_per_s": len(one) / render_s,
+            "depth_rays_per_s": len(one) / depth_s,
             "resolution": list(t.model.res), "batch_rays": cfg.batch_rays, "kernels_status": kernels_status()}
 
 

@@ -260,14 +260,24 @@ def engine_table(path: Path | None = None) -> list[str]:
          f"masks), the balanced grid at its finest level, {e.get('steps')} training steps after 20 of warm-up, then one "
          "held-out view rendered; every row in its own process, in one run of the script (this machine's speed drifts "
          "by up to 1.7x within an hour: compare rows, not runs). `kernels`: torch = the pure-torch reference, fused "
-         "= the compiled C++ grid kernels. `busy` = one busy-loop process beside it.", "",
+         "= the compiled C++ kernels (the whole march-and-composite render and its backward, trilinear reads, "
+         "row-sparse Adam). `busy` = one busy-loop process beside it. Depth-stage rays/s: the depth stage's own "
+         "render (colour, both depths, the surface normal).", "",
          "| kernels | OpenMP wait | threads | busy | steps/s | train samples/s | train rays/s | render rays/s | "
-         "render / train rays |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+         "depth-stage rays/s | depth / train rays |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
+        depth = r.get("depth_rays_per_s")
         L.append(f"| {r.get('kernels', 'torch')} | {r['omp_wait_policy'].lower()} | {r['threads']} | "
                  f"{r['busy_neighbours']} | {r['steps_per_s']:.2f} | {r['train_samples_per_s'] / 1e3:.0f} k | "
                  f"{r['train_rays_per_s'] / 1e3:.1f} k | {r['render_rays_per_s'] / 1e3:.1f} k | "
-                 f"{r['render_rays_per_s'] / r['train_rays_per_s']:.1f}x |")
+                 + (f"{depth / 1e3:.1f} k | {depth / r['train_rays_per_s']:.1f}x |" if depth else "- | - |"))
+    base = next((r for r in rows if r.get("kernels") == "torch" and r["omp_wait_policy"] == "PASSIVE"
+                 and r["threads"] == 2 and not r["busy_neighbours"]), None)
+    best = next((r for r in rows if r.get("kernels") == "fused" and r["omp_wait_policy"] == "PASSIVE"
+                 and r["threads"] == 2 and not r["busy_neighbours"]), None)
+    if base and best:
+        L += ["", f"Fused against torch (sleeping threads, 2 threads, quiet): training samples/s "
+                  f"{best['train_samples_per_s'] / base['train_samples_per_s']:.1f}x."]
     return L + [""]
 
 

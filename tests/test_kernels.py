@@ -195,3 +195,120 @@ def test_training_steps_through_the_gradient_buffers_match_the_reference(tv):
     (dens, col), (dens_r, col_r) = _both(run)
     _close(dens, dens_r, 1e-4)
     _close(col, col_r, 1e-4)
+
+
+def _render_case(case):
+    offset = 1e4 if case == "far-from-origin" else 0.0
+    field = _field(offset=offset)
+    with torch.no_grad():
+        if case == "huge":
+            field.density.fill_(60.0)
+        elif case == "zero":
+            field.density.fill_(-60.0)
+    o, d, near, far = _rays(512, offset=offset)
+    if case == "miss":
+        d = -d
+    return field, (o, d, near, far, torch.tensor([0.2, 0.4, 0.6]))
+
+
+@pytest.mark.parametrize("case", ["random", "huge", "zero", "miss", "far-from-origin"])
+def test_the_fused_march_and_composite_matches_the_reference(case):
+    """The whole render in one kernel (render_ops.cpp) against render_grid's torch code: colour, opacity
+    and both depths, and the gradients of a loss on colour and opacity into both grids."""
+    from stages.nerf.field import fused_render_applies, render_grid_fused
+
+    field0, rays = _render_case(case)
+    assert fused_render_applies(field0, rays[0])
+
+    def fused():
+        f = _field()  # the state below carries the box too
+        f.load_state_dict(field0.state_dict())
+        out = render_grid_fused(f, *rays, terminate=False)
+        ((out["rgb"] ** 2).sum() + out["opacity"].sum()).backward()
+        with torch.no_grad():
+            depth = render_grid_fused(f, *rays, terminate=False)
+        return out, depth, [p.grad if p.grad is not None else torch.zeros_like(p) for p in (f.density, f.colour)]
+
+    def reference():
+        f = _field()  # the state below carries the box too
+        f.load_state_dict(field0.state_dict())
+        with kernels.pure_torch():
+            out = render_grid(f, *rays, want_depth=True)
+            ((out["rgb"] ** 2).sum() + out["opacity"].sum()).backward()
+        return out, [p.grad if p.grad is not None else torch.zeros_like(p) for p in (f.density, f.colour)]
+
+    out, depth, grads = fused()
+    ref, grads_r = reference()
+    assert out["samples"] == ref["samples"]
+    _close(out["rgb"].detach(), ref["rgb"].detach())
+    _close(out["opacity"].detach(), ref["opacity"].detach())
+    _close(depth["depth_expected"], ref["depth_expected"].detach(), tol=1e-5)
+    _close(depth["depth_median"], ref["depth_median"].detach(), tol=1e-4)  # a log of a ratio near 1
+    for a, b in zip(grads, grads_r):
+        _close(a, b, tol=1e-4)
+    if case == "huge":
+        assert float(grads[0].abs().max()) > 0  # the first sample of each ray still learns
+
+
+@pytest.mark.parametrize("case", ["random", "huge"])
+def test_early_termination_changes_the_render_by_less_than_its_threshold(case):
+    from stages.nerf.field import render_grid_fused
+    from stages.nerf.render import T_TERMINATE
+
+    field, rays = _render_case(case)
+    with torch.no_grad():
+        full = render_grid_fused(field, *rays, terminate=False)
+        cut = render_grid_fused(field, *rays, terminate=True)
+    assert float((full["opacity"] - cut["opacity"]).abs().max()) <= T_TERMINATE
+    assert float((full["rgb"] - cut["rgb"]).abs().max()) <= T_TERMINATE
+    if case == "huge":  # every ray is opaque at its first sample
+        assert cut["samples"] <= len(rays[0]) < full["samples"] / 10
+
+
+def test_the_fused_gradient_is_the_same_on_one_thread_and_two():
+    """The scatter is split by grid rows, not by rays: every row sums in sample order, so the thread
+    count cannot change a bit of the gradient (the same field on a loaded or a quiet machine)."""
+    from stages.nerf.field import render_grid_fused
+
+    field0, rays = _render_case("random")
+    threads = torch.get_num_threads()
+
+    def grads(n):
+        torch.set_num_threads(n)
+        f = _field()
+        f.load_state_dict(field0.state_dict())
+        out = render_grid_fused(f, *rays)
+        ((out["rgb"] - 0.5) ** 2).sum().backward()
+        return f.density.grad.clone(), f.colour.grad.clone()
+
+    try:
+        one, two = grads(1), grads(2)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
+
+
+def test_a_non_finite_render_gradient_refuses_the_step():
+    """The render kernel checks the rows it writes, and RowAdam trusts that check instead of scanning
+    them again: a NaN that reaches a gradient must still stop the step, with neither grid moved."""
+    field, rays = _render_case("random")
+    opt = RowAdam([field.density, field.colour], [0.1, 0.1])
+
+    def step(poison):
+        touched = ([], [])
+        field.touched = touched
+        out = render_grid(field, *rays)
+        loss = ((out["rgb"] - 0.5) ** 2).mean()
+        if poison:
+            loss = loss + out["opacity"][7] * math.nan  # one ray's gradient is NaN
+        opt.zero_grad()
+        loss.backward()
+        field.touched = None
+        assert all(getattr(t[0], "finite", None) is not None for t in touched)  # the kernel's own masks
+        return opt.step(list(touched))
+
+    assert step(False)
+    before = field.density.detach().clone(), field.colour.detach().clone()
+    assert not step(True)
+    assert torch.equal(field.density.detach(), before[0]) and torch.equal(field.colour.detach(), before[1])
+    assert step(False)  # and the buffers were cleared: the next step is clean

@@ -65,6 +65,11 @@ def test_cell_max_alpha_bounds_every_sample_in_the_cell():
     c = ((x + 1) / 2 * 5).floor().long().clamp(0, 4)
     bound = amax[c[:, 0], c[:, 1], c[:, 2]]
     assert bool((alpha <= bound * (1 + 1e-5) + 1e-7).all())
+    # the occupancy test on the raw density is the same as thresholding that alpha
+    exact = torch.nn.functional.max_pool3d(f.density.detach().view(1, 1, 6, 6, 6), 2, stride=1)[0, 0]
+    assert torch.equal(f.cell_max_raw(), exact)
+    for a in (1e-3, 0.05, 0.5):
+        assert torch.equal(f.cells_above(a), amax > a), a
 
 
 def test_grid_render_of_a_filled_cube_matches_the_closed_form():

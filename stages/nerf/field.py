@@ -116,13 +116,27 @@ class GridField(torch.nn.Module):
         self.sh_degree = degree
 
     @torch.no_grad()
+    def cell_max_raw(self) -> torch.Tensor:
+        """The largest raw density over each cell's 8 corners, as three pairwise maxima (along z, y, x):
+        a few elementwise passes instead of max_pool3d, which was most of an occupancy update."""
+        r = self.density.view(*self.res)
+        r = torch.maximum(r[:, :, 1:], r[:, :, :-1])
+        r = torch.maximum(r[:, 1:], r[:, :-1])
+        return torch.maximum(r[1:], r[:-1])
+
+    @torch.no_grad()
     def cell_max_alpha(self) -> torch.Tensor:
         """Largest alpha one marching step can reach inside each cell: trilinear interpolation never
         exceeds its 8 corners and softplus is monotone, so the max over corners is exact."""
-        raw = self.density.view(1, 1, *self.res)
-        mx = F.max_pool3d(raw, kernel_size=2, stride=1)[0, 0]
-        sigma = F.softplus(mx + self.shift) / self.voxel_size
+        sigma = F.softplus(self.cell_max_raw() + self.shift) / self.voxel_size
         return -torch.expm1(-sigma * self.step)
+
+    @torch.no_grad()
+    def cells_above(self, alpha: float) -> torch.Tensor:
+        """cell_max_alpha() > alpha, compared on the raw density: alpha, softplus and the shift are
+        monotone, so the threshold moves to raw = log(expm1(-log(1 - alpha) / step_voxels)) - shift."""
+        y = -math.log1p(-alpha) / self.step_voxels
+        return self.cell_max_raw() > math.log(math.expm1(y)) - self.shift
 
     def cell_centres(self) -> torch.Tensor:
         lo, hi = self.aabb[0], self.aabb[1]
@@ -183,9 +197,94 @@ def march(field: GridField, rays_o: torch.Tensor, rays_d: torch.Tensor, near: to
     return ray_ids, ts, pos, K
 
 
+class _FusedRender(torch.autograd.Function):
+    """The compiled march-and-composite (kernels/render_ops.cpp): rgb before the background, opacity,
+    and (without gradient) the expected and median depth."""
+
+    @staticmethod
+    def forward(ctx, density, colour, field, rays_o, rays_d, near, far, jitter, colour_weight_threshold,
+                terminate, save, touched):
+        from .kernels import load
+
+        k = load()
+        aabb = [float(v) for v in field.aabb.reshape(-1).tolist()]
+        res = list(field.res)
+        out = k.render_forward(density.detach(), colour.detach(), field.occupancy.contiguous(), rays_o, rays_d,
+                               near, far, jitter if jitter is not None else rays_o.new_zeros(0), aabb, res,
+                               field.shift, field.voxel_size, field.step, field.sh_degree,
+                               colour_weight_threshold, render.T_TERMINATE, terminate, 4096, save)
+        rgb, opacity, stats, depth_expected, depth_median = out[:5]
+        ctx.mark_non_differentiable(stats, depth_expected, depth_median)
+        ctx.consts = (res, field.voxel_size, field.step, field.sh_degree)
+        ctx.buffers = (getattr(density, "row_grad", None), getattr(colour, "row_grad", None))
+        ctx.marks = None
+        if save:
+            if touched is not None:
+                # the backward fills these with the rows it wrote (RowAdam reads them as row masks)
+                ctx.marks = (torch.zeros(len(density), dtype=torch.bool), torch.zeros(len(colour), dtype=torch.bool))
+                touched[0].append(ctx.marks[0])
+                touched[1].append(ctx.marks[1])
+            ctx.save_for_backward(rays_d, rgb, opacity, *out[5:])
+        return rgb, opacity, stats, depth_expected, depth_median
+
+    @staticmethod
+    def backward(ctx, grad_rgb, grad_opacity, *_):
+        from .kernels import load
+
+        res, voxel, step, degree = ctx.consts
+        rays_d, rgb, opacity, *saved = ctx.saved_tensors
+        n = len(saved[2])  # the base index of each saved sample
+        n_rows = res[0] * res[1] * res[2]
+        C = 3 * (degree + 1) ** 2
+        gd, gc = ctx.buffers
+        dense = gd is None or gc is None
+        if dense:
+            gd, gc = torch.zeros(n_rows, 1), torch.zeros(n_rows, C)
+        marks = ctx.marks or (torch.zeros(n_rows, dtype=torch.bool), torch.zeros(n_rows, dtype=torch.bool))
+        finite = (True, True)
+        if n:
+            finite = load().render_backward(grad_rgb, grad_opacity, rays_d, rgb, opacity, *saved, res, voxel, step,
+                                            degree, gd, gc, *marks)
+        for mark, ok in zip(marks, finite):
+            mark.finite = bool(ok)  # every row it marks, it wrote and checked: RowAdam need not scan them again
+        if dense:
+            return gd, gc, *([None] * 10)
+        return (None,) * 12
+
+
+def fused_render_applies(field: GridField, rays_o: torch.Tensor) -> bool:
+    """Whether the compiled render can take this batch (CPU float32, a degree it shades)."""
+    from .grid import _fused
+
+    return (_fused(field.density, field.colour, rays_o) is not None and field.sh_degree <= 2
+            and hasattr(_fused(rays_o), "render_forward"))
+
+
+def render_grid_fused(field: GridField, rays_o, rays_d, near, far, background, jitter=None,
+                      colour_weight_threshold: float = 1e-4, terminate: bool | None = None):
+    """render_grid's rgb and opacity through the compiled kernel. With ``terminate`` a ray stops once
+    its transmittance is below render.T_TERMINATE: no sample behind could take colour, and the opacity
+    left out is below that (the torch path marches on and adds it). By default it stops only where no
+    gradient is taken: in training, the samples behind a surface still get their (tiny) gradient, and
+    Adam, which normalises it, moves them as the torch path does; stopping there cost 0.4 dB held-out
+    at 600 steps on the sample."""
+    if field.env is not None:
+        background = field.background_rgb(rays_d)
+    save = torch.is_grad_enabled() and (field.density.requires_grad or field.colour.requires_grad)
+    if terminate is None:
+        terminate = not save
+    rgb, opacity, stats, depth_expected, depth_median = _FusedRender.apply(field.density, field.colour, field, rays_o.contiguous(),
+                                             rays_d.contiguous(), near.contiguous(), far.contiguous(), jitter,
+                                             colour_weight_threshold, terminate, save, field.touched)
+    rgb = rgb + (1.0 - opacity)[:, None] * background
+    return {"rgb": rgb, "opacity": opacity, "samples": int(stats[0]), "colour_samples": int(stats[1]),
+            "depth_expected": depth_expected, "depth_median": depth_median}
+
+
 def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=None,
                 colour_weight_threshold: float = 1e-4, want_depth: bool = False, want_distortion: bool = False,
-                depth_target: torch.Tensor | None = None, depth_sigma: float = 1.0):
+                depth_target: torch.Tensor | None = None, depth_sigma: float = 1.0,
+                terminate: bool | None = None):
     """Volume-render a batch of rays through the grid field.
 
     Colour is evaluated only where the weight exceeds ``colour_weight_threshold`` (this is where
@@ -193,7 +292,16 @@ def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=
     environment map takes the background from it, whatever ``background`` says. With ``depth_target``
     (R,) ray distances, out["depth_loss"] (R,) is sum_i w_i (t_i - t*)^2 / sigma^2 + (1 - opacity)^2:
     the weight pulled into one opaque layer at t* (DS-NeRF's aim, in a form without a log).
+
+    Colour, opacity and (where no gradient is taken) depth go through the compiled kernel where it
+    applies (render_grid_fused, with ``terminate``); this torch code is its reference, and the path for
+    the distortion and depth losses, a depth with gradients, and CUDA.
     """
+    grad = torch.is_grad_enabled() and (field.density.requires_grad or field.colour.requires_grad)
+    if (not (want_distortion or depth_target is not None or (want_depth and grad))
+            and fused_render_applies(field, rays_o)):
+        return render_grid_fused(field, rays_o, rays_d, near, far, background, jitter, colour_weight_threshold,
+                                 terminate)
     R = rays_o.shape[0]
     if field.env is not None:
         background = field.background_rgb(rays_d)

@@ -169,7 +169,10 @@ class RowAdam:
             dense.append(p.grad is not None)
             if p.grad is not None:
                 p.row_grad += p.grad
-            marks.append(k.touched_rows(p.row_grad, list(tl)) if tl else None)
+            if tl and len(tl) == 1 and p.grad is None and getattr(tl[0], "finite", None) is not None:
+                marks.append((tl[0], tl[0].finite))  # the render kernel's mask alone, checked as it was written
+            else:
+                marks.append(k.touched_rows(p.row_grad, list(tl)) if tl else None)
         if not all(bool(m[1]) for m in marks if m is not None):
             for p in self.params:
                 p.row_grad.zero_()

@@ -405,8 +405,7 @@ class Trainer:
 
     @torch.no_grad()
     def update_occupancy(self):
-        alpha = self.model.cell_max_alpha()
-        self.model.occupancy = self.seen & (alpha > self.cfg.occupancy_alpha)
+        self.model.occupancy = self.seen & self.model.cells_above(self.cfg.occupancy_alpha)
 
     @torch.no_grad()
     def occupied_box(self, margin_cells: int = 2):

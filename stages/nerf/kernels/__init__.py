@@ -1,4 +1,5 @@
-"""Fused C++ kernels for the grid field (trilinear reads and their backward, the row-sparse Adam step),
+"""Fused C++ kernels for the grid field (trilinear reads and their backward, the whole march-and-composite
+render and its backward, the row-sparse Adam step),
 compiled once with g++ at install time (`make` runs ``python -m stages.nerf.kernels``) into the virtual
 environment, and loaded from there.
 
@@ -13,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-SOURCE = Path(__file__).with_name("grid_ops.cpp")
+SOURCES = [Path(__file__).with_name(n) for n in ("grid_ops.cpp", "render_ops.cpp")]
 _state: dict = {}
 
 
@@ -35,8 +36,9 @@ def load(verbose: bool = False):
         out = build_dir()
         out.mkdir(parents=True, exist_ok=True)
         _state["module"] = cpp_extension.load(
-            name="pipeline_grid_ops", sources=[str(SOURCE)], build_directory=str(out),
-            extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=verbose)
+            name="pipeline_grid_ops", sources=[str(p) for p in SOURCES],
+            extra_include_paths=[str(SOURCES[0].parent)], build_directory=str(out),
+            extra_cflags=["-O3", "-fno-math-errno", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=verbose)
         _state["why"] = f"compiled ({out})"
     except Exception as e:  # no compiler, no headers, read-only prefix: the torch path still works
         last = str(e).strip().splitlines()[-1][:200] if str(e).strip() else ""

@@ -8,53 +8,18 @@
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
+#include "grid_common.h"
+
+using grid_common::Cell;
+using grid_common::corner_offsets;
+using grid_common::corner_weights;
+using grid_common::locate;
+
 namespace {
-
-struct Cell {
-  int64_t base;     // flat index of corner (0, 0, 0)
-  float f[3];       // fractions inside the cell
-};
-
-inline Cell locate(const float* x, int64_t rx, int64_t ry, int64_t rz) {
-  const int64_t r[3] = {rx, ry, rz};
-  const int64_t stride[3] = {ry * rz, rz, 1};
-  Cell c;
-  c.base = 0;
-  for (int d = 0; d < 3; ++d) {
-    const float hi = static_cast<float>(r[d] - 1);
-    float v = x[d];
-    v = v < 0.f ? 0.f : v;  // NaN stays NaN here and lands on corner 0 below, as in the torch path
-    v = v > hi ? hi : v;
-    float b = std::floor(v);
-    const float bmax = r[d] >= 2 ? static_cast<float>(r[d] - 2) : 0.f;
-    b = b > bmax ? bmax : b;
-    if (!(b >= 0.f)) b = 0.f;
-    c.f[d] = v - b;
-    c.base += static_cast<int64_t>(b) * stride[d];
-  }
-  return c;
-}
-
-// corner k = 4 i + 2 j + l at offset (i, j, l), as grid.py orders them
-inline void corner_weights(const Cell& c, float w[8]) {
-  for (int k = 0; k < 8; ++k) {
-    const int i = (k >> 2) & 1, j = (k >> 1) & 1, l = k & 1;
-    const float wx = i ? c.f[0] : 1.f - c.f[0];
-    const float wy = j ? c.f[1] : 1.f - c.f[1];
-    const float wz = l ? c.f[2] : 1.f - c.f[2];
-    w[k] = wx * wy * wz;
-  }
-}
-
-inline void corner_offsets(int64_t ry, int64_t rz, int64_t off[8]) {
-  for (int k = 0; k < 8; ++k) {
-    const int i = (k >> 2) & 1, j = (k >> 1) & 1, l = k & 1;
-    off[k] = i * ry * rz + j * rz + l;
-  }
-}
 
 void check(const torch::Tensor& grid, const torch::Tensor& xyz) {
   TORCH_CHECK(grid.device().is_cpu() && xyz.device().is_cpu(), "grid_ops: CPU tensors only");
@@ -173,15 +138,27 @@ torch::Tensor trilinear_backward_xyz(torch::Tensor grid, torch::Tensor grad_out,
   return gx;
 }
 
-// Rows read this step (a mask over N) and whether all their gradients are finite.
+// Rows read this step (a mask over N) and whether all their gradients are finite. Each entry of
+// ``indices`` is either row indices (any shape) or an (N,) bool mask of rows (as the render kernel sets).
 std::vector<torch::Tensor> touched_rows(torch::Tensor grad, std::vector<torch::Tensor> indices) {
   TORCH_CHECK(grad.device().is_cpu() && grad.scalar_type() == torch::kFloat32 && grad.dim() == 2,
               "grid_ops: float32 (N,C) CPU gradient only");
   grad = grad.contiguous();
   const int64_t N = grad.size(0), C = grad.size(1);
-  auto mark = torch::zeros({N}, grad.options().dtype(torch::kBool));
+  // the render kernel's own mask alone (the usual training step) is the answer: no copy
+  const bool one_mask = indices.size() == 1 && indices[0].scalar_type() == torch::kBool &&
+                        indices[0].is_contiguous() && indices[0].numel() == N;
+  auto mark = one_mask ? indices[0] : torch::zeros({N}, grad.options().dtype(torch::kBool));
   bool* mk = mark.data_ptr<bool>();
   for (auto& t : indices) {
+    if (one_mask) break;
+    if (t.scalar_type() == torch::kBool) {
+      TORCH_CHECK(t.numel() == N, "grid_ops: a row mask must have one entry per grid row");
+      auto tm = t.contiguous();
+      const bool* p = tm.data_ptr<bool>();
+      for (int64_t i = 0; i < N; ++i) mk[i] |= p[i];
+      continue;
+    }
     auto ti = t.contiguous().to(torch::kInt64);
     const int64_t* p = ti.data_ptr<int64_t>();
     const int64_t n = ti.numel();
@@ -191,18 +168,33 @@ std::vector<torch::Tensor> touched_rows(torch::Tensor grad, std::vector<torch::T
     }
   }
   const float* g = grad.data_ptr<float>();
-  bool finite = true;
-  for (int64_t r = 0; r < N && finite; ++r) {
-    if (!mk[r]) continue;
-    for (int64_t c = 0; c < C; ++c) {
-      if (!std::isfinite(g[r * C + c])) {
-        finite = false;
-        break;
-      }
-    }
-  }
+  const bool finite = at::parallel_reduce(
+      0, N, 1 << 16, true,
+      [&](int64_t begin, int64_t end, bool ok) {
+        for (int64_t r = begin; r < end && ok; ++r) {
+          if (!mk[r]) continue;
+          for (int64_t c = 0; c < C; ++c) ok = ok && std::isfinite(g[r * C + c]);
+        }
+        return ok;
+      },
+      [](bool a, bool b) { return a && b; });
   return {mark, torch::tensor(finite)};
 }
+
+namespace {
+// n contiguous elements; everything by value and restrict, so that the loop vectorises
+void adam_run(float* __restrict__ p, const float* __restrict__ g, float* __restrict__ m, float* __restrict__ v,
+              int64_t n, float b1, float b2, float a1, float a2, float c1, float c2, float lr, float eps) {
+  for (int64_t i = 0; i < n; ++i) {
+    const float gi = g[i];
+    const float mi = m[i] * b1 + a1 * gi;
+    const float vi = v[i] * b2 + a2 * gi * gi;
+    m[i] = mi;
+    v[i] = vi;
+    p[i] -= lr * (mi / c1) / (std::sqrt(vi / c2) + eps);
+  }
+}
+}  // namespace
 
 // Adam on the marked rows, in place; the same arithmetic, in the same order, as grid.RowAdam.
 // With zero_grad_rows the gradient is a persistent buffer (see grid.RowAdam): its rows are cleared
@@ -222,21 +214,36 @@ void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, t
   const float fc1 = static_cast<float>(c1), fc2 = static_cast<float>(c2);
   const float flr = static_cast<float>(lr), feps = static_cast<float>(eps);
   at::parallel_for(0, N, 4096, [&](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) {
-      if (!mk[r]) continue;
-      for (int64_t c = 0; c < C; ++c) {
-        const int64_t i = r * C + c;
-        const float gi = g[i];
-        const float mi = mm[i] * b1 + a1 * gi;
-        const float vi = vv[i] * b2 + a2 * gi * gi;
-        mm[i] = mi;
-        vv[i] = vi;
-        p[i] -= flr * (mi / fc1) / (std::sqrt(vi / fc2) + feps);
-        if (zero_grad_rows) g[i] = 0.f;
+    int64_t r = begin;
+    while (r < end) {
+      if (!mk[r]) {
+        ++r;
+        continue;
       }
+      // a run of marked rows is one contiguous stretch of elements: a loop without branches, which the
+      // compiler vectorises (IEEE sqrt and division: the same bits as one element at a time)
+      int64_t r1 = r + 1;
+      while (r1 < end && mk[r1]) ++r1;
+      adam_run(p + r * C, g + r * C, mm + r * C, vv + r * C, (r1 - r) * C, b1, b2, a1, a2, fc1, fc2, flr, feps);
+      if (zero_grad_rows) std::fill(g + r * C, g + r1 * C, 0.f);
+      r = r1;
     }
   });
 }
+
+// render_ops.cpp
+std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor colour, torch::Tensor occupancy,
+                                          torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor near,
+                                          torch::Tensor far, torch::Tensor jitter, std::vector<double> aabb,
+                                          std::vector<int64_t> res, double shift, double voxel, double step,
+                                          int64_t degree, double colour_thr, double t_term, bool terminate,
+                                          int64_t max_samples, bool save);
+std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opacity, torch::Tensor rays_d,
+                     torch::Tensor rgb, torch::Tensor opacity, torch::Tensor first, torch::Tensor count,
+                     torch::Tensor base, torch::Tensor frac, torch::Tensor xs, torch::Tensor taus, torch::Tensor Ts,
+                     torch::Tensor ws, torch::Tensor crgb, torch::Tensor live, torch::Tensor ray, std::vector<int64_t> res,
+                     double voxel, double step, int64_t degree, torch::Tensor grad_density, torch::Tensor grad_colour,
+                     torch::Tensor mark_density, torch::Tensor mark_colour);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
   mod.def("trilinear_forward", &trilinear_forward);
@@ -245,4 +252,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
   mod.def("trilinear_backward_xyz", &trilinear_backward_xyz);
   mod.def("touched_rows", &touched_rows);
   mod.def("row_adam_update", &row_adam_update);
+  mod.def("render_forward", &render_forward);
+  mod.def("render_backward", &render_backward);
 }

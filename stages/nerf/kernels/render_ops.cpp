@@ -1,0 +1,477 @@
+// The grid field's whole render in one pass per ray, and its backward: march at a fixed step through
+// the box, skip unoccupied cells, read the density, composite front to back, read and shade the colour
+// only where the weight is worth it, and stop once nothing behind can be seen. The torch path
+// (stages/nerf/field.py, render_grid) does the same in ~60 tensor ops that each materialise an
+// (R, K) or (M, ...) intermediate; it stays the reference (tests/test_kernels.py).
+//
+// Quadrature as in stages/nerf/render.py: tau_i = sigma_i * step, alpha_i = 1 - exp(-tau_i),
+// T_i = exp(-sum_{j<i} tau_j), w_i = T_i alpha_i, C = sum_live w_i c_i, O = sum_i w_i. The backward
+// uses the closed forms
+//     dC/dtau_i = T_{i+1} c_i [i live] - (C - C_{<=i}),   dO/dtau_i = T_{i+1} - (O - O_{<=i})
+// with the partial sums in double, so no (R, K) cumsum is ever built.
+//
+// The gradient scatter is split by grid rows, not by rays: each thread walks every sample and writes
+// only the rows of its own slice, so there are no atomics and a row's sum is taken in sample order
+// whatever the thread count (the same bits on 1 or 16 cores).
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+#include "grid_common.h"
+
+using grid_common::Cell;
+using grid_common::corner_offsets;
+using grid_common::corner_weights;
+using grid_common::locate;
+
+namespace {
+
+constexpr float PF_DIST = 1.f;
+constexpr float SH_C0 = 0.28209479177387814f;
+constexpr float SH_C1 = 0.4886025119029199f;
+constexpr float SH_C2[5] = {1.0925484305920792f, -1.0925484305920792f, 0.31539156525252005f,
+                            -1.0925484305920792f, 0.5462742152960396f};
+
+// as stages/nerf/sh.py
+inline void sh_basis(const float* d, int degree, float* out) {
+  const float x = d[0], y = d[1], z = d[2];
+  out[0] = SH_C0;
+  if (degree >= 1) {
+    out[1] = -SH_C1 * y;
+    out[2] = SH_C1 * z;
+    out[3] = -SH_C1 * x;
+  }
+  if (degree >= 2) {
+    out[4] = SH_C2[0] * x * y;
+    out[5] = SH_C2[1] * y * z;
+    out[6] = SH_C2[2] * (2 * z * z - x * x - y * y);
+    out[7] = SH_C2[3] * x * z;
+    out[8] = SH_C2[4] * (x * x - y * y);
+  }
+}
+
+// torch's softplus (beta 1, threshold 20) and its derivative
+inline float softplus(float x) { return x > 20.f ? x : std::log1p(std::exp(x)); }
+inline float softplus_grad(float x) {
+  if (x > 20.f) return 1.f;
+  const float z = std::exp(x);
+  return z / (z + 1.f);
+}
+
+struct Setup {
+  float lo[3], hi[3], ext[3], to_grid[3], to_cell[3];
+  int64_t res[3], cells[3];
+  int64_t N;
+  float shift, voxel, step, colour_thr, t_term;
+  bool terminate;
+  int64_t max_samples;
+  int degree, K;
+  const bool* occ;
+};
+
+// entry and exit of one ray through the box, as render.ray_aabb then clipped to [near, far]
+inline bool ray_box(const Setup& s, const float* o, const float* d, float near, float far, float& t0, float& t1) {
+  const float inf = std::numeric_limits<float>::infinity();
+  float tn = -inf, tf = inf;
+  for (int a = 0; a < 3; ++a) {
+    float lo, hi;
+    if (d[a] == 0.f) {
+      const bool inside = o[a] >= s.lo[a] && o[a] <= s.hi[a];
+      lo = inside ? -inf : inf;
+      hi = inside ? inf : -inf;
+    } else {
+      const float ta = (s.lo[a] - o[a]) / d[a], tb = (s.hi[a] - o[a]) / d[a];
+      lo = std::min(ta, tb);
+      hi = std::max(ta, tb);
+    }
+    tn = std::max(tn, lo);
+    tf = std::min(tf, hi);
+  }
+  tn = std::max(tn, 0.f);
+  if (!(tf > tn)) return false;
+  t0 = std::max(tn, near);
+  t1 = std::min(tf, far);
+  return t1 > t0;
+}
+
+inline bool occupied(const Setup& s, const float* p) {
+  int64_t c[3];
+  for (int a = 0; a < 3; ++a) {
+    const float v = std::floor((p[a] - s.lo[a]) * s.to_cell[a]);
+    int64_t i = std::isfinite(v) ? static_cast<int64_t>(v) : 0;
+    i = std::max<int64_t>(i, 0);
+    c[a] = std::min<int64_t>(i, s.cells[a] - 1);
+  }
+  return s.occ[(c[0] * s.cells[1] + c[1]) * s.cells[2] + c[2]];
+}
+
+inline void grid_coords(const Setup& s, const float* p, float* g) {
+  for (int a = 0; a < 3; ++a) g[a] = (p[a] - s.lo[a]) * s.to_grid[a];
+}
+
+Setup make_setup(const torch::Tensor& density, const torch::Tensor& colour, const torch::Tensor& occupancy,
+                 const std::vector<double>& aabb, const std::vector<int64_t>& res, double shift, double voxel,
+                 double step, int64_t degree, double colour_thr, double t_term, bool terminate,
+                 int64_t max_samples) {
+  TORCH_CHECK(aabb.size() == 6 && res.size() == 3, "render_ops: aabb has 6 values, res 3");
+  TORCH_CHECK(density.scalar_type() == torch::kFloat32 && colour.scalar_type() == torch::kFloat32,
+              "render_ops: float32 grids only");
+  TORCH_CHECK(occupancy.scalar_type() == torch::kBool && occupancy.is_contiguous() && occupancy.dim() == 3,
+              "render_ops: a contiguous bool occupancy grid");
+  Setup s;
+  s.N = res[0] * res[1] * res[2];
+  TORCH_CHECK(density.size(0) == s.N && density.size(1) == 1 && colour.size(0) == s.N,
+              "render_ops: grid rows do not match the resolution");
+  for (int a = 0; a < 3; ++a) {
+    s.lo[a] = static_cast<float>(aabb[a]);
+    s.hi[a] = static_cast<float>(aabb[3 + a]);
+    s.ext[a] = s.hi[a] - s.lo[a];
+    s.res[a] = res[a];
+    s.cells[a] = occupancy.size(a);
+    s.to_grid[a] = static_cast<float>(res[a] - 1) / s.ext[a];
+    s.to_cell[a] = static_cast<float>(s.cells[a]) / s.ext[a];
+  }
+  s.shift = static_cast<float>(shift);
+  s.voxel = static_cast<float>(voxel);
+  s.step = static_cast<float>(step);
+  s.colour_thr = static_cast<float>(colour_thr);
+  s.t_term = static_cast<float>(t_term);
+  s.terminate = terminate;
+  s.max_samples = max_samples;
+  s.degree = static_cast<int>(degree);
+  s.K = (s.degree + 1) * (s.degree + 1);
+  TORCH_CHECK(colour.size(1) == 3 * s.K, "render_ops: colour grid has 3 (degree + 1)^2 channels");
+  s.occ = occupancy.data_ptr<bool>();
+  return s;
+}
+
+// The samples one ray marches through in occupied cells (an upper bound on what it evaluates).
+int64_t count_samples(const Setup& s, const float* o, const float* d, float near, float far, float u) {
+  float t0, t1;
+  if (!ray_box(s, o, d, near, far, t0, t1)) return 0;
+  int64_t n = 0;
+  for (int64_t k = 0; k < s.max_samples; ++k) {
+    const float t = t0 + (static_cast<float>(k) + u) * s.step;
+    if (!(t < t1)) break;
+    const float p[3] = {o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]};
+    n += occupied(s, p);
+  }
+  return n;
+}
+
+}  // namespace
+
+// rgb (R,3) without background, opacity (R,), stats [samples, colour samples], the expected and median
+// depth (R,) (0 where the ray gathered no weight / never reached half), and, with save, what the
+// backward needs: per ray its first sample slot (R+1) and sample count (R); per slot the cell, the
+// shifted raw density, tau, T, the colour (where live) and the ray.
+std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor colour, torch::Tensor occupancy,
+                                          torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor near,
+                                          torch::Tensor far, torch::Tensor jitter, std::vector<double> aabb,
+                                          std::vector<int64_t> res, double shift, double voxel, double step,
+                                          int64_t degree, double colour_thr, double t_term, bool terminate,
+                                          int64_t max_samples, bool save) {
+  density = density.contiguous();
+  colour = colour.contiguous();
+  rays_o = rays_o.contiguous();
+  rays_d = rays_d.contiguous();
+  near = near.contiguous();
+  far = far.contiguous();
+  const Setup s = make_setup(density, colour, occupancy, aabb, res, shift, voxel, step, degree, colour_thr,
+                             t_term, terminate, max_samples);
+  const int64_t R = rays_o.size(0);
+  const float* O = rays_o.data_ptr<float>();
+  const float* D = rays_d.data_ptr<float>();
+  const float* NR = near.data_ptr<float>();
+  const float* FR = far.data_ptr<float>();
+  const bool has_jitter = jitter.numel() == R;
+  if (has_jitter) jitter = jitter.contiguous();
+  const float* J = has_jitter ? jitter.data_ptr<float>() : nullptr;
+  const float* dens = density.data_ptr<float>();
+  const float* col = colour.data_ptr<float>();
+  const int64_t C3 = 3 * s.K;
+
+  auto f32 = rays_o.options();
+  auto i64 = f32.dtype(torch::kInt64);
+  auto rgb = torch::zeros({R, 3}, f32);
+  auto opacity = torch::zeros({R}, f32);
+  auto depth_expected = torch::zeros({R}, f32);
+  auto depth_median = torch::zeros({R}, f32);
+  auto first = torch::zeros({R + 1}, i64);
+  auto count = torch::zeros({R}, i64);
+  int64_t* fs = first.data_ptr<int64_t>();
+  if (save) {
+    at::parallel_for(0, R, 256, [&](int64_t b, int64_t e) {
+      for (int64_t r = b; r < e; ++r)
+        fs[r + 1] = count_samples(s, O + 3 * r, D + 3 * r, NR[r], FR[r], has_jitter ? J[r] : 0.5f);
+    });
+    for (int64_t r = 0; r < R; ++r) fs[r + 1] += fs[r];
+  }
+  const int64_t M = save ? fs[R] : 0;
+  auto base = torch::full({M}, -1, i64);  // -1: a slot a terminated ray left unused (the scatter skips it)
+  auto frac = torch::empty({M, 3}, f32);
+  auto xs = torch::empty({M}, f32);
+  auto taus = torch::empty({M}, f32);
+  auto Ts = torch::empty({M}, f32);
+  auto ws = torch::empty({M}, f32);
+  auto crgb = torch::empty({M, 3}, f32);
+  auto live = torch::empty({M}, f32.dtype(torch::kBool));
+  auto ray = torch::empty({M}, i64);
+  int64_t* pb = base.data_ptr<int64_t>();
+  float* pf = frac.data_ptr<float>();
+  float* px = xs.data_ptr<float>();
+  float* pt = taus.data_ptr<float>();
+  float* pT = Ts.data_ptr<float>();
+  float* pw = ws.data_ptr<float>();
+  float* pc = crgb.data_ptr<float>();
+  bool* pl = live.data_ptr<bool>();
+  int64_t* pr = ray.data_ptr<int64_t>();
+  float* out_rgb = rgb.data_ptr<float>();
+  float* out_op = opacity.data_ptr<float>();
+  float* out_de = depth_expected.data_ptr<float>();
+  float* out_dm = depth_median.data_ptr<float>();
+  int64_t* cnt = count.data_ptr<int64_t>();
+
+  int64_t off[8];
+  corner_offsets(s.res[1], s.res[2], off);
+  const int nthreads = at::get_num_threads();
+  std::vector<int64_t> n_samples(nthreads + 1, 0), n_colour(nthreads + 1, 0);
+  at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+    const int tid = at::get_thread_num();
+    float w8[8], basis[9], coef[27];
+    for (int64_t r = b; r < e; ++r) {
+      const float* o = O + 3 * r;
+      const float* d = D + 3 * r;
+      float t0, t1;
+      if (!ray_box(s, o, d, NR[r], FR[r], t0, t1)) continue;
+      const float u = has_jitter ? J[r] : 0.5f;
+      sh_basis(d, s.degree, basis);
+      double acc_tau = 0.0;  // the inclusive optical depth, summed in double as torch's cumsum does
+      float T = 1.f;
+      float acc_rgb[3] = {0.f, 0.f, 0.f}, acc_w = 0.f, acc_wt = 0.f, t_median = 0.f;
+      bool crossed = false;
+      int64_t slot = save ? fs[r] : 0, n = 0, nc = 0;
+      for (int64_t k = 0; k < s.max_samples; ++k) {
+        const float t = t0 + (static_cast<float>(k) + u) * s.step;
+        if (!(t < t1)) break;
+        const float p[3] = {o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]};
+        if (!occupied(s, p)) continue;
+        float g[3];
+        grid_coords(s, p, g);
+        const Cell cell = locate(g, s.res[0], s.res[1], s.res[2]);
+        {
+          // the reads are memory-bound (the grids are far larger than the caches): ask for the next
+          // step's corners now, so that they arrive while this sample's exponentials are computed
+          const float tn = t + PF_DIST * s.step;
+          const float pn[3] = {o[0] + tn * d[0], o[1] + tn * d[1], o[2] + tn * d[2]};
+          float gn[3];
+          grid_coords(s, pn, gn);
+          const int64_t bn = locate(gn, s.res[0], s.res[1], s.res[2]).base;
+          for (int c = 0; c < 8; c += 2) {
+            __builtin_prefetch(dens + bn + off[c]);
+            __builtin_prefetch(col + (bn + off[c]) * C3);
+          }
+        }
+        corner_weights(cell, w8);
+        float raw = 0.f;
+        for (int c = 0; c < 8; ++c) raw += w8[c] * dens[cell.base + off[c]];
+        const float x = raw + s.shift;
+        const float sigma = softplus(x) / s.voxel;
+        float tau = sigma * s.step;
+        if (std::isnan(tau)) tau = 0.f;
+        if (std::isinf(tau)) tau = 1e10f;
+        const float alpha = -std::expm1(-tau);
+        acc_tau += tau;
+        const float T_next = std::exp(-static_cast<float>(acc_tau));
+        const float w = T * alpha;
+        acc_w += w;
+        acc_wt += w * t;
+        if (!crossed && acc_w >= 0.5f) {
+          // render.median_depth: inside this interval the weight so far is 1 - T exp(-sigma s)
+          crossed = true;
+          const float frac = std::log(std::max(T / 0.5f, 1.f)) / std::max(tau, 1e-12f);
+          t_median = (t - 0.5f * s.step) + s.step * std::min(std::max(frac, 0.f), 1.f);
+        }
+        const bool is_live = w > s.colour_thr && T > s.t_term;
+        float c3[3] = {0.f, 0.f, 0.f};
+        if (is_live) {
+          for (int64_t j = 0; j < C3; ++j) coef[j] = 0.f;
+          for (int c = 0; c < 8; ++c) {
+            const float* gr = col + (cell.base + off[c]) * C3;
+            for (int64_t j = 0; j < C3; ++j) coef[j] += w8[c] * gr[j];
+          }
+          for (int ch = 0; ch < 3; ++ch) {
+            float logit = 0.f;
+            for (int j = 0; j < s.K; ++j) logit += coef[ch * s.K + j] * basis[j];
+            c3[ch] = 1.f / (1.f + std::exp(-logit));
+            acc_rgb[ch] += w * c3[ch];
+          }
+          ++nc;
+        }
+        if (save) {
+          pb[slot] = cell.base;
+          for (int a = 0; a < 3; ++a) pf[3 * slot + a] = cell.f[a];
+          px[slot] = x;
+          pt[slot] = tau;
+          pT[slot] = T;
+          pw[slot] = w;
+          for (int ch = 0; ch < 3; ++ch) pc[3 * slot + ch] = c3[ch];
+          pl[slot] = is_live;
+          pr[slot] = r;
+          ++slot;
+        }
+        ++n;
+        // behind this, T < t_term: no sample could be live, and the opacity they add is below t_term
+        T = T_next;
+        if (s.terminate && T < s.t_term) break;
+      }
+      for (int ch = 0; ch < 3; ++ch) out_rgb[3 * r + ch] = acc_rgb[ch];
+      out_op[r] = acc_w;
+      out_de[r] = acc_w > 1e-10f ? acc_wt / acc_w : 0.f;
+      out_dm[r] = t_median;
+      cnt[r] = n;
+      n_samples[tid] += n;
+      n_colour[tid] += nc;
+    }
+  });
+  int64_t total = 0, total_c = 0;
+  for (int i = 0; i < nthreads; ++i) {
+    total += n_samples[i];
+    total_c += n_colour[i];
+  }
+  auto stats = torch::tensor({total, total_c}, i64);
+  return {rgb, opacity, stats, depth_expected, depth_median, first, count, base, frac, xs, taus, Ts, ws, crgb, live,
+          ray};
+}
+
+// Gradients of a loss on (rgb, opacity) into the density (N,1) and colour (N,3K) gradient buffers
+// (accumulated), and the rows the forward read set in the two (N,) masks. Returns whether every row it
+// wrote is finite in each buffer (checked as it writes: a non-finite sum stays non-finite), so that the
+// optimiser need not scan the rows again.
+std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opacity, torch::Tensor rays_d,
+                     torch::Tensor rgb, torch::Tensor opacity, torch::Tensor first, torch::Tensor count,
+                     torch::Tensor base, torch::Tensor frac, torch::Tensor xs, torch::Tensor taus, torch::Tensor Ts,
+                     torch::Tensor ws, torch::Tensor crgb, torch::Tensor live, torch::Tensor ray, std::vector<int64_t> res,
+                     double voxel, double step, int64_t degree, torch::Tensor grad_density, torch::Tensor grad_colour,
+                     torch::Tensor mark_density, torch::Tensor mark_colour) {
+  grad_rgb = grad_rgb.contiguous();
+  grad_opacity = grad_opacity.contiguous();
+  rays_d = rays_d.contiguous();
+  TORCH_CHECK(grad_density.is_contiguous() && grad_colour.is_contiguous() && mark_density.is_contiguous() &&
+                  mark_colour.is_contiguous(),
+              "render_ops: contiguous gradient buffers");
+  const int64_t R = rgb.size(0), M = base.size(0);
+  const int K = static_cast<int>((degree + 1) * (degree + 1));
+  const int64_t C3 = 3 * K, N = res[0] * res[1] * res[2];
+  TORCH_CHECK(grad_density.size(0) == N && grad_colour.size(0) == N && grad_colour.size(1) == C3,
+              "render_ops: gradient buffers do not match the grid");
+  const float* gC = grad_rgb.data_ptr<float>();
+  const float* gO = grad_opacity.data_ptr<float>();
+  const float* D = rays_d.data_ptr<float>();
+  const int64_t* fs = first.data_ptr<int64_t>();
+  const int64_t* cnt = count.data_ptr<int64_t>();
+  const int64_t* pb = base.data_ptr<int64_t>();
+  const float* pf = frac.data_ptr<float>();
+  const float* px = xs.data_ptr<float>();
+  const float* pt = taus.data_ptr<float>();
+  const float* pT = Ts.data_ptr<float>();
+  const float* pw = ws.data_ptr<float>();
+  const float* pc = crgb.data_ptr<float>();
+  const bool* pl = live.data_ptr<bool>();
+  const int64_t* pr = ray.data_ptr<int64_t>();
+  const float fstep = static_cast<float>(step), fvoxel = static_cast<float>(voxel);
+
+  // per slot: d loss / d raw density, and d loss / d colour logit (3)
+  std::vector<float> g_raw(M, 0.f), g_logit(3 * M, 0.f);
+  at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+    for (int64_t r = b; r < e; ++r) {
+      const int64_t s0 = fs[r], n = cnt[r];
+      if (n == 0) continue;
+      double C[3] = {0, 0, 0}, Otot = 0;
+      for (int64_t i = s0; i < s0 + n; ++i) {
+        const double w = pw[i];
+        Otot += w;
+        if (pl[i])
+          for (int ch = 0; ch < 3; ++ch) C[ch] += w * pc[3 * i + ch];
+      }
+      const float gc[3] = {gC[3 * r], gC[3 * r + 1], gC[3 * r + 2]};
+      const float go = gO[r];
+      double Cle[3] = {0, 0, 0}, Ole = 0;
+      for (int64_t i = s0; i < s0 + n; ++i) {
+        const float tau = pt[i];
+        const float w = pw[i];
+        const double T_next = std::max(0.0, static_cast<double>(pT[i]) - w);  // T_i (1 - alpha_i)
+        Ole += w;
+        double g_tau = go * (T_next - (Otot - Ole));
+        if (pl[i]) {
+          for (int ch = 0; ch < 3; ++ch) {
+            const double c = pc[3 * i + ch];
+            Cle[ch] += w * c;
+            g_tau += gc[ch] * (T_next * c - (C[ch] - Cle[ch]));
+            g_logit[3 * i + ch] = gc[ch] * w * static_cast<float>(c * (1.0 - c));
+          }
+        } else {
+          for (int ch = 0; ch < 3; ++ch) g_tau -= gc[ch] * (C[ch] - Cle[ch]);
+        }
+        // tau was kept finite at 1e10: no gradient through the clamp
+        g_raw[i] = tau >= 1e10f ? 0.f : static_cast<float>(g_tau) * fstep * softplus_grad(px[i]) / fvoxel;
+      }
+    }
+  });
+
+  float* gd = grad_density.data_ptr<float>();
+  float* gcol = grad_colour.data_ptr<float>();
+  bool* md = mark_density.data_ptr<bool>();
+  bool* mc = mark_colour.data_ptr<bool>();
+  int64_t off[8];
+  corner_offsets(res[1], res[2], off);
+  const int64_t span = off[7];
+  const int parts = std::max(1, at::get_num_threads());
+  std::vector<char> bad_density(parts, 0), bad_colour(parts, 0);
+  at::parallel_for(0, parts, 1, [&](int64_t b, int64_t e) {
+    float w8[8], basis[9];
+    for (int64_t part = b; part < e; ++part) {
+      bool bad_d = false, bad_c = false;
+      const int64_t lo = N * part / parts, hi = N * (part + 1) / parts;
+      for (int64_t i = 0; i < M; ++i) {
+        const int64_t b0 = pb[i];
+        if (b0 < 0 || b0 + span < lo || b0 >= hi) continue;
+        Cell cell;
+        cell.base = b0;
+        for (int a = 0; a < 3; ++a) cell.f[a] = pf[3 * i + a];
+        corner_weights(cell, w8);
+        const bool is_live = pl[i];
+        if (is_live) sh_basis(D + 3 * pr[i], static_cast<int>(degree), basis);
+        for (int c = 0; c < 8; ++c) {
+          const int64_t row = b0 + off[c];
+          if (row < lo || row >= hi) continue;
+          gd[row] += w8[c] * g_raw[i];
+          bad_d |= !std::isfinite(gd[row]);
+          md[row] = true;
+          if (!is_live) continue;
+          mc[row] = true;
+          float* gr = gcol + row * C3;
+          for (int ch = 0; ch < 3; ++ch) {
+            const float gl = w8[c] * g_logit[3 * i + ch];
+            for (int j = 0; j < K; ++j) {
+              gr[ch * K + j] += gl * basis[j];
+              bad_c |= !std::isfinite(gr[ch * K + j]);
+            }
+          }
+        }
+      }
+      bad_density[part] = bad_d;
+      bad_colour[part] = bad_c;
+    }
+  });
+  bool finite_density = true, finite_colour = true;
+  for (int i = 0; i < parts; ++i) {
+    finite_density = finite_density && !bad_density[i];
+    finite_colour = finite_colour && !bad_colour[i];
+  }
+  return {finite_density, finite_colour};
+}
