@@ -330,14 +330,16 @@ class MeshConfig:
     """Holes bounded by at most this many edges are closed (the default closes the unseen underside
     of an object on a table, so that the mesh is watertight; lower it for open scenes)."""
     close_to_ground: bool = True
-    """When the marker plane gives the ground: close the open underside down onto it (each rim joined
-    straight down to its footprint's outline, the ground triangulated between the outer rim and any
-    through-hole the masks see through) instead of capping each boundary loop on its own."""
+    """When the marker plane (or the surface's own flat rim) gives the ground: close the open underside
+    down onto it (each rim joined straight down to its footprint's outline, the ground triangulated
+    between the outer rim and any through-hole the masks see through) instead of capping each boundary
+    loop on its own."""
     closing: str = "auto"
     """How the fused surface is made closed: 'poisson' (a screened Poisson surface through it, smooth
     where no camera saw), 'holes' (each hole capped, up to ``max_hole_edges`` edges), or 'auto': onto
-    the ground when markers give it, Poisson when the cameras surround the object, holes otherwise
-    (an open scene seen from one side)."""
+    the ground when markers give it, or when the fused surface's largest open rim is flat with every
+    camera above it (the object stood on something: `levelled_by: rim plane`), Poisson when the cameras
+    surround the object, holes otherwise (an open scene seen from one side)."""
     ground_rim_voxels: float = 5.0
     """A boundary loop that comes within this many TSDF voxels of the ground is the underside's rim."""
     smooth_steps: int = 0

@@ -235,6 +235,35 @@ def test_close_to_ground_leaves_an_object_without_a_rim_on_the_ground_alone():
     assert "skipped" in info and len(f2) == len(f)
 
 
+def test_the_ground_is_read_from_a_flat_open_rim_when_no_marker_gives_it():
+    """The sample's frame tilted and moved: its open underside's rim gives the ground plane back (the
+    largest rim, flat, every camera above); a camera below it, or a rim that is not flat, gives none."""
+    from scipy.spatial.transform import Rotation
+
+    from stages.mesh import rim_plane
+
+    v, f, _ = _frame_seen_from_above()
+    R = Rotation.from_euler("xyz", [25, -10, 40], degrees=True).as_matrix()
+    t = np.array([3.0, -2.0, 1.5])
+    vw = v @ R.T + t
+    up_true = R[:, 2]
+    ring = np.array([[0.3 * np.cos(a), 0.3 * np.sin(a), 0.25] for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
+    cams = ring @ R.T + t
+    found = rim_plane(vw, f, cams, voxel=0.001)
+    assert found is not None
+    origin, up, _, info = found
+    assert np.degrees(np.arccos(np.clip(np.dot(up, up_true), -1, 1))) < 0.1, info
+    assert abs(np.dot(origin - t, up_true)) < 1e-5  # on the true ground (the rim is exact here)
+    assert info["cameras_below"] == 0 and info["rim_extent_rel"] > 0.9
+
+    below = np.vstack([cams, (np.array([0.0, 0.0, -0.2]) @ R.T + t)[None]])
+    assert rim_plane(vw, f, below, voxel=0.001) is None  # the underside was seen: no ground to close onto
+    bumpy = vw.copy()
+    on_rim = np.abs(v[:, 2]) < 1e-9
+    bumpy[on_rim] += up_true * 0.004 * np.sin(v[on_rim, 0] * 200)[:, None]  # a rim 4 voxels up and down
+    assert rim_plane(bumpy, f, cams, voxel=0.001) is None
+
+
 def test_rims_that_touch_at_a_vertex_are_one_footprint():
     assert _join_pinched([[1, 2, 3, 4], [9, 8], [4, 5, 6]]) == [[4, 1, 2, 3, 4, 5, 6], [9, 8]]
 

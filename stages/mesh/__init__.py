@@ -24,11 +24,11 @@ from pipeline.runner import StageContext, StageError
 
 from .cleanup import _largest_component_faces, clean_mesh, fill_small_loops  # noqa: F401
 from .export import export_mesh, mesh_measures, nerfstudio_transforms
-from .ground import _join_pinched, boundary_loops, close_to_ground, ground_outline, mask_see_through  # noqa: F401
+from .ground import _join_pinched, boundary_loops, close_to_ground, ground_outline, mask_see_through, rim_plane  # noqa: F401
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 6
+VERSION = 7
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -47,12 +47,13 @@ def view_concentration(centres: np.ndarray, object_points: np.ndarray) -> float:
     return float(np.linalg.norm(d.mean(0)))
 
 
-def choose_closing(setting: str, has_ground: bool, centres: np.ndarray, vertices: np.ndarray) -> tuple[str, str]:
-    """'poisson' or 'holes' for mesh.closing, and why."""
+def choose_closing(setting: str, ground: str | None, centres: np.ndarray, vertices: np.ndarray) -> tuple[str, str]:
+    """'ground', 'poisson' or 'holes' for mesh.closing, and why. ``ground``: what gave the ground plane
+    ('marker plane', or 'rim plane': the fused surface's own flat open rim), None without one."""
     if setting not in ("auto", "holes", "poisson"):
         raise StageError(f"mesh.closing must be 'auto', 'holes' or 'poisson', not {setting!r}")
-    if has_ground:
-        return "ground", "the marker plane gives the ground: the underside is closed onto it"
+    if ground:
+        return "ground", f"the {ground} gives the ground: the underside is closed onto it"
     if setting != "auto":
         return setting, "mesh.closing"
     r = view_concentration(centres, vertices)
@@ -112,6 +113,7 @@ def run(ctx: StageContext) -> dict:
     levelled_by = "none"
     R_T = np.eye(4)
     up_hint = centres.mean(0) - v.mean(0)
+    voxel = json.loads((fuse_dir / "fuse.json").read_text())["voxel_size_sfm"]
     if cfg.level and markers:
         pts = np.concatenate([m["corners"] for m in markers.values()])
         origin, normal, rms = fit_plane(pts)
@@ -119,13 +121,18 @@ def run(ctx: StageContext) -> dict:
         R_T = frame_from_axes(origin, normal if np.dot(normal, up_hint) >= 0 else -normal, first[1] - first[0])
         levelled_by = "marker plane"
         scale_info["marker_plane_rms"] = rms
+    elif cfg.level and cfg.close_to_ground and cfg.closing == "auto":
+        rim = rim_plane(v, f, centres, voxel)
+        if rim is not None:  # no marker, but the surface's own flat open rim says where the ground was
+            R_T = frame_from_axes(*rim[:3])
+            levelled_by = "rim plane"
+            scale_info["rim_plane"] = rim[3]
 
     # 3. cleanup, in the levelled SfM-unit frame
     ground = None
-    voxel = json.loads((fuse_dir / "fuse.json").read_text())["voxel_size_sfm"]
-    if levelled_by == "marker plane" and cfg.close_to_ground:
+    if levelled_by in ("marker plane", "rim plane") and cfg.close_to_ground:
         ground = (cfg.ground_rim_voxels * voxel, voxel, mask_see_through(cams, rays_dir, np.linalg.inv(R_T)))
-    closing, why = choose_closing(cfg.closing, ground is not None, centres, v)
+    closing, why = choose_closing(cfg.closing, levelled_by if ground is not None else None, centres, v)
     ctx.log(f"[mesh] closing: {closing} ({why})")
     v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground,
                                   poisson_voxel=voxel if closing == "poisson" else None)
@@ -134,7 +141,7 @@ def run(ctx: StageContext) -> dict:
     if len(f) == 0:
         raise StageError("cleanup removed every face (the fused surface was only small pieces); "
                          "lower mesh.min_component_fraction or check the depth previews")
-    if cfg.level and not markers:  # the lowest point sits on z = 0
+    if cfg.level and levelled_by == "none":  # the lowest point sits on z = 0
         origin = 0.5 * (v.min(0) + v.max(0))
         _, _, Vt = np.linalg.svd(v - v.mean(0), full_matrices=False)
         normal = Vt[2] if np.dot(Vt[2], centres.mean(0) - v.mean(0)) >= 0 else -Vt[2]

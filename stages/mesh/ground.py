@@ -47,6 +47,38 @@ def boundary_loops(n_vertices: int, triangles) -> list[list[int]]:
     return loops
 
 
+def rim_plane(vertices, triangles, centres, voxel: float, max_rms_voxels: float = 2.0,
+              min_extent: float = 0.5, max_below: float = 0.01):
+    """The ground an object stood on, read from its own fused surface when no marker gives it: the
+    largest open rim of the surface (the underside no camera saw ends there), when that rim is flat
+    (RMS within ``max_rms_voxels`` of a plane), spans at least ``min_extent`` of the surface, every
+    camera looks from above it and at most ``max_below`` of the surface lies under it. Returns
+    (origin, up, x_axis, info) with the origin at the rim's median height (a fused rim frays by a few
+    voxels either way; its lowest point put the sample's ground 1.8 voxels low, F 0.77 against 0.88),
+    or None with no such rim (a capture whose support was fused with it, or a surface seen from below)."""
+    from pipeline.geometry import fit_plane
+
+    v = np.asarray(vertices, np.float64)
+    loops = [lp for lp in boundary_loops(len(v), triangles) if len(lp) >= 3]
+    if not loops or len(v) == 0:
+        return None
+    extent = float(np.ptp(v, axis=0).max())
+    rim = max(loops, key=lambda lp: float(np.ptp(v[lp], axis=0).max()))
+    pts = v[rim]
+    span = float(np.ptp(pts, axis=0).max())
+    origin, normal, rms = fit_plane(pts)
+    up = normal if np.dot(normal, np.asarray(centres).mean(0) - origin) >= 0 else -normal
+    heights = (np.asarray(centres) - origin) @ up
+    below = float((((v - origin) @ up) < -2.0 * voxel).mean())
+    info = {"rim_vertices": len(rim), "rim_extent_rel": span / max(extent, 1e-12), "rms_voxels": rms / voxel,
+            "cameras_below": int((heights <= 0).sum()), "surface_below": below}
+    if span < min_extent * extent or rms > max_rms_voxels * voxel or (heights <= 0).any() or below > max_below:
+        return None
+    origin = origin + up * float(np.median((pts - origin) @ up))
+    _, _, Vt = np.linalg.svd(pts - pts.mean(0), full_matrices=False)
+    return origin, up, Vt[0], info
+
+
 def cap_samples(points: np.ndarray, count: int = 200) -> np.ndarray:
     """Points on the fan cap a hole closing would put over a loop: between its centroid and its rim."""
     p = np.asarray(points, np.float64)
