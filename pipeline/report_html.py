@@ -95,9 +95,12 @@ def write_report_html(workspace: Path) -> Path:
              f" &middot; device {html.escape(str(report.get('device')))} &middot; {report.get('seconds_total', 0):.1f} s</p>"]
 
     # stage table
-    rows = [(name, e.get("seconds"), "yes" if e.get("cached") else "no", e.get("peak_rss_mb") or "-")
+    # a cached stage shows what it cost when it was computed, and is marked cached
+    rows = [(name, e.get("compute_seconds") if e.get("compute_seconds") is not None else e.get("seconds"),
+             f"cached ({e.get('seconds', 0):.2f} s)" if e.get("cached") else ("failed" if e.get("failed") else "computed"),
+             e.get("peak_rss_mb") or "-")
             for name, e in report.get("stages", {}).items()]
-    parts.append("<h2>Stages</h2>" + _table(rows, ("stage", "seconds", "cached", "peak MB")))
+    parts.append("<h2>Stages</h2>" + _table(rows, ("stage", "seconds (when computed)", "this run", "peak MB")))
 
     # photos: registered / rejected
     sfm = report.get("sfm", {})

@@ -178,8 +178,11 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
                 t0 = time.perf_counter()
                 if manifest is not None and manifest.get("key") == key and not forced:
                     figures = manifest.get("figures", {})
+                    # the figures of the run that computed it, so that an all-cached rerun's report still
+                    # says what each stage costs (and this run's own seconds beside them)
                     entry = {"seconds": round(time.perf_counter() - t0, 3), "cached": True,
-                             "peak_rss_mb": None, "compute_seconds": manifest.get("seconds")}
+                             "peak_rss_mb": manifest.get("peak_rss_mb"),
+                             "compute_seconds": round(manifest["seconds"], 3) if manifest.get("seconds") else None}
                     log(f"[{name}] cached ({manifest.get('seconds', 0):.1f} s when computed)")
                 else:
                     if manifest is None and final.exists():
@@ -202,7 +205,8 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
                         seconds = time.perf_counter() - t0
                         cache.commit_stage(tmp, final, {"stage": name, "version": mod.VERSION, "key": key,
                                                         "config": to_dict(section), "upstream": upstream,
-                                                        "figures": figures, "seconds": seconds})
+                                                        "figures": figures, "seconds": seconds,
+                                                        "peak_rss_mb": round(mem.peak / 2**20, 1)})
                         committed = True
                         shutil.rmtree(resume, ignore_errors=True)
                     except BaseException as e:
@@ -232,7 +236,7 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
                         if not committed:
                             shutil.rmtree(tmp, ignore_errors=True)
                     entry = {"seconds": round(seconds, 3), "cached": False,
-                             "peak_rss_mb": round(mem.peak / 2**20, 1)}
+                             "peak_rss_mb": round(mem.peak / 2**20, 1), "compute_seconds": round(seconds, 3)}
                     log(f"[{name}] done in {seconds:.1f} s, peak {entry['peak_rss_mb']:.0f} MB")
                 keys[name] = key
                 report["stages"][name] = entry
@@ -274,7 +278,9 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
 
 
 def _print_summary(report: dict, log) -> None:
-    log("stage      seconds  cached  peak MB")
+    log("stage      seconds  this run          peak MB")
     for name, e in report["stages"].items():
         peak = "-" if e.get("peak_rss_mb") is None else f"{e['peak_rss_mb']:.0f}"
-        log(f"{name:<9}{e['seconds']:>9.2f}  {str(e['cached']):<6}  {peak:>7}")
+        took = e.get("compute_seconds") if e.get("compute_seconds") is not None else e["seconds"]
+        now = f"cached ({e['seconds']:.2f} s)" if e.get("cached") else "computed"
+        log(f"{name:<9}{took:>9.2f}  {now:<16}  {peak:>7}")

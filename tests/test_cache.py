@@ -40,6 +40,16 @@ def test_second_run_is_all_cache_hits(turntable, turntable_run, tmp_path):
     assert report["sfm"]["images_registered"] == 16
     saved = json.loads((ws / "report.json").read_text())
     assert saved["stages"]["rays"]["cached"] is True
+    # a cached stage keeps what it cost when it was computed, in report.json and on the page
+    first = turntable_run[1]["stages"]
+    for name in ("sfm", "rays"):
+        assert saved["stages"][name]["compute_seconds"] == pytest.approx(first[name]["seconds"], abs=2e-3), name
+        assert saved["stages"][name]["peak_rss_mb"] == first[name]["peak_rss_mb"] is not None
+        assert saved["stages"][name]["seconds"] < first[name]["seconds"]
+    from pipeline.report_html import write_report_html
+
+    page = write_report_html(ws).read_text()
+    assert "cached (" in page and f"<td>{saved['stages']['rays']['compute_seconds']:.4g}</td>" in page
 
 
 def test_changed_rays_option_reruns_rays_only(turntable, turntable_run, tmp_path):

@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -96,14 +97,27 @@ def test_signal_during_training_then_rerun_gives_the_same_mesh(sig, turntable, p
            "--truth-mesh", str(turntable / "ground_truth.ply")] + sum((["--set", s] for s in POSED_FULL_SETS), [])
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    err_parts: list[str] = []
+    out_parts: list[str] = []
+    readers = [threading.Thread(target=lambda s=s, parts=parts: parts.extend(iter(lambda: s.read(256), "")), daemon=True)
+               for s, parts in ((proc.stderr, err_parts), (proc.stdout, out_parts))]
+    for r in readers:
+        r.start()
+    # the tiny preset trains in seconds, before its first timed checkpoint: interrupt once the progress
+    # bar shows steps; the interrupt itself saves the checkpoint at the next step boundary
     deadline = time.time() + 120
-    while time.time() < deadline and not list(ws.glob(".resume/nerf-*/checkpoint.pt")):
-        time.sleep(0.2)  # wait until training has written a checkpoint, i.e. is well under way
-    assert list(ws.glob(".resume/nerf-*/checkpoint.pt")), "training never checkpointed"
+    while time.time() < deadline and "step/s" not in "".join(err_parts) and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before training was interrupted"
     proc.send_signal(sig)
-    out, err = proc.communicate(timeout=120)
+    proc.wait(timeout=120)
+    for r in readers:
+        r.join(timeout=10)
+    err, out = "".join(err_parts), "".join(out_parts)
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted: finished stages are kept" in err
+    assert "checkpoint saved, a rerun resumes from it" in out + err
+    assert list(ws.glob(".resume/nerf-*/checkpoint.pt"))
     report = json.loads((ws / "report.json").read_text())
     assert report["status"] == "interrupted" and report["failed_stage"] == "nerf"
     assert not (ws / "nerf").exists() and not list(ws.glob(".tmp-*"))
@@ -112,6 +126,7 @@ def test_signal_during_training_then_rerun_gives_the_same_mesh(sig, turntable, p
     report = reconstruct(posed_full_run[1], ws, _cfg(), log=logs.append)
     assert report["status"] == "ok"
     assert report["stages"]["sfm"]["cached"] and report["stages"]["rays"]["cached"]
+    assert any("resumed from checkpoint at step" in line for line in logs)
     _same_mesh(ws, posed_full_run[0])
 
 
