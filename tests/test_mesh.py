@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -286,8 +287,8 @@ def test_export_round_trip_keeps_counts_and_states_units(tmp_path):
     v, f = sphere(20.0, 20)
     col = (v - v.min(0)) / np.ptp(v, 0)
     files = export_mesh(tmp_path, v, f, col, "mm")
-    assert files == {"ply": "mesh.ply", "obj": "mesh.obj", "stl": "mesh.stl"}
-    for name in files.values():
+    assert files == {"ply": "mesh.ply", "obj": "mesh.obj", "stl": "mesh.stl", "glb": "mesh.glb", "3mf": "mesh.3mf"}
+    for name in ("mesh.ply", "mesh.obj", "mesh.stl"):
         path = tmp_path / name
         m = o3d.io.read_triangle_mesh(str(path))
         ms = ml.MeshSet()
@@ -301,6 +302,28 @@ def test_export_round_trip_keeps_counts_and_states_units(tmp_path):
     assert b"units: mm" in head and not head.startswith(b"solid")
     ply = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
     np.testing.assert_allclose(np.asarray(ply.vertex_colors), col, atol=1 / 255)
+
+
+@pytest.mark.parametrize("units", ["mm", "cm", "sfm"])
+def test_glb_and_3mf_round_trip_in_their_own_units(tmp_path, units):
+    """GLB is in metres (glTF's definition), 3MF says millimetres: each read back (trimesh for both, and
+    open3d for the GLB, as a viewer would) holds the same triangles at the right size, GLB with colours."""
+    import trimesh
+
+    v, f = sphere(20.0, 20)  # a 40-unit sphere
+    col = (v - v.min(0)) / np.ptp(v, 0)
+    export_mesh(tmp_path, v, f, col, units)
+    metres = {"mm": 1e-3, "cm": 1e-2, "sfm": 1.0}[units]
+    glb = trimesh.load(tmp_path / "mesh.glb", force="mesh", process=False)
+    three = trimesh.load(tmp_path / "mesh.3mf", force="mesh", process=False)
+    for m, scale in ((glb, metres), (three, metres * 1000 if units != "sfm" else 1.0)):
+        assert len(m.faces) == len(f) and len(m.vertices) == len(v)
+        np.testing.assert_allclose(m.vertices, v * scale, rtol=1e-6, atol=1e-9)
+        assert m.is_watertight
+    np.testing.assert_allclose(glb.visual.vertex_colors[:, :3] / 255, col, atol=1 / 255)
+    assert b'unit="millimeter"' in zipfile.ZipFile(tmp_path / "mesh.3mf").read("3D/3dmodel.model")
+    viewer = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.glb"))
+    assert len(viewer.triangles) == len(f)
 
 
 # -------------------------------------------------------------------- ArUco scale on the synthetic sample

@@ -34,8 +34,14 @@ def mesh_measures(vertices, triangles) -> dict:
     return out
 
 
+METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
 def export_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
-    """mesh.ply (colours), mesh.obj, mesh.stl (binary), each saying its units where the format allows."""
+    """mesh.ply (colours), mesh.obj, mesh.stl (binary), each saying its units where the format allows;
+    mesh.glb (colours; glTF is in metres by definition) and mesh.3mf (for printing; trimesh writes it in
+    millimetres), each converted from ``units``. SfM units, which have no scale, are written as they
+    are (and the 3MF then says millimetres of nothing in particular)."""
     import open3d as o3d
 
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
@@ -53,7 +59,22 @@ def export_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict
     o3d.io.write_triangle_mesh(str(paths["stl"]), mesh, write_ascii=False)
     with open(paths["stl"], "r+b") as f:  # the 80-byte header must not start with "solid" (ASCII STL)
         f.write(f"binary STL, {note}"[:80].ljust(80).encode("ascii"))
+    paths.update(_export_glb_3mf(out_dir, vertices, triangles, colours, units))
     return {k: p.name for k, p in paths.items()}
+
+
+def _export_glb_3mf(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
+    import trimesh
+
+    metres = METRES_PER_UNIT.get(units, 1.0)
+    rgba = np.concatenate([np.clip(np.asarray(colours, np.float64), 0, 1) * 255, np.full((len(vertices), 1), 255)], 1)
+    out = {}
+    for ext, scale in (("glb", metres), ("3mf", metres * 1000.0 if units in METRES_PER_UNIT else 1.0)):
+        mesh = trimesh.Trimesh(vertices=np.asarray(vertices, np.float64) * scale, faces=np.asarray(triangles),
+                               vertex_colors=rgba.astype(np.uint8), process=False)
+        out[ext] = out_dir / f"mesh.{ext}"
+        mesh.export(out[ext])
+    return out
 
 
 def _ply_comment(path: Path, comment: str) -> None:
