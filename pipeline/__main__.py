@@ -9,6 +9,9 @@ from .cache import LockError
 from .config import ConfigError, load_config
 from .runner import STAGE_ORDER, PipelineError, RunInputs, reconstruct
 
+CAD_TARGET_FACES = 20000
+"""``--cad``'s face count: a CAD kernel turns it into a solid in seconds (the full mesh took FreeCAD 629 s)."""
+
 SAMPLE_SCENE = "turntable"
 
 
@@ -41,6 +44,8 @@ def parse_pixel_point(text: str) -> list:
 
 def cmd_reconstruct(args) -> int:
     sets = list(args.set or [])
+    if args.cad and not any(x.startswith("mesh.target_faces") for x in sets):
+        sets.append(f"mesh.target_faces={CAD_TARGET_FACES}")
     if args.marker_size_mm:
         sets.append(f"mesh.marker_size_mm={args.marker_size_mm}")
     if args.known_distance:
@@ -137,6 +142,8 @@ def main(argv=None) -> int:
     r.add_argument("--known-distance-px", nargs=3, metavar=("POINT_A", "POINT_B", "MM"),
                    help="distance in mm between two points, each given as PHOTO:U,V;PHOTO:U,V (the same point "
                         "in two or more photos), for metric scale")
+    r.add_argument("--cad", action="store_true",
+                   help=f"also write a decimated mesh for CAD (mesh/mesh_cad.stl, mesh.target_faces={CAD_TARGET_FACES})")
     r.add_argument("--force", action="append", choices=STAGE_ORDER, help="recompute this stage (repeatable)")
     r.add_argument("--from", dest="from_stage", choices=STAGE_ORDER, help="recompute from this stage on")
     r.add_argument("--until", choices=STAGE_ORDER, help="stop after this stage")

@@ -346,6 +346,10 @@ class MeshConfig:
     """Taubin smoothing iterations (0: none)."""
     max_faces: int = 200000
     """Decimate (quadric edge collapse) to at most this many faces (0: never)."""
+    target_faces: int = 0
+    """Beside the full mesh, a decimated one for CAD with about this many faces (mesh_cad.stl / .ply;
+    quadric edge collapse keeping boundaries, normals and topology), and its deviation from the full mesh
+    in mesh.json (0: none; ``--cad`` sets 20000)."""
     level: bool = True
     """Level the mesh: the marker/ground plane (when found) becomes z = 0, else principal axes."""
     marker_dictionary: str = "DICT_4X4_50"

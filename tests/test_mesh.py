@@ -11,6 +11,7 @@ import pytest
 
 from pipeline.evaluate import mesh_errors, sample_surface, visible_from_cameras
 from pipeline.geometry import fit_plane, frame_from_axes, look_at, apply_transform, triangulate, umeyama_sim3
+from stages.mesh import step as step_export
 from stages.mesh import (_join_pinched, boundary_loops, clean_mesh, close_to_ground, export_mesh, marker_scale, mesh_measures,
                          triangulate_markers)
 
@@ -302,6 +303,73 @@ def test_export_round_trip_keeps_counts_and_states_units(tmp_path):
     assert b"units: mm" in head and not head.startswith(b"solid")
     ply = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
     np.testing.assert_allclose(np.asarray(ply.vertex_colors), col, atol=1 / 255)
+
+
+def test_decimation_for_cad_keeps_the_shape_and_says_how_far_it_moved():
+    """A fine sphere decimated tenfold: closed and manifold still, about the asked face count, and the
+    reported deviation bounds the true one (the decimated vertices' distance from the sphere, and the
+    sphere's chordal error at the new edge length) without being far above it."""
+    from stages.mesh import decimate
+
+    v, f = sphere(20.0, 60)
+    col = np.full_like(v, 0.5)
+    vd, fd, _, info = decimate(v, f, col, len(f) // 10)
+    assert abs(len(fd) - len(f) // 10) <= 0.02 * len(f) // 10 and info["faces_full"] == len(f)
+    figures = mesh_measures(vd, fd)
+    assert figures["watertight"] and figures["edge_manifold"] and figures["components"] == 1
+    radial = np.abs(np.linalg.norm(vd, axis=1) - 20.0)
+    assert radial.max() <= info["deviation_max"] + 1e-3
+    assert 0 < info["deviation_mean"] < info["deviation_max"] < 0.01 * 40.0  # under 1 % of the size
+    diag = np.linalg.norm(np.ptp(v, axis=0))
+    assert info["deviation_max_rel_diagonal"] == pytest.approx(info["deviation_max"] / diag)
+    # a flat face stays flat: a finely split box collapses to its planes with no deviation
+    box = o3d.geometry.TriangleMesh.create_box(30, 20, 10).subdivide_midpoint(4)
+    vb, fb = np.asarray(box.vertices), np.asarray(box.triangles)
+    vd, fd, _, info = decimate(vb, fb, np.full_like(vb, 0.5), 200)
+    assert len(fd) <= 200 and info["deviation_max"] < 1e-5 * 30 and mesh_measures(vd, fd)["watertight"]  # float32
+
+
+def test_the_stl_check_reads_the_file_as_a_cad_program_does(tmp_path):
+    """Closed and clean: a valid solid. Two spheres that overlap: each closed, but the file's faces cross,
+    which the in-memory measures do not see."""
+    from stages.mesh import stl_check
+
+    v, f = sphere(20.0, 20)
+    export_mesh(tmp_path, v, f, np.full_like(v, 0.5), "mm")
+    ok = stl_check(tmp_path / "mesh.stl")
+    assert ok["valid_solid"] and ok["self_intersecting_faces"] == 0
+    v2, f2 = sphere(20.0, 20, (15.0, 0, 0))
+    vv, ff = np.vstack([v, v2]), np.vstack([f, f2 + len(v)])
+    assert mesh_measures(vv, ff)["watertight"]
+    export_mesh(tmp_path, vv, ff, np.full_like(vv, 0.5), "mm")
+    bad = stl_check(tmp_path / "mesh.stl")
+    assert bad["closed"] and bad["edge_manifold"] and bad["self_intersecting_faces"] > 0 and not bad["valid_solid"]
+
+
+@pytest.mark.skipif(not step_export.available(), reason="cadquery-ocp (OpenCASCADE) is not installed")
+def test_step_round_trip_through_opencascade_is_a_valid_closed_solid_of_the_same_volume(tmp_path):
+    """The CAD mesh as STEP: OCP reads the file back as one valid solid, closed, in the stated units,
+    with the mesh's volume (pymeshlab's) within 0.5 %."""
+    from OCP.BRepCheck import BRepCheck_Analyzer
+    from OCP.TopAbs import TopAbs_FACE, TopAbs_SHELL
+    from OCP.TopExp import TopExp_Explorer
+
+    step = step_export
+    v, f = sphere(20.0, 16)
+    v = v + np.array([500.0, -300.0, 40.0])  # away from the origin, as a levelled part need not be
+    info = step.write_step(tmp_path / "mesh.step", v, f, "mm")
+    assert info["valid"] and info["file"] == "mesh.step" and info["faces"] == len(f)
+    shape = step.read_step(tmp_path / "mesh.step")
+    assert BRepCheck_Analyzer(shape).IsValid()
+    shells, faces = TopExp_Explorer(shape, TopAbs_SHELL), TopExp_Explorer(shape, TopAbs_FACE)
+    n_faces = 0
+    while faces.More():
+        n_faces += 1
+        faces.Next()
+    assert shells.More() and shells.Current().Closed() and n_faces == len(f)
+    volume = mesh_measures(v, f)["volume"]
+    assert step.solid_volume(shape) == pytest.approx(volume, rel=5e-3)
+    assert b"MILLI" in (tmp_path / "mesh.step").read_bytes()  # the length unit is in the file
 
 
 @pytest.mark.parametrize("units", ["mm", "cm", "sfm"])

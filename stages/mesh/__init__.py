@@ -22,13 +22,14 @@ import numpy as np
 from pipeline.geometry import apply_transform, fit_plane, frame_from_axes
 from pipeline.runner import StageContext, StageError
 
-from .cleanup import _largest_component_faces, clean_mesh, fill_small_loops  # noqa: F401
-from .export import export_mesh, mesh_measures, nerfstudio_transforms
+from . import step
+from .cleanup import _largest_component_faces, clean_mesh, decimate, fill_small_loops  # noqa: F401
+from .export import export_cad_mesh, export_mesh, mesh_measures, nerfstudio_transforms, stl_check
 from .ground import _join_pinched, boundary_loops, close_to_ground, ground_outline, mask_see_through, rim_plane  # noqa: F401
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 8
+VERSION = 9
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -156,6 +157,29 @@ def run(ctx: StageContext) -> dict:
     (ctx.out_dir / "transforms.json").write_text(json.dumps(
         nerfstudio_transforms(cams, output_from_world, "../rays/images/"), indent=1))
     figures = mesh_measures(v_out, f)
+    figures["stl_check"] = stl_check(ctx.out_dir / files["stl"])
+    if not figures["stl_check"]["valid_solid"]:
+        c = figures["stl_check"]
+        ctx.log(f"[mesh] warning: mesh.stl as a CAD program reads it is not a valid solid (closed {c['closed']}, "
+                f"manifold edges {c['edge_manifold']}, vertices {c['vertex_manifold']}, "
+                f"{c['self_intersecting_faces']} self-intersecting faces)")
+    if cfg.target_faces > 0:  # a right-sized copy for CAD; the full mesh stays beside it
+        vc, fc, cc, cad = decimate(v_out, f, col, cfg.target_faces)
+        cad.update({k: mesh_measures(vc, fc)[k] for k in ("watertight", "edge_manifold", "components", "volume")})
+        cad["files"] = export_cad_mesh(ctx.out_dir, vc, fc, cc, units)
+        cad["stl_check"] = stl_check(ctx.out_dir / cad["files"]["stl"])
+        if not cad["watertight"]:
+            cad["step"] = {"skipped": "the CAD mesh is not closed: no solid to write"}
+        elif step.available():
+            cad["step"] = step.write_step(ctx.out_dir / "mesh.step", vc, fc, units)
+            ctx.log(f"[mesh] mesh.step: valid {cad['step']['valid']}, volume {cad['step']['volume']:.6g} "
+                    f"(mesh {cad['volume']:.6g}), {cad['step']['seconds']:.1f} s")
+        else:
+            cad["step"] = {"skipped": "OCP (cadquery-ocp) is not installed"}
+        figures["cad"] = cad
+        ctx.log(f"[mesh] CAD mesh: {cad['faces']} faces, deviation from the full mesh max "
+                f"{100 * cad['deviation_max_rel_diagonal']:.3f} % / mean {100 * cad['deviation_mean_rel_diagonal']:.3f} % "
+                "of the diagonal")
     figures.update({"units": units, "scale_source": scale_source, "metres_per_sfm_unit": metres_per_unit,
                     "levelled_by": levelled_by, "cleanup": steps, "files": files,
                     "markers": {str(k): m["views"] for k, m in markers.items()},

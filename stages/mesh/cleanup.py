@@ -128,6 +128,36 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     return v, f, col, steps
 
 
+def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200_000):
+    """A copy of the mesh with about ``target_faces`` faces (quadric edge collapse keeping the boundary,
+    the normals' orientation and the topology, planar regions collapsed as planes), and how far it
+    deviates from the full mesh: Hausdorff distance sampled both ways (max of the two, mean of the
+    two), in the mesh's units and as a fraction of its diagonal."""
+    import pymeshlab as ml
+
+    ms = ml.MeshSet()
+    rgba = np.concatenate([np.clip(np.asarray(colours, np.float64), 0, 1), np.ones((len(vertices), 1))], 1)
+    full = ml.Mesh(vertex_matrix=np.asarray(vertices, np.float64), face_matrix=np.asarray(triangles, np.int32),
+                   v_color_matrix=rgba)
+    ms.add_mesh(full)
+    ms.add_mesh(full)
+    if len(triangles) > target_faces:
+        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), preserveboundary=True,
+                                                    preservenormal=True, preservetopology=True, planarquadric=True,
+                                                    optimalplacement=True, autoclean=True)
+    m = ms.current_mesh()
+    v, f, c = m.vertex_matrix().copy(), m.face_matrix().copy(), m.vertex_color_matrix()[:, :3].copy()
+    there = ms.get_hausdorff_distance(sampledmesh=1, targetmesh=0, samplevert=True, sampleface=True, samplenum=samples)
+    back = ms.get_hausdorff_distance(sampledmesh=0, targetmesh=1, samplevert=True, sampleface=True, samplenum=samples)
+    diag = float(np.linalg.norm(np.ptp(np.asarray(vertices, np.float64), axis=0)))
+    info = {"faces": int(len(f)), "faces_full": int(len(triangles)),
+            "deviation_max": float(max(there["max"], back["max"])),
+            "deviation_mean": float(0.5 * (there["mean"] + back["mean"]))}
+    info.update({"deviation_max_rel_diagonal": info["deviation_max"] / diag,
+                 "deviation_mean_rel_diagonal": info["deviation_mean"] / diag})
+    return v, f, c, info
+
+
 def _largest_component_faces(ms) -> int:
     import open3d as o3d
 

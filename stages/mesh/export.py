@@ -63,6 +63,42 @@ def export_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict
     return {k: p.name for k, p in paths.items()}
 
 
+def stl_check(path: Path) -> dict:
+    """The exported STL as a CAD program sees it: read back (float32, vertices merged by position), is
+    it closed, manifold, free of self-intersections? The in-memory mesh can pass where this fails."""
+    import pymeshlab as ml
+
+    ms = ml.MeshSet()
+    ms.load_new_mesh(str(path))
+    ms.meshing_remove_duplicate_vertices()
+    topo = ms.get_topological_measures()
+    ms.compute_selection_by_self_intersections_per_face()
+    crossing = int(ms.current_mesh().selected_face_number())
+    edge_ok = int(topo.get("non_two_manifold_edges", 0)) == 0
+    vertex_ok = int(topo.get("non_two_manifold_vertices", 0)) == 0
+    closed = int(topo.get("boundary_edges", 0)) == 0
+    return {"file": Path(path).name, "closed": closed, "edge_manifold": edge_ok, "vertex_manifold": vertex_ok,
+            "self_intersecting_faces": crossing, "valid_solid": closed and edge_ok and vertex_ok and crossing == 0}
+
+
+def export_cad_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
+    """The decimated mesh for CAD: mesh_cad.stl (binary, units in the header) and mesh_cad.ply."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(triangles, np.int32)))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours, 0, 1))
+    note = f"units: {units}" if units != "sfm" else "units: arbitrary (SfM scale; no metric scale was found)"
+    paths = {k: out_dir / f"mesh_cad.{k}" for k in ("stl", "ply")}
+    o3d.io.write_triangle_mesh(str(paths["ply"]), mesh, write_ascii=False, write_vertex_normals=False)
+    _ply_comment(paths["ply"], f"{note}; decimated for CAD")
+    mesh.compute_triangle_normals()
+    o3d.io.write_triangle_mesh(str(paths["stl"]), mesh, write_ascii=False)
+    with open(paths["stl"], "r+b") as f:
+        f.write(f"binary STL, {note}, decimated for CAD"[:80].ljust(80).encode("ascii"))
+    return {k: p.name for k, p in paths.items()}
+
+
 def _export_glb_3mf(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
     import trimesh
 

@@ -1,0 +1,123 @@
+"""STEP export through OpenCASCADE (the OCP bindings, ``cadquery-ocp`` on PyPI): the CAD mesh as one
+closed shell of planar triangular faces that share their edges, made a solid, checked with OCP's own
+validity analyser, written with its units.
+
+Built directly (one OCP vertex per mesh vertex, one edge per mesh edge) rather than by sewing loose
+faces: sewing searches for coincident edges with a tolerance, which is slow and can merge what should
+stay apart; the mesh already says which faces share an edge.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+STEP_UNITS = {"mm": "MM", "cm": "CM", "m": "M"}
+
+
+def available() -> bool:
+    try:
+        import OCP  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """OCP's STEP translator prints its statistics to the C++ stdout; keep the pipeline's log clean."""
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(devnull)
+        os.close(saved)
+
+
+def mesh_to_solid(vertices, triangles):
+    """A closed triangle mesh -> (OCP solid, valid). Faces keep the mesh's orientation."""
+    from OCP.BRep import BRep_Builder
+    from OCP.BRepBuilderAPI import (BRepBuilderAPI_MakeEdge, BRepBuilderAPI_MakeFace, BRepBuilderAPI_MakeSolid,
+                                    BRepBuilderAPI_MakeVertex, BRepBuilderAPI_MakeWire)
+    from OCP.BRepCheck import BRepCheck_Analyzer
+    from OCP.gp import gp_Pnt
+    from OCP.ShapeFix import ShapeFix_Solid
+    from OCP.TopoDS import TopoDS_Shell
+
+    v = np.asarray(vertices, np.float64)
+    points = [BRepBuilderAPI_MakeVertex(gp_Pnt(*p)).Vertex() for p in v.tolist()]
+    edges: dict = {}
+
+    def edge(a: int, b: int):
+        key = (a, b) if a < b else (b, a)
+        e = edges.get(key)
+        if e is None:
+            e = edges[key] = BRepBuilderAPI_MakeEdge(points[key[0]], points[key[1]]).Edge()
+        return e
+
+    builder = BRep_Builder()
+    shell = TopoDS_Shell()
+    builder.MakeShell(shell)
+    for a, b, c in np.asarray(triangles, np.int64).tolist():
+        wire = BRepBuilderAPI_MakeWire(edge(a, b), edge(b, c), edge(c, a)).Wire()
+        builder.Add(shell, BRepBuilderAPI_MakeFace(wire, True).Face())
+    shell.Closed(True)
+    solid = BRepBuilderAPI_MakeSolid(shell).Solid()
+    if not BRepCheck_Analyzer(solid).IsValid():
+        fix = ShapeFix_Solid(solid)  # orientation and small defects, as a CAD import would repair them
+        fix.Perform()
+        solid = fix.Solid()
+    return solid, bool(BRepCheck_Analyzer(solid).IsValid())
+
+
+def solid_volume(shape) -> float:
+    from OCP.BRepGProp import BRepGProp
+    from OCP.GProp import GProp_GProps
+
+    props = GProp_GProps()
+    BRepGProp.VolumeProperties_s(shape, props)
+    return float(props.Mass())
+
+
+def write_step(path: Path, vertices, triangles, units: str) -> dict:
+    """mesh -> STEP file; the figures for the report (valid, faces, volume, seconds)."""
+    from OCP.Interface import Interface_Static
+    from OCP.STEPControl import STEPControl_AsIs, STEPControl_Writer
+
+    t0 = time.perf_counter()
+    solid, valid = mesh_to_solid(vertices, triangles)
+    info = {"valid": valid, "faces": int(len(triangles)), "volume": solid_volume(solid),
+            "units": units if units in STEP_UNITS else "sfm (written as mm)"}
+    if not valid:  # a CAD program would refuse it: say so instead of writing it
+        info["seconds"] = round(time.perf_counter() - t0, 2)
+        return info
+    with _quiet_stdout():
+        Interface_Static.SetCVal_s("write.step.unit", STEP_UNITS.get(units, "MM"))
+        writer = STEPControl_Writer()
+        writer.Transfer(solid, STEPControl_AsIs)
+        ok = writer.Write(str(path))
+    info["file"] = Path(path).name if int(ok) == 1 else None
+    info["seconds"] = round(time.perf_counter() - t0, 2)
+    return info
+
+
+def read_step(path: Path):
+    """The one shape of a STEP file (for checks)."""
+    from OCP.IFSelect import IFSelect_RetDone
+    from OCP.STEPControl import STEPControl_Reader
+
+    reader = STEPControl_Reader()
+    with _quiet_stdout():
+        if reader.ReadFile(str(path)) != IFSelect_RetDone:
+            raise ValueError(f"{path}: not a readable STEP file")
+        reader.TransferRoots()
+    return reader.OneShape()
