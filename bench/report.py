@@ -281,6 +281,36 @@ def engine_table(path: Path | None = None) -> list[str]:
     return L + [""]
 
 
+def loaded_table(path: Path | None = None) -> list[str]:
+    """The sample quiet and beside a busy process, from bench/loaded.json (`python -m bench.loaded`)."""
+    path = Path(path or ROOT / "bench" / "loaded.json")
+    if not path.exists():
+        return []
+    e = json.loads(path.read_text())
+    rows = e.get("rows", [])
+    L = ["## The sample on a quiet and on a loaded machine", "",
+         f"`python -m bench.loaded` ({e.get('measured')}): `make reconstruct`'s built-in sample through the CLI "
+         "(SfM poses, balanced preset), once quiet and once beside one busy-loop process, each in a fresh workspace. "
+         "Training runs on steps, so the load may change the seconds, not the result.", "",
+         "| busy | wall s | nerf s | depth s | steps | stopped by | held-out dB | F | Chamfer % diag | faces | "
+         "cameras | mesh |", "|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|"]
+    for r in rows:
+        st = r.get("stage_seconds", {})
+        L.append(f"| {r['busy_neighbours']} | {r['wall_seconds']:.0f} | {st.get('nerf', 0):.0f} | "
+                 f"{st.get('depth', 0):.0f} | {r.get('nerf_steps')} | {r.get('nerf_stopped_by')} | "
+                 f"{r.get('holdout_psnr_db') or 0:.2f} | {r.get('fscore') or 0:.4f} | "
+                 f"{100 * (r.get('chamfer_rel_diagonal') or 0):.3f} | {r.get('faces')} | "
+                 f"{r['cameras_sha256'][:10]} | {r['mesh_sha256'][:10]} |")
+    if len(rows) == 2:
+        same = rows[0]["mesh_sha256"] == rows[1]["mesh_sha256"]
+        cams = rows[0]["cameras_sha256"] == rows[1]["cameras_sha256"]
+        L += ["", f"F differs by {abs((rows[0].get('fscore') or 0) - (rows[1].get('fscore') or 0)):.4f} (target: within "
+                  f"0.02); the mesh files are {'bit-identical' if same else 'not identical'}"
+              + ("." if same or cams else ": the SfM cameras already differ (COLMAP's multi-threaded mapping under "
+                 "load); from given cameras on, every stage repeats bit for bit (tests/test_faults.py).")]
+    return L + [""]
+
+
 def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
     import os
 
@@ -319,6 +349,7 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
     scenes.sort(key=lambda n: order.index(n) if n in order else len(order))
     L += suite_tables(res)
     L += engine_table()
+    L += loaded_table()
     for scene in scenes:
         if scene.startswith("rv-"):
             continue  # in the suite's tables
