@@ -307,7 +307,7 @@ def loaded_table(path: Path | None = None) -> list[str]:
         L += ["", f"F differs by {abs((rows[0].get('fscore') or 0) - (rows[1].get('fscore') or 0)):.4f} (target: within "
                   f"0.02); the mesh files are {'bit-identical' if same else 'not identical'}"
               + ("." if same or cams else ": the SfM cameras already differ (COLMAP's multi-threaded mapping under "
-                 "load); from given cameras on, every stage repeats bit for bit (tests/test_faults.py).")]
+                 "load); from given cameras on, the stages repeat the same surface to float noise (tests/test_faults.py).")]
     return L + [""]
 
 
