@@ -73,6 +73,12 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         ms.meshing_remove_connected_component_by_face_number(
             mincomponentsize=max(1, int(cfg.min_component_fraction * largest)), removeunref=True)
     if ground is not None:
+        # what the fusion frayed below the ground goes: a rim that dips under z = 0 would have its band
+        # to the ground fold back up through the surface (the sample's STL: ~1 100 crossing faces)
+        ms.compute_selection_by_condition_per_vertex(condselect="z < 0")
+        if ms.current_mesh().selected_vertex_number():
+            ms.meshing_remove_selected_vertices()
+            ms.meshing_remove_unreferenced_vertices()
         m = ms.current_mesh()
         gv, gf, gc, info = close_to_ground(m.vertex_matrix(), m.face_matrix(), m.vertex_color_matrix()[:, :3],
                                            *ground)
