@@ -79,6 +79,9 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         if ms.current_mesh().selected_vertex_number():
             ms.meshing_remove_selected_vertices()
             ms.meshing_remove_unreferenced_vertices()
+            largest = _largest_component_faces(ms)  # the cut can leave crumbs along the ground
+            ms.meshing_remove_connected_component_by_face_number(
+                mincomponentsize=max(1, int(cfg.min_component_fraction * largest)), removeunref=True)
         m = ms.current_mesh()
         gv, gf, gc, info = close_to_ground(m.vertex_matrix(), m.face_matrix(), m.vertex_color_matrix()[:, :3],
                                            *ground)
