@@ -1,0 +1,48 @@
+"""How flat the sample's flat faces came out (issue 16 item 2's baseline): the exported mesh mapped into
+the truth frame (its stored transform, then the Sim(3) of the camera centres), each vertex assigned to
+the true plane of its nearest truth triangle (within 1 % of the diagonal), and the RMS of its distance
+to that plane, per plane of 1 cm^2 or more and over all of them, in % of the truth's diagonal.
+
+    python bench/planarity.py WORKSPACE TRUTH_TRANSFORMS.json TRUTH_MESH.ply
+"""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from pipeline.cameras import load_transforms_json  # noqa: E402
+from pipeline.geometry import apply_transform, umeyama_sim3  # noqa: E402
+
+ws=Path(sys.argv[1]); truth_cams=Path(sys.argv[2]); truth_mesh=sys.argv[3]
+info=json.loads((ws/"mesh"/"mesh.json").read_text())
+m=o3d.io.read_triangle_mesh(str(ws/"mesh"/"mesh.ply")); v=np.asarray(m.vertices)
+vw=apply_transform(np.linalg.inv(np.asarray(info["output_from_world"])), v)
+cams={Path(c["name"]).name: np.asarray(c["c2w_world"])[:3,3] for c in json.loads((ws/"rays"/"cameras.json").read_text())}
+tr={Path(f.name).name: f.c2w[:3,3] for f in load_transforms_json(truth_cams)}
+common=sorted(set(cams)&set(tr)); s,R,t=umeyama_sim3(np.stack([cams[n] for n in common]), np.stack([tr[n] for n in common]))
+vt=s*vw@R.T+t
+T=o3d.io.read_triangle_mesh(truth_mesh); tv=np.asarray(T.vertices); tf=np.asarray(T.triangles)
+n=np.cross(tv[tf[:,1]]-tv[tf[:,0]], tv[tf[:,2]]-tv[tf[:,0]]); area=np.linalg.norm(n,axis=1); n=n/area[:,None]
+d=np.einsum("ij,ij->i", n, tv[tf[:,0]])
+key=np.round(np.c_[n, d*1000], 2)
+planes={}
+for i,k in enumerate(map(tuple,key)): planes.setdefault(k,[]).append(i)
+diag=np.linalg.norm(np.ptp(tv,0))
+sc=o3d.t.geometry.RaycastingScene(); sc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(T))
+q=sc.compute_closest_points(o3d.core.Tensor(vt.astype(np.float32)))
+pid=q["primitive_ids"].numpy(); dist=np.linalg.norm(q["points"].numpy()-vt,axis=1)
+tot=[]; rows=[]
+for k,ids in planes.items():
+    ids=np.array(ids); a=area[ids].sum()/2
+    if a < 1e-4: continue   # planes under 1 cm^2
+    sel=np.isin(pid, ids) & (dist < 0.01*diag)
+    if sel.sum()<50: continue
+    nn=np.array(k[:3]); dd=k[3]/1000
+    r=vt[sel]@nn-dd
+    rows.append((k, int(sel.sum()), a*1e4, np.sqrt(np.mean(r**2))/diag*100)); tot.append(r)
+tot=np.concatenate(tot)
+for r in sorted(rows, key=lambda r:-r[2]): print("plane n=%s d=%.1f mm: %d verts, %.1f cm2, RMS %.3f %% diag" % (np.round(r[0][:3],2), r[0][3], r[1], r[2], r[3]))
+print("all planar faces: RMS %.3f %% of the diagonal (%.2f mm), %d vertices; diag %.1f mm" % (np.sqrt(np.mean(tot**2))/diag*100, np.sqrt(np.mean(tot**2))*1000, len(tot), diag*1000))
