@@ -24,7 +24,7 @@ from pipeline.runner import StageContext, StageError
 
 from . import step
 from .cleanup import _largest_component_faces, clean_mesh, decimate, fill_small_loops  # noqa: F401
-from .export import export_cad_mesh, export_mesh, mesh_measures, nerfstudio_transforms, stl_check
+from .export import UNIT_PER_METRE, export_cad_mesh, export_mesh, mesh_measures, nerfstudio_transforms, stl_check
 from .ground import _join_pinched, boundary_loops, close_to_ground, ground_outline, mask_see_through, rim_plane  # noqa: F401
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
@@ -32,8 +32,6 @@ NAME = "mesh"
 VERSION = 11
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
-
-UNIT_PER_METRE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
 
 
 # ------------------------------------------------------------------------------------------ stage

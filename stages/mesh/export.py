@@ -34,7 +34,36 @@ def mesh_measures(vertices, triangles) -> dict:
     return out
 
 
-METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UNIT_PER_METRE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
+
+
+def _units_note(units: str) -> str:
+    return f"units: {units}" if units != "sfm" else "units: arbitrary (SfM scale; no metric scale was found)"
+
+
+def _o3d_mesh(vertices, triangles, colours):
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(triangles, np.int32)))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours, 0, 1))
+    return mesh
+
+
+def _write_ply(path: Path, mesh, comment: str) -> None:
+    import open3d as o3d
+
+    o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False, write_vertex_normals=False)
+    _ply_comment(path, comment)
+
+
+def _write_stl(path: Path, mesh, header: str) -> None:
+    import open3d as o3d
+
+    mesh.compute_triangle_normals()
+    o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=False)
+    with open(path, "r+b") as f:  # the 80-byte header must not start with "solid" (ASCII STL)
+        f.write(header[:80].ljust(80).encode("ascii"))
 
 
 def export_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
@@ -44,21 +73,15 @@ def export_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict
     are (and the 3MF then says millimetres of nothing in particular)."""
     import open3d as o3d
 
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
-                                     o3d.utility.Vector3iVector(np.asarray(triangles, np.int32)))
-    mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours, 0, 1))
+    mesh = _o3d_mesh(vertices, triangles, colours)
     mesh.compute_vertex_normals()
     paths = {k: out_dir / f"mesh.{k}" for k in ("ply", "obj", "stl")}
-    note = f"units: {units}" if units != "sfm" else "units: arbitrary (SfM scale; no metric scale was found)"
-    o3d.io.write_triangle_mesh(str(paths["ply"]), mesh, write_ascii=False, write_vertex_normals=False)
-    _ply_comment(paths["ply"], f"{note}; made by the photogrammetry pipeline")
+    note = _units_note(units)
+    _write_ply(paths["ply"], mesh, f"{note}; made by the photogrammetry pipeline")
     o3d.io.write_triangle_mesh(str(paths["obj"]), mesh, write_vertex_normals=True, write_vertex_colors=False)
     text = paths["obj"].read_text()
     paths["obj"].write_text(f"# {note}\n" + text)
-    mesh.compute_triangle_normals()
-    o3d.io.write_triangle_mesh(str(paths["stl"]), mesh, write_ascii=False)
-    with open(paths["stl"], "r+b") as f:  # the 80-byte header must not start with "solid" (ASCII STL)
-        f.write(f"binary STL, {note}"[:80].ljust(80).encode("ascii"))
+    _write_stl(paths["stl"], mesh, f"binary STL, {note}")
     paths.update(_export_glb_3mf(out_dir, vertices, triangles, colours, units))
     return {k: p.name for k, p in paths.items()}
 
@@ -83,29 +106,21 @@ def stl_check(path: Path) -> dict:
 
 def export_cad_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
     """The decimated mesh for CAD: mesh_cad.stl (binary, units in the header) and mesh_cad.ply."""
-    import open3d as o3d
-
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
-                                     o3d.utility.Vector3iVector(np.asarray(triangles, np.int32)))
-    mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(colours, 0, 1))
-    note = f"units: {units}" if units != "sfm" else "units: arbitrary (SfM scale; no metric scale was found)"
+    mesh = _o3d_mesh(vertices, triangles, colours)
+    note = _units_note(units)
     paths = {k: out_dir / f"mesh_cad.{k}" for k in ("stl", "ply")}
-    o3d.io.write_triangle_mesh(str(paths["ply"]), mesh, write_ascii=False, write_vertex_normals=False)
-    _ply_comment(paths["ply"], f"{note}; decimated for CAD")
-    mesh.compute_triangle_normals()
-    o3d.io.write_triangle_mesh(str(paths["stl"]), mesh, write_ascii=False)
-    with open(paths["stl"], "r+b") as f:
-        f.write(f"binary STL, {note}, decimated for CAD"[:80].ljust(80).encode("ascii"))
+    _write_ply(paths["ply"], mesh, f"{note}; decimated for CAD")
+    _write_stl(paths["stl"], mesh, f"binary STL, {note}, decimated for CAD")
     return {k: p.name for k, p in paths.items()}
 
 
 def _export_glb_3mf(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
     import trimesh
 
-    metres = METRES_PER_UNIT.get(units, 1.0)
+    metres = 1.0 / UNIT_PER_METRE[units] if units in UNIT_PER_METRE else 1.0
     rgba = np.concatenate([np.clip(np.asarray(colours, np.float64), 0, 1) * 255, np.full((len(vertices), 1), 255)], 1)
     out = {}
-    for ext, scale in (("glb", metres), ("3mf", metres * 1000.0 if units in METRES_PER_UNIT else 1.0)):
+    for ext, scale in (("glb", metres), ("3mf", metres * 1000.0 if units in UNIT_PER_METRE else 1.0)):
         mesh = trimesh.Trimesh(vertices=np.asarray(vertices, np.float64) * scale, faces=np.asarray(triangles),
                                vertex_colors=rgba.astype(np.uint8), process=False)
         out[ext] = out_dir / f"mesh.{ext}"

@@ -224,7 +224,7 @@ class _FusedRender(torch.autograd.Function):
                 ctx.marks = (torch.zeros(len(density), dtype=torch.bool), torch.zeros(len(colour), dtype=torch.bool))
                 touched[0].append(ctx.marks[0])
                 touched[1].append(ctx.marks[1])
-            ctx.save_for_backward(rays_d, rgb, opacity, *out[5:])
+            ctx.save_for_backward(rays_d, *out[5:])
         return rgb, opacity, stats, depth_expected, depth_median
 
     @staticmethod
@@ -232,7 +232,7 @@ class _FusedRender(torch.autograd.Function):
         from .kernels import load
 
         res, voxel, step, degree = ctx.consts
-        rays_d, rgb, opacity, *saved = ctx.saved_tensors
+        rays_d, *saved = ctx.saved_tensors
         n = len(saved[2])  # the base index of each saved sample
         n_rows = res[0] * res[1] * res[2]
         C = 3 * (degree + 1) ** 2
@@ -243,8 +243,8 @@ class _FusedRender(torch.autograd.Function):
         marks = ctx.marks or (torch.zeros(n_rows, dtype=torch.bool), torch.zeros(n_rows, dtype=torch.bool))
         finite = (True, True)
         if n:
-            finite = load().render_backward(grad_rgb, grad_opacity, rays_d, rgb, opacity, *saved, res, voxel, step,
-                                            degree, gd, gc, *marks)
+            finite = load().render_backward(grad_rgb, grad_opacity, rays_d, *saved, res, voxel, step, degree, gd, gc,
+                                            *marks)
         for mark, ok in zip(marks, finite):
             mark.finite = bool(ok)  # every row it marks, it wrote and checked: RowAdam need not scan them again
         if dense:
@@ -256,8 +256,8 @@ def fused_render_applies(field: GridField, rays_o: torch.Tensor) -> bool:
     """Whether the compiled render can take this batch (CPU float32, a degree it shades)."""
     from .grid import _fused
 
-    return (_fused(field.density, field.colour, rays_o) is not None and field.sh_degree <= 2
-            and hasattr(_fused(rays_o), "render_forward"))
+    k = _fused(field.density, field.colour, rays_o)
+    return k is not None and field.sh_degree <= 2 and hasattr(k, "render_forward")
 
 
 def render_grid_fused(field: GridField, rays_o, rays_d, near, far, background, jitter=None,

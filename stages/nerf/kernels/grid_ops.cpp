@@ -239,7 +239,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
                                           int64_t degree, double colour_thr, double t_term, bool terminate,
                                           int64_t max_samples, bool save);
 std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opacity, torch::Tensor rays_d,
-                     torch::Tensor rgb, torch::Tensor opacity, torch::Tensor first, torch::Tensor count,
+                     torch::Tensor first, torch::Tensor count,
                      torch::Tensor base, torch::Tensor frac, torch::Tensor xs, torch::Tensor taus, torch::Tensor Ts,
                      torch::Tensor ws, torch::Tensor crgb, torch::Tensor live, torch::Tensor ray, std::vector<int64_t> res,
                      double voxel, double step, int64_t degree, torch::Tensor grad_density, torch::Tensor grad_colour,

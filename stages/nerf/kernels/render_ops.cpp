@@ -353,7 +353,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
 // wrote is finite in each buffer (checked as it writes: a non-finite sum stays non-finite), so that the
 // optimiser need not scan the rows again.
 std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opacity, torch::Tensor rays_d,
-                     torch::Tensor rgb, torch::Tensor opacity, torch::Tensor first, torch::Tensor count,
+                     torch::Tensor first, torch::Tensor count,
                      torch::Tensor base, torch::Tensor frac, torch::Tensor xs, torch::Tensor taus, torch::Tensor Ts,
                      torch::Tensor ws, torch::Tensor crgb, torch::Tensor live, torch::Tensor ray, std::vector<int64_t> res,
                      double voxel, double step, int64_t degree, torch::Tensor grad_density, torch::Tensor grad_colour,
@@ -364,7 +364,7 @@ std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opa
   TORCH_CHECK(grad_density.is_contiguous() && grad_colour.is_contiguous() && mark_density.is_contiguous() &&
                   mark_colour.is_contiguous(),
               "render_ops: contiguous gradient buffers");
-  const int64_t R = rgb.size(0), M = base.size(0);
+  const int64_t R = count.size(0), M = base.size(0);
   const int K = static_cast<int>((degree + 1) * (degree + 1));
   const int64_t C3 = 3 * K, N = res[0] * res[1] * res[2];
   TORCH_CHECK(grad_density.size(0) == N && grad_colour.size(0) == N && grad_colour.size(1) == C3,
