@@ -346,6 +346,12 @@ class MeshConfig:
     """Taubin smoothing iterations (0: none)."""
     max_faces: int = 200000
     """Decimate (quadric edge collapse) to at most this many faces (0: never)."""
+    solid_remesh: bool = True
+    """A closed mesh is re-extracted as the boundary of the volume it encloses (inside by ray parity,
+    marching cubes): the ground closing's walls and Poisson's folds can cross the surface, and a CAD
+    kernel refuses an STL with crossing faces (FreeCAD: "not a solid")."""
+    solid_cell_voxels: float = 1.0
+    """Grid cell of that re-extraction, in fusion voxels (coarser when ``max_faces`` needs it)."""
     target_faces: int = 0
     """Beside the full mesh, a decimated one for CAD with about this many faces (mesh_cad.stl / .ply;
     quadric edge collapse keeping boundaries, normals and topology), and its deviation from the full mesh

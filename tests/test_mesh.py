@@ -346,6 +346,35 @@ def test_the_stl_check_reads_the_file_as_a_cad_program_does(tmp_path):
     assert bad["closed"] and bad["edge_manifold"] and bad["self_intersecting_faces"] > 0 and not bad["valid_solid"]
 
 
+def test_solid_remesh_keeps_a_clean_surface_and_makes_crossing_faces_a_valid_solid(tmp_path):
+    """A clean sphere comes back on its surface (radial error a small fraction of the cell, volume to
+    0.5 %). Two overlapping spheres in one mesh (closed, but their faces cross): the result is the
+    boundary of what ray parity calls inside, the two spheres less their lens (2 V - 2 V_lens, the lens
+    counted twice), and the STL as a CAD program reads it is a valid solid."""
+    from stages.mesh import stl_check
+    from stages.mesh.cleanup import remesh_solid
+
+    r, cell = 20.0, 0.5
+    v, f = sphere(r, 80)
+    vs, fs, cs, info = remesh_solid(v, f, np.full_like(v, 0.5), cell)
+    radial = np.abs(np.linalg.norm(vs, axis=1) - r)
+    chord = r * (1 - np.cos(np.pi / 80))  # how far the input's faces are inside the true sphere
+    assert radial.max() < chord + 0.1 * cell, (radial.max(), chord)
+    m = mesh_measures(vs, fs)
+    assert m["watertight"] and m["edge_manifold"] and m["components"] == 1
+    assert m["volume"] == pytest.approx(mesh_measures(v, f)["volume"], rel=0.005)
+    assert info["distance_queries"] < 0.2 * np.prod(info["grid"])  # distances only in the shell
+    d = 15.0
+    v2, f2 = sphere(r, 80, (d, 0, 0))
+    vv, ff = np.vstack([v, v2]), np.vstack([f, f2 + len(v)])
+    vs, fs, _, info = remesh_solid(vv, ff, np.full_like(vv, 0.5), cell)
+    export_mesh(tmp_path, vs, fs, np.full_like(vs, 0.5), "mm")
+    check = stl_check(tmp_path / "mesh.stl")
+    assert check["valid_solid"] and check["self_intersecting_faces"] == 0, check
+    ball, lens = 4 / 3 * np.pi * r ** 3, np.pi * (4 * r + d) * (2 * r - d) ** 2 / 12
+    assert mesh_measures(vs, fs)["volume"] == pytest.approx(2 * ball - 2 * lens, rel=0.02)
+
+
 @pytest.mark.skipif(not step_export.available(), reason="cadquery-ocp (OpenCASCADE) is not installed")
 def test_step_round_trip_through_opencascade_is_a_valid_closed_solid_of_the_same_volume(tmp_path):
     """The CAD mesh as STEP: OCP reads the file back as one valid solid, closed, in the stated units,

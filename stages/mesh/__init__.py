@@ -29,7 +29,7 @@ from .ground import _join_pinched, boundary_loops, close_to_ground, ground_outli
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 11
+VERSION = 12
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -134,7 +134,7 @@ def run(ctx: StageContext) -> dict:
     closing, why = choose_closing(cfg.closing, levelled_by if ground is not None else None, centres, v)
     ctx.log(f"[mesh] closing: {closing} ({why})")
     v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground,
-                                  poisson_voxel=voxel if closing == "poisson" else None)
+                                  poisson_voxel=voxel if closing == "poisson" else None, voxel=voxel)
     steps["closing"] = {"method": closing, "why": why}
     v = apply_transform(np.linalg.inv(R_T), v)
     if len(f) == 0:

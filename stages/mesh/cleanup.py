@@ -39,14 +39,17 @@ def poisson_surface(ms, depth: int, log=None) -> dict:
     return info
 
 
-def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson_voxel: float | None = None):
+def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson_voxel: float | None = None,
+               voxel: float | None = None):
     """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
     optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps).
 
     ``ground``: (rim_tol, spacing, see_through) in a frame whose z = 0 is the ground the object stands
     on: the underside is closed onto it (close_to_ground) before the remaining holes are capped.
     ``poisson_voxel``: close the surface with a screened Poisson reconstruction at about this voxel
-    instead (for an object seen from all around with no ground to close onto)."""
+    instead (for an object seen from all around with no ground to close onto).
+    ``voxel``: the fusion's voxel; with mesh.solid_remesh a closed result is re-extracted on a grid of
+    mesh.solid_cell_voxels of it (remesh_solid), so that no face crosses another."""
     import pymeshlab as ml
 
     ms = ml.MeshSet()
@@ -134,6 +137,16 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     if cfg.max_hole_edges > 0:
         v, f, col, added = fill_small_loops(v, f, col, int(cfg.max_hole_edges))
         steps["faces_added_fan_fill"] = added
+    if voxel and cfg.solid_remesh and len(f) and not boundary_loops(len(v), f):
+        # cells no finer than max_faces allows: marching cubes gives about 2 faces per cell of area
+        area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+        cell = cfg.solid_cell_voxels * voxel
+        if cfg.max_faces:
+            cell = max(cell, float(np.sqrt(2.2 * area / cfg.max_faces)))
+        v, f, col, steps["solid_remesh"] = remesh_solid(v, f, col, cell, cfg.min_component_fraction)
+        if log:
+            log(f"[mesh] re-extracted as the boundary of the enclosed volume (cell {cell:.4g}): "
+                f"{len(f)} faces, {steps['solid_remesh']['seconds']} s")
     return v, f, col, steps
 
 
@@ -197,3 +210,60 @@ def fill_small_loops(vertices, triangles, colours, max_edges: int):
     if not new_faces:
         return vertices, triangles, colours, 0
     return np.array(v), np.concatenate([f, np.array(new_faces)]), np.array(c), len(new_faces)
+
+
+def remesh_solid(vertices, triangles, colours, cell: float, min_component_fraction: float = 0.01):
+    """The closed surface re-extracted as the boundary of what it encloses: inside/outside from ray
+    parity (open3d's occupancy, a majority of three rays per grid point), the zero crossing placed by
+    the distance to the surface, marching cubes on a grid of ``cell``. Whatever the input's folds (the
+    ground closing's walls through the surface, Poisson's bubbles), the result is the boundary of a
+    volume: closed, manifold and free of crossing faces, which is what a CAD kernel asks of an STL.
+
+    Distances are computed only where the inside changes within a grid point's 3x3x3 neighbourhood: the
+    corners of the cells marching cubes cuts, a thin shell (a distance query costs ten occupancy
+    queries). Colours come from the nearest input vertex. Returns (vertices, triangles, colours, info)."""
+    import time
+
+    import open3d as o3d
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+    from skimage.measure import marching_cubes
+
+    t0 = time.perf_counter()
+    v = np.asarray(vertices, np.float64)
+    lo = v.min(0) - 3 * cell
+    shape = np.ceil((v.max(0) + 3 * cell - lo) / cell).astype(np.int64) + 1
+    # in the grid's own frame (origin at lo) so that float32 keeps sub-cell precision far from the origin
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor((v - lo).astype(np.float32)),
+                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    axes = [cell * np.arange(n, dtype=np.float32) for n in shape]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+    inside = scene.compute_occupancy(o3d.core.Tensor(grid), nsamples=3).numpy() > 0.5
+    inside[[0, -1]], inside[:, [0, -1]], inside[:, :, [0, -1]] = False, False, False  # the padding is outside
+    band = ndimage.maximum_filter(inside, size=3) != ndimage.minimum_filter(inside, size=3)
+    sdf = np.where(inside, -2.0 * cell, 2.0 * cell).astype(np.float32)
+    dist = scene.compute_distance(o3d.core.Tensor(grid[band])).numpy()
+    # never exactly zero: a grid point on the surface would give marching cubes coincident vertices
+    # (degenerate faces, which a CAD import reads as holes)
+    dist = np.clip(dist, 1e-3 * cell, 2.0 * cell)
+    sdf[band] = np.where(inside[band], -dist, dist)
+    mv, mf, _, _ = marching_cubes(sdf, 0.0, spacing=(cell,) * 3, allow_degenerate=False)
+    mv = mv.astype(np.float64) + lo
+    mf = mf.astype(np.int64)
+    # bubbles where the input's parity flips inside a fold: keep the pieces that carry the surface
+    import pymeshlab as ml
+
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=mv, face_matrix=mf.astype(np.int32)))
+    faces_mc = len(mf)
+    largest = _largest_component_faces(ms)
+    ms.meshing_remove_connected_component_by_face_number(
+        mincomponentsize=max(1, int(min_component_fraction * largest)), removeunref=True)
+    m = ms.current_mesh()
+    mv, mf = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
+    _, nearest = cKDTree(v).query(mv, workers=-1)
+    info = {"cell": float(cell), "grid": [int(n) for n in shape], "distance_queries": int(band.sum()),
+            "faces_marching_cubes": int(faces_mc), "faces": int(len(mf)),
+            "faces_in_bubbles_removed": int(faces_mc - len(mf)), "seconds": round(time.perf_counter() - t0, 2)}
+    return mv, mf, np.asarray(colours, np.float64)[nearest], info
