@@ -3,6 +3,7 @@ PYTHON3 ?= python3
 VENV    := .venv
 PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
+VIEWER  := $(VENV)/pipeline-viewer/viewer.js
 
 PHOTOS ?=
 OUT    ?=
@@ -20,15 +21,19 @@ $(STAMP): requirements.txt scripts/system-deps.sh $(wildcard stages/nerf/kernels
 	$(PY) -m stages.nerf.kernels || echo "grid kernels not built: the pure-torch path runs instead (3-4x slower)"
 	touch $(STAMP)
 
-venv: $(STAMP)
+# the report's 3-D view (three.js from npm, bundled once); without it the report says why and keeps its pictures
+$(VIEWER): pipeline/viewer/viewer.js pipeline/viewer/package.json pipeline/viewer/package-lock.json scripts/build-viewer.sh | $(STAMP)
+	bash scripts/build-viewer.sh $(VIEWER) || echo "report 3-D view not built: the report shows still pictures of the mesh"
 
-reconstruct: $(STAMP)
+venv: $(STAMP) $(VIEWER)
+
+reconstruct: $(STAMP) $(VIEWER)
 	$(PY) -m pipeline reconstruct $(PHOTOS) --preset $(PRESET) $(if $(OUT),--out $(OUT)) $(if $(POSES),--poses $(POSES))
 
-test: $(STAMP)
+test: $(STAMP) $(VIEWER)
 	$(PY) -m pytest -m "not slow"
 
-test-all: $(STAMP)
+test-all: $(STAMP) $(VIEWER)
 	$(PY) -m pytest
 
 clean-runs:

@@ -82,6 +82,79 @@ def _fmt(x) -> str:
     return str(x)
 
 
+VIEW_MAX_FACES = 40000
+"""The 3-D view's mesh is decimated to this many faces (about 1 MB in the page)."""
+VIEW_MAX_POINTS = 20000
+
+
+def viewer_bundle() -> Path:
+    """three.js and our viewer.js in one file, built at install (scripts/build-viewer.sh)."""
+    import sys
+
+    return Path(sys.prefix) / "pipeline-viewer" / "viewer.js"
+
+
+def _b64(a: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(a).astype(a.dtype.newbyteorder("<"), copy=False).tobytes()).decode("ascii")
+
+
+def view_data(ws: Path, max_faces: int = VIEW_MAX_FACES) -> dict | None:
+    """What the 3-D view shows, in the mesh file's frame and units: the mesh (decimated for the page),
+    the sparse points and the cameras (from mesh/transforms.json)."""
+    import open3d as o3d
+
+    from pipeline.geometry import apply_transform
+
+    m = o3d.io.read_triangle_mesh(str(ws / "mesh" / "mesh.ply"))
+    if len(m.triangles) == 0:
+        return None
+    if len(m.triangles) > max_faces:
+        m = m.simplify_quadric_decimation(max_faces)
+    v = np.asarray(m.vertices, np.float32)
+    col = np.asarray(m.vertex_colors) if m.has_vertex_colors() else np.full((len(v), 3), 0.7)
+    out = {"mesh": {"positions": _b64(v), "indices": _b64(np.asarray(m.triangles, np.uint32)),
+                    "colors": _b64(np.clip(np.round(col * 255), 0, 255).astype(np.uint8))}}
+    info = json.loads((ws / "mesh" / "mesh.json").read_text())
+    pts_path, scene_path = ws / "rays" / "points.npy", ws / "rays" / "scene.json"
+    if pts_path.is_file() and scene_path.is_file() and "output_from_world" in info:
+        pts = np.load(pts_path).astype(np.float64)
+        if len(pts):
+            world = apply_transform(np.asarray(json.loads(scene_path.read_text())["world_from_norm"]), pts)
+            pts = apply_transform(np.asarray(info["output_from_world"]), world)
+            pts = pts[:: max(1, len(pts) // VIEW_MAX_POINTS)]
+            out["points"] = _b64(pts.astype(np.float32))
+    tf = ws / "mesh" / "transforms.json"
+    if tf.is_file():
+        t = json.loads(tf.read_text())
+        cams = []
+        for fr in t.get("frames", []):
+            c2w = np.asarray(fr["transform_matrix"], np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL -> OpenCV axes
+            k = {key: fr.get(key, t.get(key)) for key in ("fl_x", "fl_y", "cx", "cy", "w", "h")}
+            if None in k.values():
+                continue
+            cams.append({"c2w": c2w.reshape(-1).tolist(), "fx": k["fl_x"], "fy": k["fl_y"], "cx": k["cx"], "cy": k["cy"],
+                         "width": k["w"], "height": k["h"]})
+        out["cameras"] = cams
+    return out
+
+
+def viewer_html(ws: Path) -> str:
+    """The turnable 3-D view, self-contained (data and three.js inline), or a line saying why not."""
+    bundle = viewer_bundle()
+    if not bundle.is_file():
+        return ("<p><i>3-D view not available: the viewer bundle was not built at install "
+                f"({html.escape(str(bundle))}; `make venv` builds it with npm).</i></p>")
+    data = view_data(ws)
+    if data is None:
+        return ""
+    payload = json.dumps(data).replace("</", "<\\/")
+    controls = "".join(f'<label><input type=checkbox data-layer={k} checked> {k}</label> ' for k in ("points", "cameras"))
+    return ("<h3>3-D view</h3><p style='font-size:12px'>drag: turn &middot; wheel: zoom &middot; right drag: move "
+            f"&middot; {controls}</p><div class=view3d data-source=view3d-data style='width:100%;height:520px'></div>"
+            f"<script type=application/json id=view3d-data>{payload}</script>"
+            f"<script>{bundle.read_text()}</script>")
+
+
 def write_report_html(workspace: Path) -> Path:
     import matplotlib
 
@@ -181,6 +254,7 @@ def write_report_html(workspace: Path) -> Path:
             imgs = "".join(f'<img src="{_png_uri(b)}" alt="mesh view {i}">'
                            for i, b in enumerate(render_mesh_views(v, f)))
             parts.append(f"<h2>Mesh</h2><div class=grid>{imgs}</div>")
+            parts.append(viewer_html(ws))
         keys = ("units", "scale_source", "vertices", "faces", "watertight", "edge_manifold", "vertex_manifold",
                 "components", "boundary_loops", "area", "volume", "bbox_size", "levelled_by")
         parts.append(_table([(k, mesh.get(k)) for k in keys if k in mesh]))

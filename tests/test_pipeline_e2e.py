@@ -154,6 +154,43 @@ def test_report_page_has_every_section_and_no_missing_image(posed_full_run, tmp_
     assert title and title.group(1) == f"broken:0/{len(srcs)}", (title and title.group(1), out.stderr[-500:])
 
 
+
+def test_report_3d_view_draws_the_mesh_in_headless_chromium(posed_full_run, tmp_path):
+    """The report's turnable view (three.js, inlined): the page needs no network, its canvas draws the
+    mesh (pixels unlike the background), and nothing reaches the console as an error."""
+    import re
+    import shutil as sh
+    import subprocess
+
+    from pipeline.report_html import viewer_bundle
+
+    ws, _, _ = posed_full_run
+    page = (ws / "report.html").read_text()
+    if not viewer_bundle().is_file():
+        pytest.skip(f"the viewer bundle was not built ({viewer_bundle()}): `make venv` builds it with npm")
+    assert "<h3>3-D view" in page and 'class=view3d' in page
+    assert not re.search(r'<script[^>]+src=|https?://[^"\s]*\.js', page)  # everything inline
+    browser = sh.which("chromium") or sh.which("chromium-browser")
+    if browser is None:
+        pytest.skip("headless Chromium not installed (Debian package chromium)")
+    probe = tmp_path / "probe.html"
+    catch = ("<script>window.__errs=[];addEventListener('error',e=>__errs.push(String(e.message)));"
+             "const __ce=console.error;console.error=(...a)=>{__errs.push(a.join(' '));__ce(...a)};"
+             "addEventListener('load',()=>setTimeout(()=>{const v=document.querySelector('.view3d');"
+             "document.title='drawn:'+(v&&v.dataset.drawnPixels)+';errors:'+__errs.length+':'+__errs.join('|')},300))"
+             "</script>")
+    probe.write_text(page.replace("<body>", "<body>" + catch, 1))
+    out = subprocess.run([browser, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                          "--disable-quic", "--no-first-run", "--disable-background-networking",
+                          "--disable-component-update", "--disable-sync", "--window-size=1100,900",
+                          f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000", "--dump-dom",
+                          probe.as_uri()], capture_output=True, text=True, timeout=180)
+    title = re.search(r"<title>drawn:(\d+);errors:(\d+):(.*?)</title>", out.stdout)
+    assert title, out.stderr[-800:]
+    drawn, errors = int(title.group(1)), int(title.group(2))
+    assert errors == 0, title.group(3)
+    assert drawn > 0.05 * 1100 * 520, drawn  # the mesh fills a fair part of the 520 px high canvas
+
 def test_robovision_mesh_against_its_reference_cloud(tmp_path):
     """The real object with its calibrated cameras (metres) as --poses: the exported mesh, mapped back to
     the cameras' frame, against the PMVS reference cloud (metres; the mesh cropped to the cloud's box).
