@@ -352,6 +352,16 @@ class MeshConfig:
     kernel refuses an STL with crossing faces (FreeCAD: "not a solid")."""
     solid_cell_voxels: float = 1.0
     """Grid cell of that re-extraction, in fusion voxels (coarser when ``max_faces`` needs it)."""
+    flatten_planes: bool = False
+    """Find the mesh's planar regions and snap their vertices onto the fitted planes (where two or three
+    meet, onto their edge or corner), before the solid re-extraction; per region the RMS distance from
+    its plane before and after goes into mesh.json (``cleanup.planes``)."""
+    plane_tolerance_voxels: float = 1.5
+    """A face belongs to a plane when its corners are within this many fusion voxels of it ..."""
+    plane_max_angle_deg: float = 30.0
+    """... and its normal within this angle of the plane's."""
+    plane_min_area_fraction: float = 0.01
+    """Planar regions smaller than this fraction of the mesh's area are left alone."""
     target_faces: int = 0
     """Beside the full mesh, a decimated one for CAD with about this many faces (mesh_cad.stl / .ply;
     quadric edge collapse keeping boundaries, normals and topology), and its deviation from the full mesh

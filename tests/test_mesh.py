@@ -329,6 +329,60 @@ def test_decimation_for_cad_keeps_the_shape_and_says_how_far_it_moved():
     assert len(fd) <= 200 and info["deviation_max"] < 1e-5 * 30 and mesh_measures(vd, fd)["watertight"]  # float32
 
 
+
+def _box_with_hole(cell=1.0):
+    """A 60 x 40 x 20 box with a 20 x 16 through-hole, as marching cubes gives it from the exact signed
+    distance (its faces exactly planar, its edges bevelled within a cell), and that distance."""
+    from skimage.measure import marching_cubes
+
+    def box(p, lo, hi):
+        q = np.abs(p - (lo + hi) / 2) - (hi - lo) / 2
+        return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+
+    def sdf(p):
+        return np.maximum(box(p, np.array([0.0, 0, 0]), np.array([60.0, 40, 20])),
+                          -box(p, np.array([20.0, 12, -10]), np.array([40.0, 28, 30])))
+
+    axes = [np.arange(-5, n, cell) for n in (66, 46, 26)]
+    v, f, _, _ = marching_cubes(sdf(np.stack(np.meshgrid(*axes, indexing="ij"), -1)), 0.0, spacing=(cell,) * 3)
+    return v - 5.0, f.astype(np.int64), sdf
+
+
+def test_planes_of_a_noisy_box_with_a_hole_come_back_and_flattening_puts_it_on_them():
+    """Ten planes (six outer faces, four hole walls) under 0.15 of noise: all found, each offset to
+    0.1 (measured: 0.08 at most, a hole wall), and the flattened vertices' distance from the true surface
+    0.15 -> 0.010 RMS (bound 0.02; edge and corner vertices go onto the planes' intersections: max 0.06)."""
+    from stages.mesh.planes import flatten_mesh
+
+    v, f, sdf = _box_with_hole()
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
+    m.compute_vertex_normals()
+    noisy = v + np.asarray(m.vertex_normals) * np.random.default_rng(0).normal(0, 0.15, len(v))[:, None]
+    area = mesh_measures(v, f)["area"]
+    fv, ff, _, info = flatten_mesh(noisy, f, np.full_like(v, 0.5), 1.0, 30.0, 0.01 * area)
+    found = sorted((int(np.argmax(np.abs(p["normal"]))), abs(p["offset"])) for p in info["planes"])
+    truth = sorted([(0, 0), (0, 60), (0, 20), (0, 40), (1, 0), (1, 40), (1, 12), (1, 28), (2, 0), (2, 20)])
+    assert [a for a, _ in found] == [a for a, _ in truth]
+    assert np.abs(np.array([d for _, d in found]) - np.array([d for _, d in truth])).max() < 0.1, found
+    assert np.sqrt(np.mean(sdf(noisy) ** 2)) > 0.14
+    assert np.sqrt(np.mean(sdf(fv) ** 2)) < 0.02 and np.abs(sdf(fv)).max() < 0.1
+    assert all(p["rms_before"] > 0.1 and p["rms_after_snap"] < 0.03 for p in info["planes"])
+    assert mesh_measures(fv, ff)["watertight"]
+
+
+def test_decimating_a_box_with_a_hole_keeps_it_closed_and_on_its_planes():
+    """Twentyfold fewer faces: still closed with its hole (genus 1), every face within half a cell of the
+    true surface (measured 0.46: the bevels), and the reported deviation covers that."""
+    from stages.mesh import decimate
+
+    v, f, sdf = _box_with_hole()
+    vd, fd, _, info = decimate(v, f, np.full_like(v, 0.5), len(f) // 20)
+    m = mesh_measures(vd, fd)
+    assert m["watertight"] and m["genus"] == 1, m
+    w = np.random.default_rng(1).dirichlet([1, 1, 1], size=len(fd))
+    on_faces = np.abs(sdf((vd[fd] * w[..., None]).sum(1)))
+    assert on_faces.max() < 0.5 and on_faces.max() <= info["deviation_max"] + 1e-3
+
 def test_the_stl_check_reads_the_file_as_a_cad_program_does(tmp_path):
     """Closed and clean: a valid solid. Two spheres that overlap: each closed, but the file's faces cross,
     which the in-memory measures do not see."""

@@ -136,6 +136,14 @@ def run(ctx: StageContext) -> dict:
     v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground,
                                   poisson_voxel=voxel if closing == "poisson" else None, voxel=voxel)
     steps["closing"] = {"method": closing, "why": why}
+    for p in steps.get("planes", {}).get("planes", []):  # into the exported mesh's frame and units
+        for k in ("offset", "rms_before", "max_before", "rms_after_snap", "rms_after"):
+            if p.get(k) is not None:
+                p[k] *= unit_scale
+        p["area"] *= unit_scale ** 2
+        p["box"] = (np.asarray(p["box"]) * unit_scale).tolist()
+    if "planes" in steps:
+        steps["planes"]["max_move"] *= unit_scale
     v = apply_transform(np.linalg.inv(R_T), v)
     if len(f) == 0:
         raise StageError("cleanup removed every face (the fused surface was only small pieces); "

@@ -137,6 +137,15 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     if cfg.max_hole_edges > 0:
         v, f, col, added = fill_small_loops(v, f, col, int(cfg.max_hole_edges))
         steps["faces_added_fan_fill"] = added
+    if voxel and cfg.flatten_planes and len(f):
+        from .planes import flatten_mesh, plane_residuals
+
+        area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+        v, f, col, steps["planes"] = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel,
+                                                  cfg.plane_max_angle_deg, cfg.plane_min_area_fraction * area)
+        if log:
+            log(f"[mesh] {len(steps['planes']['planes'])} planar region(s) flattened, "
+                f"{steps['planes']['vertices_moved']} vertices moved")
     if voxel and cfg.solid_remesh and len(f) and not boundary_loops(len(v), f):
         # cells no finer than max_faces allows: marching cubes gives about 2 faces per cell of area
         area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
@@ -147,12 +156,17 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         if log:
             log(f"[mesh] re-extracted as the boundary of the enclosed volume (cell {cell:.4g}): "
                 f"{len(f)} faces, {steps['solid_remesh']['seconds']} s")
+        if "planes" in steps:  # the planes as the exported surface has them (edges bevelled at one cell)
+            for p, rms in zip(steps["planes"]["planes"], plane_residuals(v, f, steps["planes"]["planes"],
+                                                                          cfg.plane_tolerance_voxels * voxel)):
+                p["rms_after"] = rms
     return v, f, col, steps
 
 
 def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200_000):
     """A copy of the mesh with about ``target_faces`` faces (quadric edge collapse keeping the boundary,
-    the normals' orientation and the topology, planar regions collapsed as planes), and how far it
+    the normals' orientation and the topology; not pymeshlab's planar quadric, which on a box with a
+    through-hole bridged the hole and left the mesh open), and how far it
     deviates from the full mesh: Hausdorff distance sampled both ways (max of the two, mean of the
     two), in the mesh's units and as a fraction of its diagonal."""
     import pymeshlab as ml
@@ -165,7 +179,7 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
     ms.add_mesh(full)
     if len(triangles) > target_faces:
         ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), preserveboundary=True,
-                                                    preservenormal=True, preservetopology=True, planarquadric=True,
+                                                    preservenormal=True, preservetopology=True, planarquadric=False,
                                                     optimalplacement=True, autoclean=True)
     m = ms.current_mesh()
     v, f, c = m.vertex_matrix().copy(), m.face_matrix().copy(), m.vertex_color_matrix()[:, :3].copy()

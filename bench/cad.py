@@ -1,0 +1,110 @@
+"""The CAD deliverable, measured (issue 16): `--cad` on the built-in sample (with and without
+mesh.flatten_planes) and on a robovision capture, each from the bench's cached workspace (only the
+mesh stage reruns), then FreeCAD 0.20 (Debian's freecadcmd) turning mesh_cad.stl into a solid and
+reading mesh.step, with seconds; flatness of the sample's true planes by bench/planarity.py.
+
+    python -m bench.cad          (after `make bench` has made the workspaces)
+
+Writes bench/cad.json; bench/report.py puts its table into BENCHMARKS.md.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.run import SCENES, WORK, prepare_scene  # noqa: E402
+
+OUT = ROOT / "bench" / "cad.json"
+CASES = [("sample", "loaded/quiet", []), ("sample", "loaded/quiet", ["mesh.flatten_planes=true"]),
+         ("rv-2016_10_25__12_12_50", "rv-2016_10_25__12_12_50/ours-balanced", [])]
+"""(scene, workspace under bench/runs to start from, overrides). The sample is `make reconstruct`'s own
+(bench.loaded's quiet run, through the CLI: SfM cameras, ArUco scale); the capture has its true cameras."""
+
+
+def freecad_check(stl: Path, step: Path | None) -> dict:
+    exe = shutil.which("freecadcmd")
+    if exe is None:
+        return {"skipped": "freecadcmd not installed (Debian package freecad-python3)"}
+    out = stl.parent / "freecad_check.json"
+    env = dict(os.environ, FC_STL=str(stl), FC_OUT=str(out))
+    if step is not None and step.exists():
+        env["FC_STEP"] = str(step)
+    t = time.perf_counter()
+    subprocess.run([exe, str(ROOT / "bench" / "freecad_check.py")], env=env, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL, timeout=1200)
+    r = json.loads(out.read_text()) if out.exists() else {"error": "freecadcmd wrote no result"}
+    r["wall_seconds"] = round(time.perf_counter() - t, 1)
+    return r
+
+
+def planarity(ws: Path, prep: dict) -> str | None:
+    res = subprocess.run([sys.executable, str(ROOT / "bench" / "planarity.py"), str(ws), str(prep["poses"]),
+                          str(prep["truth_mesh"])], capture_output=True, text=True)
+    last = res.stdout.strip().splitlines()[-1:] or [""]
+    return last[0] if last[0].startswith("all planar faces") else None
+
+
+def run_case(scene_name: str, source: str, sets: list[str]) -> dict:
+    from pipeline.config import load_config
+    from pipeline.runner import RunInputs, reconstruct
+
+    src = WORK / source
+    tag = "+".join(s.split("=")[0].split(".")[-1] for s in sets) or "default"
+    ws = WORK / "cad" / f"{scene_name}-{tag}"
+    shutil.rmtree(ws, ignore_errors=True)
+    ws.mkdir(parents=True)
+    for stage in ("sfm", "rays", "nerf", "depth", "fuse", "photos"):
+        if (src / stage).exists():
+            shutil.copytree(src / stage, ws / stage)
+    t = time.perf_counter()
+    if scene_name == "sample":  # as a user runs it
+        cmd = [sys.executable, "-m", "pipeline", "reconstruct", "--out", str(ws), "--cad"]
+        for s in sets:
+            cmd += ["--set", s]
+        subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        rep = json.loads((ws / "report.json").read_text())
+        photos = ws / "photos"
+        prep = {"poses": photos / "transforms.json", "truth_mesh": photos / "ground_truth.ply"}
+    else:
+        scene = SCENES[scene_name]
+        prep = prepare_scene(scene)
+        cfg = load_config("balanced", overrides=list(scene.overrides) + sets + ["mesh.target_faces=20000"])
+        run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"],
+                        truth=prep["poses"], truth_mesh=prep["truth_mesh"], holdout=prep.get("holdout"))
+        rep = reconstruct(run, ws, cfg, log=lambda s: None)
+    mesh_s = time.perf_counter() - t
+    m = rep["mesh"]
+    cad = m.get("cad", {})
+    row = {"scene": scene_name, "sets": sets, "mesh_stage_seconds": round(mesh_s, 1), "faces_full": m["faces"],
+           "units": m["units"], "stl_check": m["stl_check"], "cad_faces": cad.get("faces"),
+           "deviation_max_pct": 100 * cad.get("deviation_max_rel_diagonal", float("nan")),
+           "deviation_mean_pct": 100 * cad.get("deviation_mean_rel_diagonal", float("nan")),
+           "cad_stl_check": cad.get("stl_check"), "step": cad.get("step"),
+           "chamfer_pct": 100 * (m.get("error", {}).get("chamfer_rel_diagonal") or float("nan")),
+           "fscore": m.get("error", {}).get("fscore"),
+           "planes": len(m.get("cleanup", {}).get("planes", {}).get("planes", []))}
+    row["freecad"] = freecad_check(ws / "mesh" / "mesh_cad.stl", ws / "mesh" / "mesh.step")
+    row["planarity"] = planarity(ws, prep) if scene_name == "sample" else None
+    return row
+
+
+def main() -> int:
+    rows = []
+    for case in CASES:
+        row = run_case(*case)
+        print(json.dumps(row, default=str), flush=True)
+        rows.append(row)
+    OUT.write_text(json.dumps({"measured": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,225 @@
+"""Flat where the object is flat: planar regions found on the mesh, and (mesh.flatten_planes) their
+vertices snapped onto the fitted planes, with the vertices where two or three regions meet put on
+their intersection line or corner, so that edges stay sharp.
+
+Regions: a plane is proposed from the neighbourhood of seed faces drawn by area; the faces within
+``tol`` of it whose normals are within ``max_angle_deg`` of its normal are split into connected pieces; each piece large enough is
+refitted (area-weighted) and grown over adjacent faces that fit it too. Repeated on the faces left."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def _face_geometry(v: np.ndarray, f: np.ndarray):
+    e1, e2 = v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
+    n = np.cross(e1, e2)
+    area2 = np.linalg.norm(n, axis=1)
+    return n / np.maximum(area2, 1e-300)[:, None], 0.5 * area2, v[f].mean(1)
+
+
+def _face_adjacency(f: np.ndarray):
+    """Sparse (F, F) matrix of faces sharing an edge."""
+    from scipy import sparse
+
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
+    fid = np.tile(np.arange(len(f)), 3)
+    key = e[:, 0] * (int(f.max()) + 1) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    k, fo = key[order], fid[order]
+    same = k[1:] == k[:-1]
+    a, b = fo[:-1][same], fo[1:][same]
+    adj = sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(len(f), len(f))).tocsr()
+    return (adj + adj.T).tocsr()
+
+
+def _plane_fit(points: np.ndarray, weights: np.ndarray):
+    w = weights / weights.sum()
+    c = (points * w[:, None]).sum(0)
+    cov = ((points - c) * w[:, None]).T @ (points - c)
+    _, vecs = np.linalg.eigh(cov)
+    n = vecs[:, 0]
+    return n, float(n @ c)
+
+
+def find_planes(vertices, triangles, tol: float, max_angle_deg: float = 15.0, min_area: float = 0.0,
+                max_planes: int = 24, seed: int = 0) -> list[dict]:
+    """Planar regions of a mesh: each {normal, offset (n.x = offset), faces (indices), area, rms, max}
+    where rms / max are the region's vertices' distances from its plane (before any snapping)."""
+    from scipy.sparse.csgraph import connected_components
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    normals, areas, centres = _face_geometry(v, f)
+    adj = _face_adjacency(f)
+    cos_max = np.cos(np.radians(max_angle_deg))
+    free = np.ones(len(f), bool)
+    rng = np.random.default_rng(seed)
+    planes: list[dict] = []
+    misses = 0
+    while len(planes) < max_planes and misses < 8 and free.sum() >= 3:
+        idx = np.nonzero(free)[0]
+        # proposals from a seed face's own neighbourhood (two rings, least squares), seeds drawn by
+        # area: small planes are found as readily as large ones; the proposal covering the most area
+        # within tol wins
+        best, best_area = None, 0.0
+        p_area = areas[idx] / areas[idx].sum()
+        for seed_face in rng.choice(idx, min(64, len(idx)), replace=False, p=p_area):
+            hood = np.zeros(len(f))
+            hood[seed_face] = 1.0
+            hood = adj @ (adj @ hood + hood) + hood > 0
+            hood &= free
+            if hood.sum() < 4:
+                continue
+            n, d = _plane_fit(v[f[hood]].reshape(-1, 3), np.repeat(areas[hood], 3))
+            near = (np.abs(v[f[idx]] @ n - d).max(1) < tol) & (np.abs(normals[idx] @ n) > cos_max)
+            a = areas[idx][near].sum()
+            if a > best_area:
+                best, best_area = (n, d), a
+        if best is None or best_area < min_area:
+            break
+        n, d = best
+        cand = free & (np.abs(v[f] @ n - d).max(1) < tol) & (np.abs(normals @ n) > cos_max)
+        sub = adj[cand][:, cand]
+        _, lab = connected_components(sub, directed=False)
+        cidx = np.nonzero(cand)[0]
+        found = False
+        for c in np.argsort(-np.bincount(lab, weights=areas[cidx])):
+            region = cidx[lab == c]
+            if areas[region].sum() < min_area:
+                break
+            region = _grow(v, f, normals, areas, adj, region, free, tol, cos_max)
+            if areas[region].sum() < min_area:
+                continue
+            n_r, d_r = _plane_fit(v[f[region]].reshape(-1, 3), np.repeat(areas[region], 3))
+            for _ in range(2):  # refit on the region's core: its rim's faces (an edge's bevel) pull the plane
+                res = np.abs(v[f[region]] @ n_r - d_r).max(1)
+                core = region[(res < 2.5 * np.sqrt(np.mean(res ** 2))) & (np.abs(normals[region] @ n_r) > np.cos(np.radians(15)))]
+                if len(core) < 3:
+                    break
+                n_r, d_r = _plane_fit(v[f[core]].reshape(-1, 3), np.repeat(areas[core], 3))
+            dist = np.abs(v[np.unique(f[region])] @ n_r - d_r)
+            planes.append({"normal": n_r, "offset": d_r, "faces": region, "area": float(areas[region].sum()),
+                           "rms": float(np.sqrt(np.mean(dist ** 2))), "max": float(dist.max())})
+            free[region] = False
+            found = True
+        if not found:
+            misses += 1
+            free[cand] = False  # nothing large enough here: do not propose it again
+    return planes
+
+
+def _grow(v, f, normals, areas, adj, region, free, tol, cos_max, rounds: int = 50):
+    """Refit the region's plane and add the adjacent free faces that fit it, until nothing changes."""
+    inside = np.zeros(len(f), bool)
+    inside[region] = True
+    for _ in range(rounds):
+        n, d = _plane_fit(v[f[inside]].reshape(-1, 3), np.repeat(areas[inside], 3))
+        ring = (adj @ inside.astype(np.float64) > 0) & ~inside & free
+        if not ring.any():
+            break
+        fits = ring & (np.abs(normals @ n) > cos_max) & (np.abs(v[f] @ n - d).max(1) < tol)
+        if not fits.any():
+            break
+        inside |= fits
+    return np.nonzero(inside)[0]
+
+
+def flatten(vertices, triangles, planes: list[dict], tol: float, stiffness: float = 1e6,
+            min_edge_angle_deg: float = 30.0):
+    """Vertices of each region, and those within ``tol`` of a region plane that touches them within two
+    rings, moved onto the plane(s): one plane, its projection; two, the nearest point of their
+    intersection line; three, their corner (least squares with a small pull to the original position,
+    so near-parallel planes stay well posed). Returns (vertices, moved mask)."""
+    from scipy import sparse
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(triangles, np.int64)
+    if not planes:
+        return v.copy(), np.zeros(len(v), bool)
+    P = len(planes)
+    label = np.full(len(f), -1)
+    for i, p in enumerate(planes):
+        label[p["faces"]] = i
+    vf = sparse.coo_matrix((np.ones(3 * len(f)), (f.reshape(-1), np.repeat(np.arange(len(f)), 3))),
+                           shape=(len(v), len(f))).tocsr()
+    lab = label >= 0
+    onehot = sparse.coo_matrix((np.ones(lab.sum()), (np.nonzero(lab)[0], label[lab])), shape=(len(f), P)).tocsr()
+    ring1 = (vf @ onehot).toarray() > 0  # (V, P): a face of the region touches the vertex
+    ring2 = (vf @ (vf.T @ (vf @ onehot))).toarray() > 0
+    normals = np.stack([p["normal"] for p in planes])
+    offsets = np.array([p["offset"] for p in planes])
+    dist = np.abs(v @ normals.T - offsets[None])
+    use = ring1 | (ring2 & (dist < tol))
+    # two planes meet in a line only where they are far from parallel: for the others the vertex keeps
+    # the nearest of them (an intersection of nearly parallel planes can lie far off)
+    cos_edge = np.cos(np.radians(min_edge_angle_deg))
+    for i in np.nonzero(use.sum(1) > 1)[0]:
+        chosen = []
+        for p in np.argsort(np.where(use[i], dist[i], np.inf)):
+            if not use[i, p] or len(chosen) == 3:
+                break
+            if all(abs(normals[p] @ normals[q]) < cos_edge for q in chosen):
+                chosen.append(p)
+        use[i] = False
+        use[i, chosen] = True
+    moved = use.any(1)
+    w = use[moved].astype(np.float64) * stiffness
+    M = np.eye(3)[None] + np.einsum("vp,pi,pj->vij", w, normals, normals)
+    b = v[moved] + np.einsum("vp,pi,p->vi", w, normals, offsets)
+    out = v.copy()
+    out[moved] = np.linalg.solve(M, b[..., None])[..., 0]
+    # a corner or edge point further than 2 tol away is not this vertex's: it keeps its nearest plane
+    far = np.nonzero(moved)[0][np.linalg.norm(out[moved] - v[moved], axis=1) > 2 * tol]
+    if len(far):
+        p = np.argmin(np.where(use[far], dist[far], np.inf), 1)
+        out[far] = v[far] - ((v[far] * normals[p]).sum(1) - offsets[p])[:, None] * normals[p]
+    return out, moved
+
+
+def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float):
+    """find_planes, flatten, and a cleanup of what the snapping collapsed (faces along a sharpened edge
+    can become slivers of zero area). Returns (vertices, triangles, colours, info)."""
+    import pymeshlab as ml
+
+    planes = find_planes(vertices, triangles, tol, max_angle_deg, min_area)
+    v2, moved = flatten(vertices, triangles, planes, tol)
+    after = []
+    for p in planes:
+        ids = np.unique(np.asarray(triangles)[p["faces"]])
+        after.append(float(np.sqrt(np.mean((v2[ids] @ p["normal"] - p["offset"]) ** 2))))
+    ms = ml.MeshSet()
+    rgba = np.concatenate([np.clip(np.asarray(colours, np.float64), 0, 1), np.ones((len(v2), 1))], 1)
+    ms.add_mesh(ml.Mesh(vertex_matrix=v2, face_matrix=np.asarray(triangles, np.int32), v_color_matrix=rgba))
+    ms.meshing_remove_null_faces()
+    ms.meshing_remove_unreferenced_vertices()
+    m = ms.current_mesh()
+    f0 = np.asarray(triangles)
+    info = {"planes": [{"normal": np.round(p["normal"], 6).tolist(), "offset": p["offset"], "area": p["area"],
+                        "faces": int(len(p["faces"])), "rms_before": p["rms"], "max_before": p["max"],
+                        "rms_after_snap": a, "box": [np.asarray(vertices)[np.unique(f0[p["faces"]])].min(0).tolist(),
+                                                np.asarray(vertices)[np.unique(f0[p["faces"]])].max(0).tolist()]}
+                       for p, a in zip(planes, after)],
+            "vertices_moved": int(moved.sum()),
+            "max_move": float(np.linalg.norm(v2 - np.asarray(vertices), axis=1).max()) if len(v2) else 0.0,
+            "faces_removed": int(len(triangles) - m.face_number())}
+    return (m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64),
+            m.vertex_color_matrix()[:, :3].copy(), info)
+
+
+def plane_residuals(vertices, triangles, planes: list[dict], tol: float, max_angle_deg: float = 10.0) -> list:
+    """Per plane (as flatten_mesh reports them), for a mesh re-extracted after the snapping: RMS distance
+    from it of the vertices on it (within ``tol``, inside its region's box grown by ``tol``, vertex normal
+    within ``max_angle_deg`` of the plane's: the rounded edges the re-extraction leaves are not the plane)."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+    out = []
+    for p in planes:
+        n = np.asarray(p["normal"])
+        lo, hi = np.asarray(p["box"][0]) - tol, np.asarray(p["box"][1]) + tol
+        d = v @ n - p["offset"]
+        sel = (np.abs(d) < tol) & np.all((v >= lo) & (v <= hi), 1) & (np.abs(vn @ n) > np.cos(np.radians(max_angle_deg)))
+        out.append(float(np.sqrt(np.mean(d[sel] ** 2))) if sel.any() else None)
+    return out
