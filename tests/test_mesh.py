@@ -455,6 +455,35 @@ def test_step_round_trip_through_opencascade_is_a_valid_closed_solid_of_the_same
     assert b"MILLI" in (tmp_path / "mesh.step").read_bytes()  # the length unit is in the file
 
 
+
+@pytest.mark.skipif(not step_export.available(), reason="cadquery-ocp (OpenCASCADE) is not installed")
+def test_freecad_makes_a_valid_solid_of_the_cad_stl_and_reads_the_step_file(tmp_path):
+    """FreeCAD, as a CAD user would use it (bench/freecad_check.py under freecadcmd): the CAD STL through
+    Part.makeShapeFromMesh to a valid solid, the STEP file read back as one valid solid, each with the
+    mesh's volume. Skips where Debian's freecad is not installed."""
+    import os
+    import shutil
+    import subprocess
+
+    from stages.mesh.export import export_cad_mesh
+
+    exe = shutil.which("freecadcmd")
+    if exe is None:
+        pytest.skip("freecadcmd not installed (Debian package freecad-python3)")
+    v, f = sphere(20.0, 24)
+    export_cad_mesh(tmp_path, v, f, np.full_like(v, 0.5), "mm")
+    step_export.write_step(tmp_path / "mesh.step", v, f, "mm")
+    out = tmp_path / "fc.json"
+    env = dict(os.environ, FC_STL=str(tmp_path / "mesh_cad.stl"), FC_STEP=str(tmp_path / "mesh.step"), FC_OUT=str(out))
+    subprocess.run([exe, str(Path(__file__).resolve().parents[1] / "bench" / "freecad_check.py")], env=env,
+                   capture_output=True, timeout=300)
+    r = json.loads(out.read_text())
+    volume = mesh_measures(v, f)["volume"]
+    assert r["stl"]["solid_valid"] and r["stl"]["solids"] == 1 and not r["stl"]["mesh_self_intersections"], r
+    assert r["stl"]["volume"] == pytest.approx(volume, rel=1e-3)
+    assert r["step"]["valid"] and r["step"]["solids"] == 1 and r["step"]["faces"] == len(f)
+    assert r["step"]["volume"] == pytest.approx(volume, rel=1e-3)
+
 @pytest.mark.parametrize("units", ["mm", "cm", "sfm"])
 def test_glb_and_3mf_round_trip_in_their_own_units(tmp_path, units):
     """GLB is in metres (glTF's definition), 3MF says millimetres: each read back (trimesh for both, and
