@@ -106,7 +106,7 @@ SUITE_METHODS = {
     "fixed": NERF_ON_SUITE + FIXED_CAPACITY,
     # the regulariser ablation: the nerf row again, side by side in one run, then with each regulariser
     "abl-none": NERF_ON_SUITE,
-    "abl-tv": NERF_ON_SUITE + ["nerf.tv_density=0.05"],
+    "abl-tv": NERF_ON_SUITE + ["nerf.tv_density=0.0001", "nerf.tv_colour=0.00003"],  # the chair's best (bench/NOTES.md)
     "abl-distortion": NERF_ON_SUITE + ["nerf.distortion_weight=0.1"],
 }
 ABLATION_SCENES = ["rv-2016_10_24__17_43_02", "rv-2016_10_24__18_26_46", "rv-2016_10_25__12_12_50",

@@ -191,11 +191,13 @@ class NerfConfig:
     lr_decay: float = 0.1
     """Learning rates fall by this factor over the schedule."""
     tv_density: float = 0.0
-    """Total-variation weight on the density grid (random vertex subset per step). Off by default: its
-    gradient reaches the grid densely through autograd, which made a chair step 8x slower (53 M values)
-    and, at equal steps, behind (held-out 26.0 dB at step 850 against 29.4-29.9 dB without); see BENCHMARKS.md."""
+    """Total-variation weight on the density grid: each step, the grid rows its render read are pulled
+    towards their six neighbours (grid.tv_gradient_rows, the compiled tv_add_rows), so it costs what the
+    step touched. Off by default: on the chair (2000 steps) 1e-4 with tv_colour 3e-5 gives 32.71 dB
+    held-out against 32.41 dB without, in 86 s against 62 s; 3e-4 gives 32.27, 1e-3 31.50, 1e-2 28.37
+    (bench/NOTES.md)."""
     tv_colour: float = 0.0
-    tv_vertices: int = 65536
+    """The same on the colour (SH) grid: 1e-4 alone 32.17 dB, 1e-3 29.39 dB on the chair."""
     background: str = "constant"
     """What is behind the box: 'constant' (one learnt colour) or 'envmap' (a colour per ray direction,
     ``env_resolution``; without masks only). Not the envmap by default: on a ring of cameras looking in,

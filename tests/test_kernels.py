@@ -312,3 +312,43 @@ def test_a_non_finite_render_gradient_refuses_the_step():
     assert not step(True)
     assert torch.equal(field.density.detach(), before[0]) and torch.equal(field.colour.detach(), before[1])
     assert step(False)  # and the buffers were cleared: the next step is clean
+
+
+def test_total_variation_on_the_rows_a_step_read_matches_its_definition_and_the_kernel():
+    """tv_gradient_rows is the float64 autograd gradient of weight / (2M) * sum_v sum_n |g_v - g_n|^2
+    over the marked rows v with their neighbours n held; the kernel gives the same on float32 (edge
+    and corner rows included), leaves unmarked rows alone, and the same bits on 1 or 2 threads."""
+    from stages.nerf.grid import tv_gradient_rows
+
+    gen = torch.Generator().manual_seed(11)
+    res = (6, 5, 7)
+    n = math.prod(res)
+    grid = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    mark = torch.rand(n, generator=gen) < 0.35
+    mark[[0, n - 1]] = True  # two corners
+    rows = mark.nonzero().squeeze(1)
+    weight = 0.7
+    leaf = grid.clone().requires_grad_(True)
+    strides = (res[1] * res[2], res[2], 1)
+    ijk = torch.stack([rows // strides[0], (rows // strides[1]) % res[1], rows % res[2]], 1)
+    loss = leaf.new_zeros(())
+    for d in range(3):
+        for sign, ok in ((1, ijk[:, d] < res[d] - 1), (-1, ijk[:, d] > 0)):
+            loss = loss + ((leaf[rows[ok]] - grid[rows[ok] + sign * strides[d]]) ** 2).sum()
+    (weight / (2 * len(rows)) * loss).backward()
+    ref = tv_gradient_rows(grid, res, rows, weight)
+    torch.testing.assert_close(ref, leaf.grad[rows], rtol=1e-12, atol=1e-12)
+    k = kernels.load()
+    outs = []
+    for threads in (1, 2):
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            buf = torch.full((n, 4), 0.25)
+            assert k.tv_add_rows(grid.float(), buf, mark, list(res), weight) == len(rows)
+        finally:
+            torch.set_num_threads(before)
+        outs.append(buf)
+    assert torch.equal(outs[0], outs[1])
+    _close(outs[0][rows] - 0.25, ref.float(), 1e-5)
+    assert torch.equal(outs[0][~mark], torch.full((int((~mark).sum()), 4), 0.25))

@@ -197,8 +197,9 @@ def _held_weights_spread(t, n=2048):
 def test_each_regulariser_does_what_it_is_for(views, key):
     """nerf.tv_density makes the density grid smoother (lower total variation); nerf.distortion_weight
     pulls each ray's weight together (lower distortion loss). Same seed and steps, with and without.
-    Measured (60 steps, 48³): TV 0.061 -> 0.0095 at 0.05 (held-out 20.0 -> 20.5 dB); distortion
-    0.028 -> 0.016 at 1.0 (held-out 20.0 -> 18.8 dB: tighter, not better, this early)."""
+    Measured (60 steps, 48³): TV 0.061 -> 0.0053 at 0.05, a strong weight for the row-wise pull
+    (held-out 20.0 -> 19.8 dB); distortion 0.028 -> 0.016 at 1.0 (held-out 20.0 -> 18.8 dB: tighter, not
+    better, this early)."""
     base = _small_cfg(max_steps=60)
     plain = _trainer(views, base)
     plain.fit()

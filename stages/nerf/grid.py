@@ -206,6 +206,21 @@ def upsample(grid: torch.Tensor, res: tuple, new_res: tuple) -> torch.Tensor:
     return out.reshape(C, -1).T.contiguous()
 
 
+def tv_gradient_rows(grid: torch.Tensor, res: tuple, rows: torch.Tensor, weight: float) -> torch.Tensor:
+    """The total-variation gradient on the given rows (the reference for the kernel's tv_add_rows):
+    weight / M * sum over each row's 6 grid neighbours of (g_v - g_n), M = len(rows): the gradient of
+    weight / (2M) * sum_v sum_n |g_v - g_n|^2 with the neighbours held, a Laplacian pull on the rows a
+    step read, so that it costs what the step touched (the autograd version reached all N rows)."""
+    strides = (res[1] * res[2], res[2], 1)
+    ijk = torch.stack([rows // strides[0], (rows // strides[1]) % res[1], rows % res[2]], 1)
+    g = grid[rows]
+    acc = torch.zeros_like(g)
+    for d in range(3):
+        for sign, ok in ((1, ijk[:, d] < res[d] - 1), (-1, ijk[:, d] > 0)):
+            acc[ok] += g[ok] - grid[rows[ok] + sign * strides[d]]
+    return acc * (weight / max(len(rows), 1))
+
+
 def total_variation(grid: torch.Tensor, res: tuple, vertex_ids: torch.Tensor) -> torch.Tensor:
     """Mean squared difference between the given vertices and their +x, +y, +z neighbours."""
     strides = (res[1] * res[2], res[2], 1)

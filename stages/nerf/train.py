@@ -525,19 +525,6 @@ class Trainer:
             loss = loss + cfg.opacity_weight * torch.mean((out["opacity"] - tr.mask[idx]) ** 2)
         if distortion:
             loss = loss + cfg.distortion_weight * out["distortion"].mean()
-        if grid and (cfg.tv_density > 0 or cfg.tv_colour > 0):
-            from .grid import total_variation
-
-            m = self.model
-            ids = torch.randint(0, m.density.shape[0], (min(cfg.tv_vertices, m.density.shape[0]),),
-                                generator=self.gen).to(self.device)
-            loss = loss + cfg.tv_density * total_variation(m.density, m.res, ids)
-            if cfg.tv_colour > 0:
-                loss = loss + cfg.tv_colour * total_variation(m.colour, m.res, ids)
-            strides = torch.tensor([m.res[1] * m.res[2], m.res[2], 1], device=ids.device)
-            near = (ids[:, None] + strides[None]).clamp(max=m.density.shape[0] - 1)
-            for lst in self.touched:
-                lst.extend([ids, near])
         self.opt.zero_grad()
         if self.aux_opt is not None:
             self.aux_opt.zero_grad()
@@ -545,6 +532,7 @@ class Trainer:
         if ok:
             loss.backward()
             if grid:
+                self.add_total_variation()
                 ok = self.opt.step(list(self.touched))
             else:
                 ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.model.parameters())
@@ -569,6 +557,33 @@ class Trainer:
             with torch.no_grad():  # a finite but exploding value must not become inf in the next step
                 self.model.density.clamp_(-60.0, 60.0)
         return float(mse.detach()), out["samples"] / batch
+
+    @torch.no_grad()
+    def add_total_variation(self):
+        """nerf.tv_density / tv_colour: a smoothing pull on the grid rows this step's render read
+        (grid.tv_gradient_rows), added to their gradient before the optimiser step."""
+        from .grid import _fused, tv_gradient_rows
+
+        m = self.model
+        for p, weight, reads in ((m.density, self.cfg.tv_density, self.touched[0]),
+                                 (m.colour, self.cfg.tv_colour, self.touched[1])):
+            if weight <= 0 or not reads:
+                continue
+            k = _fused(p)
+            if k is not None and getattr(p, "row_grad", None) is not None:
+                mark = k.touched_rows(p.row_grad, list(reads))[0]
+                k.tv_add_rows(p.detach(), p.row_grad, mark, list(m.res), float(weight))
+                continue
+            mark = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)
+            for r in reads:
+                if r.dtype == torch.bool:
+                    mark |= r
+                else:
+                    mark[r.reshape(-1)] = True
+            rows = mark.nonzero().squeeze(1)
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+            p.grad[rows] += tv_gradient_rows(p.detach(), m.res, rows, float(weight))
 
     @torch.no_grad()
     def holdout_psnr(self) -> float | None:

@@ -231,6 +231,48 @@ void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, t
   });
 }
 
+// Total variation on the marked rows (the ones the step's render read): each gets
+// weight / M * sum over its 6 grid neighbours of (g_v - g_n), M the number of marked rows: the
+// gradient of weight / (2M) * sum_v sum_n |g_v - g_n|^2 with the neighbours held, so that a step
+// costs what the render touched (the dense autograd version reached every row). Per row, so the
+// same bits on any number of threads. Returns M.
+int64_t tv_add_rows(torch::Tensor grid, torch::Tensor grad, torch::Tensor mark, std::vector<int64_t> res,
+                    double weight) {
+  TORCH_CHECK(grid.is_contiguous() && grad.is_contiguous() && mark.is_contiguous(), "grid_ops: contiguous tv");
+  TORCH_CHECK(res.size() == 3 && grid.size(0) == res[0] * res[1] * res[2] && mark.numel() == grid.size(0) &&
+                  grad.sizes() == grid.sizes(), "grid_ops: tv shapes");
+  const int64_t N = grid.size(0), C = grid.size(1), R1 = res[1], R2 = res[2];
+  const int64_t strides[3] = {R1 * R2, R2, 1};
+  const float* g = grid.data_ptr<float>();
+  float* out = grad.data_ptr<float>();
+  const bool* mk = mark.data_ptr<bool>();
+  int64_t M = 0;
+  for (int64_t r = 0; r < N; ++r) M += mk[r];
+  if (M == 0 || weight == 0.0) return M;
+  const float scale = static_cast<float>(weight / static_cast<double>(M));
+  at::parallel_for(0, N, 4096, [&](int64_t begin, int64_t end) {
+    std::vector<float> acc(C);
+    for (int64_t r = begin; r < end; ++r) {
+      if (!mk[r]) continue;
+      const int64_t ijk[3] = {r / strides[0], (r / R2) % R1, r % R2};
+      std::fill(acc.begin(), acc.end(), 0.f);
+      const float* gv = g + r * C;
+      for (int d = 0; d < 3; ++d) {
+        if (ijk[d] + 1 < res[d]) {
+          const float* gn = gv + strides[d] * C;
+          for (int64_t c = 0; c < C; ++c) acc[c] += gv[c] - gn[c];
+        }
+        if (ijk[d] > 0) {
+          const float* gn = gv - strides[d] * C;
+          for (int64_t c = 0; c < C; ++c) acc[c] += gv[c] - gn[c];
+        }
+      }
+      for (int64_t c = 0; c < C; ++c) out[r * C + c] += scale * acc[c];
+    }
+  });
+  return M;
+}
+
 // render_ops.cpp
 std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor colour, torch::Tensor occupancy,
                                           torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor near,
@@ -252,6 +294,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
   mod.def("trilinear_backward_xyz", &trilinear_backward_xyz);
   mod.def("touched_rows", &touched_rows);
   mod.def("row_adam_update", &row_adam_update);
+  mod.def("tv_add_rows", &tv_add_rows);
   mod.def("render_forward", &render_forward);
   mod.def("render_backward", &render_backward);
 }
