@@ -155,6 +155,19 @@ def test_report_page_has_every_section_and_no_missing_image(posed_full_run, tmp_
 
 
 
+
+def test_the_exported_stl_is_a_valid_solid_as_a_cad_program_reads_it(posed_full_run):
+    """mesh.stl re-read (float32 corners, vertices merged by position): closed, no non-manifold edge
+    or vertex, no pair of crossing faces; and the report says what the file says."""
+    from stages.mesh import stl_check
+
+    ws, _, report = posed_full_run
+    check = stl_check(ws / "mesh" / "mesh.stl")
+    assert check["valid_solid"], check
+    assert check["closed"] and check["edge_manifold"] and check["vertex_manifold"]
+    assert check["self_intersecting_faces"] == 0
+    assert report["mesh"]["stl_check"] == check
+
 def test_report_3d_view_draws_the_mesh_in_headless_chromium(posed_full_run, tmp_path):
     """The report's turnable view (three.js, inlined): the page needs no network, its canvas draws the
     mesh (pixels unlike the background), and nothing reaches the console as an error."""
@@ -214,6 +227,10 @@ def test_robovision_mesh_against_its_reference_cloud(tmp_path):
     print(json.dumps({k: err[k] for k in ("accuracy_median", "completeness_median", "chamfer", "fscore",
                                           "threshold", "reference_diagonal")}))
     assert m["units"] in ("mm", "m") and m["scale_source"] == "poses" and m["watertight"]
+    from stages.mesh import stl_check
+
+    check = stl_check(tmp_path / "ws" / "mesh" / "mesh.stl")
+    assert check["valid_solid"] and check["self_intersecting_faces"] == 0, check
     assert err["completeness_median"] < ROBO_COMPLETENESS_MEDIAN_M
     assert err["accuracy_median"] < ROBO_ACCURACY_MEDIAN_M
     assert err["chamfer"] < ROBO_CHAMFER_M
