@@ -1,4 +1,4 @@
-"""Command line: ``python -m pipeline reconstruct|synth ...``."""
+"""Command line: ``python -m pipeline reconstruct|batch|synth ...``."""
 from __future__ import annotations
 
 import argparse
@@ -87,6 +87,21 @@ def cmd_reconstruct(args) -> int:
     return 0 if report["status"] == "ok" else 1
 
 
+def cmd_batch(args) -> int:
+    from .batch import run_batch
+
+    sets = list(args.set or [])
+    if args.cad and not any(x.startswith("mesh.target_faces") for x in sets):
+        sets.append(f"mesh.target_faces={CAD_TARGET_FACES}")
+    res = run_batch([Path(f) for f in args.folders], Path(args.out), args.preset, sets, use_ray=not args.no_ray,
+                    address=args.ray_address, workers=args.workers)
+    failed = [r for r in res["folders"] if r.get("status") != "ok"]
+    for r in failed:
+        print(f"failed: {r['folder']}: {r.get('error', r.get('status'))}")
+    print(f"batch: {len(res['folders']) - len(failed)} of {len(res['folders'])} folders ok; {Path(args.out) / 'batch.json'}")
+    return 0 if not failed else 1
+
+
 def cmd_synth(args) -> int:
     from .synth import SynthOptions, render_scene
 
@@ -148,6 +163,16 @@ def main(argv=None) -> int:
     r.add_argument("--from", dest="from_stage", choices=STAGE_ORDER, help="recompute from this stage on")
     r.add_argument("--until", choices=STAGE_ORDER, help="stop after this stage")
     r.set_defaults(func=cmd_reconstruct)
+    b = sub.add_parser("batch", help="many photo folders, each into OUT/<folder name>, on Ray when installed")
+    b.add_argument("folders", nargs="+", help="photo folders (a transforms.json inside one gives its known cameras)")
+    b.add_argument("--out", required=True, help="folder for the workspaces and batch.json")
+    b.add_argument("--preset", default="balanced", help="fast | balanced | quality | tiny, or a YAML path")
+    b.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one config value")
+    b.add_argument("--cad", action="store_true", help="also write the CAD mesh and STEP file for every folder")
+    b.add_argument("--no-ray", action="store_true", help="one folder after the other, without Ray")
+    b.add_argument("--ray-address", help="a running Ray cluster (default: start a local one)")
+    b.add_argument("--workers", type=int, help="CPUs of the local Ray instance (default: all): folders at once")
+    b.set_defaults(func=cmd_batch)
     s = sub.add_parser("synth", help="render a synthetic photo set with known geometry")
     s.add_argument("name", help="turntable | thin | textureless | far")
     s.add_argument("--out", required=True)

@@ -16,7 +16,7 @@ import numpy as np
 from pipeline.runner import StageContext, StageError
 
 NAME = "fuse"
-VERSION = 2
+VERSION = 3
 REQUIRES = ("rays", "depth")
 SECTION = "fuse"
 
@@ -99,7 +99,24 @@ def fuse_depth_maps(views, voxel_size: float, truncation_voxels: float = 4.0, we
     triangles = mesh.triangle.indices.numpy().astype(np.int64)
     colours = (mesh.vertex.colors.numpy().astype(np.float64) if with_colour and "colors" in mesh.vertex
                else np.full_like(vertices, 0.7))
+    vertices, triangles, colours = canonical_order(vertices, triangles, colours)
     return vertices, triangles, np.clip(colours, 0, 1), info
+
+
+def canonical_order(vertices, triangles, colours):
+    """The same surface in one order whatever the threads did: the voxel hash map hands out blocks in
+    the order threads reach them, so the same TSDF came out with its vertices permuted (two runs of a
+    batch, one and two threads), and every step downstream that depends on order (pymeshlab's cleanup)
+    then gave a different mesh file. Vertices sorted by position, each face started at its smallest
+    vertex (orientation kept), faces sorted."""
+    order = np.lexsort((vertices[:, 2], vertices[:, 1], vertices[:, 0]))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    t = rank[triangles]
+    shift = np.argmin(t, axis=1)
+    t = np.take_along_axis(t, (shift[:, None] + np.arange(3)[None]) % 3, axis=1)
+    t = t[np.lexsort((t[:, 2], t[:, 1], t[:, 0]))]
+    return vertices[order], t, colours[order]
 
 
 def run(ctx: StageContext) -> dict:

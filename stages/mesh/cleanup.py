@@ -226,9 +226,15 @@ def fill_small_loops(vertices, triangles, colours, max_edges: int):
     return np.array(v), np.concatenate([f, np.array(new_faces)]), np.array(c), len(new_faces)
 
 
+PARITY_DIRECTIONS = np.array([[0.5773, 0.5774, 0.5775], [-0.7071, 0.0113, 0.7070], [0.1044, -0.9945, 0.0089]])
+PARITY_DIRECTIONS /= np.linalg.norm(PARITY_DIRECTIONS, axis=1, keepdims=True)
+"""Not along the grid axes (a ray along a row of grid points would run in the faces of an axis-aligned
+box's walls)."""
+
+
 def remesh_solid(vertices, triangles, colours, cell: float, min_component_fraction: float = 0.01):
     """The closed surface re-extracted as the boundary of what it encloses: inside/outside from ray
-    parity (open3d's occupancy, a majority of three rays per grid point), the zero crossing placed by
+    parity (a majority of three fixed directions per grid point), the zero crossing placed by
     the distance to the surface, marching cubes on a grid of ``cell``. Whatever the input's folds (the
     ground closing's walls through the surface, Poisson's bubbles), the result is the boundary of a
     volume: closed, manifold and free of crossing faces, which is what a CAD kernel asks of an STL.
@@ -253,7 +259,14 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
                         o3d.core.Tensor(np.asarray(triangles, np.uint32)))
     axes = [cell * np.arange(n, dtype=np.float32) for n in shape]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)
-    inside = scene.compute_occupancy(o3d.core.Tensor(grid), nsamples=3).numpy() > 0.5
+    # parity along three fixed directions, the majority decides: open3d's own occupancy draws its ray
+    # directions at random, and a grid point whose ray grazes an edge then flips between runs
+    pts = grid.reshape(-1, 3)
+    votes = np.zeros(len(pts), np.int8)
+    for d in PARITY_DIRECTIONS:
+        rays = np.concatenate([pts, np.broadcast_to(d, pts.shape)], 1).astype(np.float32)
+        votes += (scene.count_intersections(o3d.core.Tensor(rays)).numpy() % 2).astype(np.int8)
+    inside = (votes >= 2).reshape(grid.shape[:3])
     inside[[0, -1]], inside[:, [0, -1]], inside[:, :, [0, -1]] = False, False, False  # the padding is outside
     band = ndimage.maximum_filter(inside, size=3) != ndimage.minimum_filter(inside, size=3)
     sdf = np.where(inside, -2.0 * cell, 2.0 * cell).astype(np.float32)
