@@ -289,6 +289,14 @@ class DepthConfig:
     texture_noise_factor: float = 2.5
     """A patch is textureless (no view can judge it) when its standard deviation is below this many
     times its photo's noise, estimated per photo: a dark capture is judged against its own noise."""
+    view_selection: bool = False
+    """Make depth maps only for the views that add coverage (pipeline/view_selection.py: every part of
+    the object box's surface from up to ``views_per_point`` directions ``view_min_angle_deg`` apart; a
+    view that alone sees a part is always kept); every photo still serves as a neighbour for the
+    photometric checks. For folders of many photos: depth and fusion then grow with the object, not the
+    photo count."""
+    views_per_point: int = 3
+    view_min_angle_deg: float = 10.0
     max_pixels_across_box: int = 320
     """Depth maps are made no finer than the object box's longest side / this at the box centre (the
     fusion voxel's default cap): a 1280x1024 photo of a small object is worked at the size fusion uses."""

@@ -298,9 +298,17 @@ def run(ctx: StageContext) -> dict:
     grays_t = [torch.from_numpy(g) for g in grays]
     min_std = [stereo.textured_threshold(g, cfg.texture_noise_factor) for g in grays]
     (ctx.out_dir / "preview").mkdir()
+    selected, selection = list(range(len(names))), None
+    if cfg.view_selection:
+        from pipeline.view_selection import select_views
+
+        selected, selection = select_views(work, aabb, cfg.views_per_point, cfg.view_min_angle_deg)
+        ctx.log(f"[depth] view selection: depth maps for {len(selected)} of {len(names)} views (each part of the "
+                f"box from up to {cfg.views_per_point} directions {cfg.view_min_angle_deg:g} deg apart); all of "
+                "them serve as photometric neighbours")
     rows, depths, refine_s, refined, rejected, refinable = [], [], 0.0, 0, 0, 0
-    for index, name in enumerate(tqdm(names, desc=f"[depth] {'rendering' if model else 'plane sweep'}", unit="view",
-                                      leave=False)):
+    for index in tqdm(selected, desc=f"[depth] {'rendering' if model else 'plane sweep'}", unit="view", leave=False):
+        name = names[index]
         c, wc = by_name[name], work[index]
         H, W = wc["height"], wc["width"]
         rgb_photo, _, real, mask = photos[index]
@@ -357,6 +365,8 @@ def run(ctx: StageContext) -> dict:
         np.savez_compressed(ctx.out_dir / f"{name}.npz", z_depth=z_out, **arrays)
         rows.append({"name": name, "width": W, "height": H, "K": wc["K"], "dropped": dropped, **row})
 
+    # from here on, the views that got a depth map
+    names, work = [names[i] for i in selected], [work[i] for i in selected]
     # depths no other view confirms are dropped (the forward-backward check of COLMAP's fusion)
     n_consistent = 0
     min_views = cfg.consistency_min_views if cfg.consistency_min_views >= 0 else (0 if model is not None else 1)
@@ -411,6 +421,8 @@ def run(ctx: StageContext) -> dict:
                 f"where the photos agree, {100 * report['rejected_fraction']:.1f} % dropped as disagreeing "
                 f"({refine_s:.1f} s)")
     report["consistency_min_views"] = min_views
+    if selection is not None:
+        report["view_selection"] = selection
     if min_views > 0:
         ctx.log(f"[depth] {n_consistent} depths dropped: fewer than {min_views} other views confirm them")
     return report
