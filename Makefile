@@ -10,7 +10,7 @@ OUT    ?=
 PRESET ?= balanced
 POSES  ?=
 
-.PHONY: reconstruct test test-all venv clean-runs bench bench-quick bench-peer bench-suite
+.PHONY: reconstruct test test-all venv clean-runs bench bench-quick bench-peer bench-suite bench-scale
 
 $(STAMP): requirements.txt scripts/system-deps.sh $(wildcard stages/nerf/kernels/*.cpp stages/nerf/kernels/*.h)
 	bash scripts/system-deps.sh
@@ -53,6 +53,12 @@ bench: $(STAMP) bench-peer
 # The Robovision suite's rows of the standard list alone (kept beside the other scenes' rows).
 bench-suite: $(STAMP)
 	$(PY) -m bench.run --list standard --only robovision-suite
+
+# How each stage's time and memory grow with the number of photos (synthetic, 25-200 views), with and
+# without depth.view_selection; bench/scale.json, the table in BENCHMARKS.md, bench/plots/scale.png.
+bench-scale: $(STAMP)
+	$(PY) -m bench.scale
+	$(PY) -m bench.run --report-only
 
 bench-quick: $(STAMP)
 	$(PY) -m bench.run --list quick --fresh

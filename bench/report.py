@@ -311,6 +311,58 @@ def loaded_table(path: Path | None = None) -> list[str]:
     return L + [""]
 
 
+
+def cad_table(path: Path | None = None) -> list[str]:
+    """The CAD deliverable from bench/cad.json (`python -m bench.cad`): decimation, STL and STEP validity,
+    FreeCAD's own check and its seconds."""
+    path = Path(path or ROOT / "bench" / "cad.json")
+    if not path.exists():
+        return []
+    e = json.loads(path.read_text())
+    L = ["## CAD deliverable", "",
+         f"`python -m bench.cad` ({e.get('measured')}): `--cad` (20 000 faces) from the bench's cached workspaces, "
+         "the mesh stage rerun; FreeCAD 0.20 (`freecadcmd`, bench/freecad_check.py) turns `mesh_cad.stl` into a "
+         "solid (Part.makeShapeFromMesh, makeSolid, isValid) and reads `mesh.step`. Targets: deviation mean <= 0.1 %, "
+         "max <= 0.3 % of the diagonal; FreeCAD <= 30 s each.", "",
+         "| scene | overrides | full faces | mesh.stl solid | CAD max % | CAD mean % | mesh_cad.stl solid | STEP valid | "
+         "STEP s (write) | FreeCAD STL->solid | s | FreeCAD STEP read | s | Chamfer % | flatness |",
+         "|---|---|---:|---|---:|---:|---|---|---:|---|---:|---|---:|---:|---|"]
+    for r in e.get("rows", []):
+        fc = r.get("freecad", {})
+        st, sp = fc.get("stl", {}), fc.get("step", {})
+        step = r.get("step") or {}
+        L.append(f"| {r['scene']} | {' '.join(r.get('sets') or []) or '-'} | {r.get('faces_full')} | "
+                 f"{(r.get('stl_check') or {}).get('valid_solid')} | {r.get('deviation_max_pct', 0):.3f} | "
+                 f"{r.get('deviation_mean_pct', 0):.4f} | {(r.get('cad_stl_check') or {}).get('valid_solid')} | "
+                 f"{step.get('valid')} | {step.get('seconds', '-')} | {st.get('solid_valid', fc.get('skipped', '-'))} | "
+                 f"{st.get('seconds', '-')} | {sp.get('valid', '-')} | {sp.get('seconds', '-')} | "
+                 f"{r.get('chamfer_pct', float('nan')):.3f} | {(r.get('planarity') or '-').replace('all planar faces: ', '')} |")
+    return L + [""]
+
+
+def scale_table(path: Path | None = None) -> list[str]:
+    """Seconds and memory per stage against the photo count, from bench/scale.json (`make bench-scale`)."""
+    path = Path(path or ROOT / "bench" / "scale.json")
+    if not path.exists():
+        return []
+    e = json.loads(path.read_text())
+    stages = ("sfm", "rays", "nerf", "depth", "fuse", "mesh")
+    L = ["## Growth with the number of photos", "",
+         f"`make bench-scale` ({e.get('measured')}): the synthetic turntable at {e['size'][0]}x{e['size'][1]}, "
+         f"its true cameras, preset `{e.get('preset')}`, each case in its own process; seconds computed per stage "
+         "(peak memory of the stage in MB), and per stage the exponent of seconds against photos x pixels.", "",
+         "![scale](bench/plots/scale.png)", ""]
+    for name, v in e.get("variants", {}).items():
+        L += [f"### {name}", "", "| views | MP | " + " | ".join(stages) + " | depth maps | F | wall s |",
+              "|---:|---:|" + "---:|" * len(stages) + "---:|---:|---:|"]
+        for r in v["rows"]:
+            cells = [f"{r['seconds'].get(k, 0):.1f} ({r['peak_rss_mb'].get(k) or 0:.0f})" for k in stages]
+            L.append(f"| {r['views']} | {r['megapixels']:.1f} | " + " | ".join(cells) +
+                     f" | {r.get('depth_views')} | {r.get('fscore') or 0:.3f} | {r['wall_seconds']:.0f} |")
+        ex = v.get("exponents", {})
+        L += ["| exponent | | " + " | ".join(f"{ex[k]:.2f}" if k in ex else "-" for k in stages) + " | | | |", ""]
+    return L
+
 def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
     import os
 
@@ -350,6 +402,8 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
     L += suite_tables(res)
     L += engine_table()
     L += loaded_table()
+    L += cad_table()
+    L += scale_table()
     for scene in scenes:
         if scene.startswith("rv-"):
             continue  # in the suite's tables

@@ -150,9 +150,13 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         # cells no finer than max_faces allows: marching cubes gives about 2 faces per cell of area
         area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
         cell = cfg.solid_cell_voxels * voxel
-        if cfg.max_faces:
-            cell = max(cell, float(np.sqrt(2.2 * area / cfg.max_faces)))
-        v, f, col, steps["solid_remesh"] = remesh_solid(v, f, col, cell, cfg.min_component_fraction)
+        if cfg.max_faces:  # about 3 faces per cell of area (measured on robovision's bumpy surfaces)
+            cell = max(cell, float(np.sqrt(3.0 * area / cfg.max_faces)))
+        vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction)
+        if cfg.max_faces and len(fs) > 1.1 * cfg.max_faces:  # the estimate was short: once more, coarser
+            cell *= float(np.sqrt(len(fs) / cfg.max_faces))
+            vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction)
+        v, f, col, steps["solid_remesh"] = vs, fs, cs, info
         if log:
             log(f"[mesh] re-extracted as the boundary of the enclosed volume (cell {cell:.4g}): "
                 f"{len(f)} faces, {steps['solid_remesh']['seconds']} s")
@@ -165,8 +169,8 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
 
 def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200_000):
     """A copy of the mesh with about ``target_faces`` faces (quadric edge collapse keeping the boundary,
-    the normals' orientation and the topology; not pymeshlab's planar quadric, which on a box with a
-    through-hole bridged the hole and left the mesh open), and how far it
+    the normals' orientation and the topology; with pymeshlab's planar quadric only where the collapse
+    without it leaves crossing faces), and how far it
     deviates from the full mesh: Hausdorff distance sampled both ways (max of the two, mean of the
     two), in the mesh's units and as a fraction of its diagonal."""
     import pymeshlab as ml
@@ -177,21 +181,74 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
                    v_color_matrix=rgba)
     ms.add_mesh(full)
     ms.add_mesh(full)
+    variant, repaired = None, None
     if len(triangles) > target_faces:
-        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), preserveboundary=True,
-                                                    preservenormal=True, preservetopology=True, planarquadric=False,
-                                                    optimalplacement=True, autoclean=True)
+        # the first collapse whose result crosses nowhere and stays closed where the input was: neither
+        # setting alone is safe (the planar quadric bridged a box's through-hole; without it the sample's
+        # CAD mesh had 90 crossing faces, with it none)
+        closed_in = ms.get_topological_measures()["boundary_edges"] == 0
+        for variant in (False, True):
+            if variant:
+                ms.set_current_mesh(0)
+                ms.add_mesh(full)
+            ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), preserveboundary=True,
+                                                        preservenormal=True, preservetopology=True,
+                                                        planarquadric=variant, optimalplacement=True, autoclean=True)
+            topo = ms.get_topological_measures()
+            if crossing_faces(ms) == 0 and topo["non_two_manifold_edges"] == 0 and (
+                    topo["boundary_edges"] == 0 or not closed_in):
+                break
+        else:  # both crossed somewhere: cut those faces out and refill (the sample: 4 of 20 000)
+            repaired = remove_crossing_faces(ms)
     m = ms.current_mesh()
     v, f, c = m.vertex_matrix().copy(), m.face_matrix().copy(), m.vertex_color_matrix()[:, :3].copy()
-    there = ms.get_hausdorff_distance(sampledmesh=1, targetmesh=0, samplevert=True, sampleface=True, samplenum=samples)
-    back = ms.get_hausdorff_distance(sampledmesh=0, targetmesh=1, samplevert=True, sampleface=True, samplenum=samples)
+    cur = ms.current_mesh_id()
+    there = ms.get_hausdorff_distance(sampledmesh=cur, targetmesh=0, samplevert=True, sampleface=True, samplenum=samples)
+    back = ms.get_hausdorff_distance(sampledmesh=0, targetmesh=cur, samplevert=True, sampleface=True, samplenum=samples)
     diag = float(np.linalg.norm(np.ptp(np.asarray(vertices, np.float64), axis=0)))
-    info = {"faces": int(len(f)), "faces_full": int(len(triangles)),
+    info = {"faces": int(len(f)), "faces_full": int(len(triangles)), "planar_quadric": variant,
+            "crossing_faces_repaired": repaired,
             "deviation_max": float(max(there["max"], back["max"])),
             "deviation_mean": float(0.5 * (there["mean"] + back["mean"]))}
     info.update({"deviation_max_rel_diagonal": info["deviation_max"] / diag,
                  "deviation_mean_rel_diagonal": info["deviation_mean"] / diag})
     return v, f, c, info
+
+
+def crossing_faces(ms) -> int:
+    """How many faces of the current mesh cross another (pymeshlab's test; the selection is cleared)."""
+    ms.compute_selection_by_self_intersections_per_face()
+    n = int(ms.current_mesh().selected_face_number())
+    ms.set_selection_none()
+    return n
+
+
+def remove_crossing_faces(ms, rounds: int = 3) -> dict:
+    """Faces that cross another are cut out and their holes closed (refusing new crossings), a few
+    rounds. Marching cubes leaves the odd folded pair where the inside is one cell thin (a balanced
+    robovision capture: 2 of 265 554 faces)."""
+    import pymeshlab as ml
+
+    out = {"faces_removed": 0, "faces_added": 0, "left": 0}
+    for _ in range(rounds):
+        ms.compute_selection_by_self_intersections_per_face()
+        n = int(ms.current_mesh().selected_face_number())
+        if n == 0:
+            break
+        before = ms.current_mesh().face_number()
+        ms.meshing_remove_selected_faces()
+        ms.meshing_remove_unreferenced_vertices()
+        ms.meshing_repair_non_manifold_edges()
+        ms.meshing_repair_non_manifold_vertices()
+        removed = before - ms.current_mesh().face_number()
+        try:
+            ms.meshing_close_holes(maxholesize=64, newfaceselected=False, selfintersection=True)
+        except ml.PyMeshLabException:
+            pass
+        out["faces_removed"] += removed
+        out["faces_added"] += ms.current_mesh().face_number() - (before - removed)
+    out["left"] = crossing_faces(ms)
+    return out
 
 
 def _largest_component_faces(ms) -> int:
@@ -287,10 +344,12 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
     largest = _largest_component_faces(ms)
     ms.meshing_remove_connected_component_by_face_number(
         mincomponentsize=max(1, int(min_component_fraction * largest)), removeunref=True)
+    repaired = remove_crossing_faces(ms)
     m = ms.current_mesh()
     mv, mf = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
     _, nearest = cKDTree(v).query(mv, workers=-1)
     info = {"cell": float(cell), "grid": [int(n) for n in shape], "distance_queries": int(band.sum()),
             "faces_marching_cubes": int(faces_mc), "faces": int(len(mf)),
-            "faces_in_bubbles_removed": int(faces_mc - len(mf)), "seconds": round(time.perf_counter() - t0, 2)}
+            "faces_in_bubbles_removed": int(faces_mc - len(mf) - repaired["faces_added"] + repaired["faces_removed"]),
+            "crossing_faces_repaired": repaired, "seconds": round(time.perf_counter() - t0, 2)}
     return mv, mf, np.asarray(colours, np.float64)[nearest], info
