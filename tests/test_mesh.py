@@ -400,6 +400,22 @@ def test_the_stl_check_reads_the_file_as_a_cad_program_does(tmp_path):
     assert bad["closed"] and bad["edge_manifold"] and bad["self_intersecting_faces"] > 0 and not bad["valid_solid"]
 
 
+
+def test_crossing_faces_are_told_from_coplanar_neighbours():
+    """Two coplanar triangles 0.2 apart (marching cubes makes many) do not cross; two that pierce each
+    other do, and so does a coplanar pair that overlaps; pairs sharing a vertex are not tested."""
+    from stages.mesh.export import true_crossings
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0],            # 0: in z = 0
+                  [1.2, 0, 0], [2.2, 0, 0], [1.2, 1, 0],      # 1: beside it, coplanar, disjoint
+                  [0.2, 0.2, -0.5], [0.3, 0.2, 0.5], [0.2, 0.3, 0.5],  # 2: through face 0
+                  [0.1, 0.1, 0], [0.6, 0.1, 0], [0.1, 0.6, 0]],  # 3: coplanar with 0, overlapping it
+                 float)
+    f = np.arange(12).reshape(4, 3)
+    hit = set(true_crossings(v, f, [0, 1, 2, 3]).tolist())
+    assert hit == {0, 2, 3}, hit
+    assert set(true_crossings(v, f[:2], [0, 1]).tolist()) == set()
+
 def test_solid_remesh_keeps_a_clean_surface_and_makes_crossing_faces_a_valid_solid(tmp_path):
     """A clean sphere comes back on its surface (radial error a small fraction of the cell, volume to
     0.5 %). Two overlapping spheres in one mesh (closed, but their faces cross): the result is the

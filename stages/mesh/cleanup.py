@@ -215,12 +215,20 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
     return v, f, c, info
 
 
-def crossing_faces(ms) -> int:
-    """How many faces of the current mesh cross another (pymeshlab's test; the selection is cleared)."""
+def crossing_face_ids(ms) -> np.ndarray:
+    """The faces of the current mesh that cross another: pymeshlab's candidates, checked
+    (export.true_crossings; the selection is cleared)."""
+    from .export import true_crossings
+
     ms.compute_selection_by_self_intersections_per_face()
-    n = int(ms.current_mesh().selected_face_number())
+    m = ms.current_mesh()
+    flagged = np.nonzero(m.face_selection_array())[0]
     ms.set_selection_none()
-    return n
+    return true_crossings(m.vertex_matrix(), m.face_matrix(), flagged)
+
+
+def crossing_faces(ms) -> int:
+    return int(len(crossing_face_ids(ms)))
 
 
 def remove_crossing_faces(ms, rounds: int = 3) -> dict:
@@ -231,12 +239,18 @@ def remove_crossing_faces(ms, rounds: int = 3) -> dict:
 
     out = {"faces_removed": 0, "faces_added": 0, "left": 0}
     for _ in range(rounds):
-        ms.compute_selection_by_self_intersections_per_face()
-        n = int(ms.current_mesh().selected_face_number())
-        if n == 0:
+        bad = crossing_face_ids(ms)
+        if len(bad) == 0:
             break
-        before = ms.current_mesh().face_number()
-        ms.meshing_remove_selected_faces()
+        m = ms.current_mesh()
+        before = m.face_number()
+        keep = np.ones(before, bool)
+        keep[bad] = False
+        mesh = ml.Mesh(vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix()[keep],
+                       v_color_matrix=m.vertex_color_matrix()) if m.has_vertex_color() else \
+            ml.Mesh(vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix()[keep])
+        ms.clear()
+        ms.add_mesh(mesh)
         ms.meshing_remove_unreferenced_vertices()
         ms.meshing_repair_non_manifold_edges()
         ms.meshing_repair_non_manifold_vertices()
@@ -326,29 +340,51 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
     inside = (votes >= 2).reshape(grid.shape[:3])
     inside[[0, -1]], inside[:, [0, -1]], inside[:, :, [0, -1]] = False, False, False  # the padding is outside
     band = ndimage.maximum_filter(inside, size=3) != ndimage.minimum_filter(inside, size=3)
+    dist_all = np.full(inside.shape, np.inf, np.float32)
+    dist_all[band] = scene.compute_distance(o3d.core.Tensor(grid[band])).numpy()
+    # the inside can change between two grid points only where the surface passes between them, within a
+    # cell of both: a point further off whose neighbour disagrees has the wrong parity (the input's own
+    # folds, rays through a gap); it takes its neighbours' majority. Left alone, such points made flat
+    # sheets at the cells' mid-planes that crossed the surface (robovision: 8-24 crossing faces per STL)
+    flipped = 0
+    for _ in range(3):
+        suspect = band & (dist_all > cell) & (ndimage.maximum_filter(inside, size=3)
+                                              != ndimage.minimum_filter(inside, size=3))
+        if not suspect.any():
+            break
+        vote = ndimage.uniform_filter(inside.astype(np.float32), size=3) * 27 - inside  # the 26 neighbours
+        new = vote > 13
+        flipped += int((new[suspect] != inside[suspect]).sum())
+        inside[suspect] = new[suspect]
+        band = ndimage.maximum_filter(inside, size=3) != ndimage.minimum_filter(inside, size=3)
+        todo = band & np.isinf(dist_all)
+        if todo.any():
+            dist_all[todo] = scene.compute_distance(o3d.core.Tensor(grid[todo])).numpy()
     sdf = np.where(inside, -2.0 * cell, 2.0 * cell).astype(np.float32)
-    dist = scene.compute_distance(o3d.core.Tensor(grid[band])).numpy()
-    # never exactly zero: a grid point on the surface would give marching cubes coincident vertices
-    # (degenerate faces, which a CAD import reads as holes)
-    dist = np.clip(dist, 1e-3 * cell, 2.0 * cell)
+    # never near zero: a grid point on the surface gives marching cubes coincident vertices and slivers
+    # (degenerate faces, and crossings once an STL rounds them to float32)
+    dist = np.clip(dist_all[band], 0.05 * cell, 2.0 * cell)
     sdf[band] = np.where(inside[band], -dist, dist)
     mv, mf, _, _ = marching_cubes(sdf, 0.0, spacing=(cell,) * 3, allow_degenerate=False)
-    mv = mv.astype(np.float64) + lo
     mf = mf.astype(np.int64)
-    # bubbles where the input's parity flips inside a fold: keep the pieces that carry the surface
+    # bubbles where the input's parity flips inside a fold: keep the pieces that carry the surface. In
+    # units where the mesh is about 100 across: pymeshlab's crossing test has absolute tolerances and
+    # missed, on a 6 cm object in metres, the crossings it found once the STL was in millimetres
     import pymeshlab as ml
 
+    k = 100.0 / max(float(np.linalg.norm(np.ptp(mv, axis=0))), 1e-300)
     ms = ml.MeshSet()
-    ms.add_mesh(ml.Mesh(vertex_matrix=mv, face_matrix=mf.astype(np.int32)))
+    ms.add_mesh(ml.Mesh(vertex_matrix=mv.astype(np.float64) * k, face_matrix=mf.astype(np.int32)))
     faces_mc = len(mf)
     largest = _largest_component_faces(ms)
     ms.meshing_remove_connected_component_by_face_number(
         mincomponentsize=max(1, int(min_component_fraction * largest)), removeunref=True)
     repaired = remove_crossing_faces(ms)
     m = ms.current_mesh()
-    mv, mf = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
+    mv, mf = m.vertex_matrix().astype(np.float64) / k + lo, m.face_matrix().astype(np.int64)
     _, nearest = cKDTree(v).query(mv, workers=-1)
-    info = {"cell": float(cell), "grid": [int(n) for n in shape], "distance_queries": int(band.sum()),
+    info = {"cell": float(cell), "grid": [int(n) for n in shape], "distance_queries": int(np.isfinite(dist_all).sum()),
+            "parity_flipped": flipped,
             "faces_marching_cubes": int(faces_mc), "faces": int(len(mf)),
             "faces_in_bubbles_removed": int(faces_mc - len(mf) - repaired["faces_added"] + repaired["faces_removed"]),
             "crossing_faces_repaired": repaired, "seconds": round(time.perf_counter() - t0, 2)}

@@ -96,12 +96,15 @@ def stl_check(path: Path) -> dict:
     ms.meshing_remove_duplicate_vertices()
     topo = ms.get_topological_measures()
     ms.compute_selection_by_self_intersections_per_face()
-    crossing = int(ms.current_mesh().selected_face_number())
+    m = ms.current_mesh()
+    flagged = np.nonzero(m.face_selection_array())[0]
+    crossing = int(len(true_crossings(m.vertex_matrix(), m.face_matrix(), flagged)))
     edge_ok = int(topo.get("non_two_manifold_edges", 0)) == 0
     vertex_ok = int(topo.get("non_two_manifold_vertices", 0)) == 0
     closed = int(topo.get("boundary_edges", 0)) == 0
     return {"file": Path(path).name, "closed": closed, "edge_manifold": edge_ok, "vertex_manifold": vertex_ok,
-            "self_intersecting_faces": crossing, "valid_solid": closed and edge_ok and vertex_ok and crossing == 0}
+            "self_intersecting_faces": crossing, "flagged_without_crossing": int(len(flagged) - crossing),
+            "valid_solid": closed and edge_ok and vertex_ok and crossing == 0}
 
 
 def export_cad_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
@@ -153,3 +156,49 @@ def nerfstudio_transforms(cams: list, output_from_world: np.ndarray, image_prefi
                        "fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
                        "w": c["width"], "h": c["height"]})
     return {"camera_model": "OPENCV", "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "frames": frames}
+
+
+def _separated(A: np.ndarray, B: np.ndarray, eps: float) -> np.ndarray:
+    """(K,) whether triangle pairs A[k], B[k] (K, 3, 3) have a separating axis (touching counts as
+    separated): both normals, the nine edge cross products, and each edge's in-plane normal for the
+    coplanar case (separating axis theorem)."""
+    eA = np.roll(A, -1, axis=1) - A
+    eB = np.roll(B, -1, axis=1) - B
+    nA = np.cross(eA[:, 0], eA[:, 1])
+    nB = np.cross(eB[:, 0], eB[:, 1])
+    axes = [nA, nB] + [np.cross(eA[:, i], eB[:, j]) for i in range(3) for j in range(3)]
+    axes += [np.cross(nA, eA[:, i]) for i in range(3)] + [np.cross(nB, eB[:, i]) for i in range(3)]
+    sep = np.zeros(len(A), bool)
+    for ax in axes:
+        norm = np.linalg.norm(ax, axis=1)
+        ok = norm > 1e-12 * np.maximum(np.abs(A).max((1, 2)), 1.0) ** 2
+        u = ax / np.maximum(norm, 1e-300)[:, None]
+        pa, pb = np.einsum("kij,kj->ki", A, u), np.einsum("kij,kj->ki", B, u)
+        gap = np.maximum(pb.min(1) - pa.max(1), pa.min(1) - pb.max(1))
+        sep |= ok & (gap >= -eps)
+    return sep
+
+
+def true_crossings(vertices, triangles, candidates) -> np.ndarray:
+    """Of the candidate faces (pymeshlab's selection), those that really cross another face that shares
+    no vertex with them. pymeshlab also flags coplanar faces that only lie near each other: marching
+    cubes makes many exactly coplanar neighbours, and its count then changed with a mere rotation of the
+    same mesh (0 in one frame, 260 in another); a CAD kernel sees no crossing there."""
+    from scipy.spatial import cKDTree
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    cand = np.asarray(candidates, np.int64)
+    if len(cand) == 0:
+        return cand
+    tri = v[f]
+    centre = tri.mean(1)
+    reach = np.linalg.norm(tri - centre[:, None], axis=2).max(1)
+    tree = cKDTree(centre)
+    eps = 1e-9 * float(np.linalg.norm(np.ptp(v, axis=0)))
+    hit = []
+    for i in cand:
+        js = np.array(tree.query_ball_point(centre[i], reach[i] + reach.max()), np.int64)
+        js = js[(js != i) & ~np.isin(f[js], f[i]).any(1)]
+        if len(js) and (~_separated(np.repeat(tri[i][None], len(js), 0), tri[js], eps)).any():
+            hit.append(i)
+    return np.array(hit, np.int64)
