@@ -416,6 +416,24 @@ def test_crossing_faces_are_told_from_coplanar_neighbours():
     assert hit == {0, 2, 3}, hit
     assert set(true_crossings(v, f[:2], [0, 1]).tolist()) == set()
 
+
+def test_cutting_out_crossing_faces_leaves_the_other_meshes_of_the_set():
+    """Two spheres through each other: their crossing band is cut out (fewer crossing faces after), and
+    the mesh set still holds the mesh decimate measures its deviation against (this once cleared it)."""
+    import pymeshlab as ml
+
+    from stages.mesh.cleanup import crossing_faces, remove_crossing_faces
+
+    v1, f1 = sphere(20.0, 20)
+    v2, f2 = sphere(20.0, 20, (15.0, 0, 0))
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=v1, face_matrix=f1.astype(np.int32)))
+    ms.add_mesh(ml.Mesh(vertex_matrix=np.vstack([v1, v2]), face_matrix=np.vstack([f1, f2 + len(v1)]).astype(np.int32)))
+    before = crossing_faces(ms)
+    out = remove_crossing_faces(ms)
+    assert before > 0 and out["faces_removed"] >= before and out["left"] < before
+    assert ms.mesh_number() >= 2 and ms.mesh(0).face_number() == len(f1)
+
 def test_solid_remesh_keeps_a_clean_surface_and_makes_crossing_faces_a_valid_solid(tmp_path):
     """A clean sphere comes back on its surface (radial error a small fraction of the cell, volume to
     0.5 %). Two overlapping spheres in one mesh (closed, but their faces cross): the result is the

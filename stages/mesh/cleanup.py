@@ -249,8 +249,7 @@ def remove_crossing_faces(ms, rounds: int = 3) -> dict:
         mesh = ml.Mesh(vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix()[keep],
                        v_color_matrix=m.vertex_color_matrix()) if m.has_vertex_color() else \
             ml.Mesh(vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix()[keep])
-        ms.clear()
-        ms.add_mesh(mesh)
+        ms.add_mesh(mesh)  # beside the others (decimate keeps the full mesh as mesh 0 for its Hausdorff)
         ms.meshing_remove_unreferenced_vertices()
         ms.meshing_repair_non_manifold_edges()
         ms.meshing_repair_non_manifold_vertices()
