@@ -254,10 +254,15 @@ def remove_crossing_faces(ms, rounds: int = 3) -> dict:
         ms.meshing_repair_non_manifold_edges()
         ms.meshing_repair_non_manifold_vertices()
         removed = before - ms.current_mesh().face_number()
-        try:
-            ms.meshing_close_holes(maxholesize=64, newfaceselected=False, selfintersection=True)
-        except ml.PyMeshLabException:
-            pass
+        # refusing new crossings first; a hole that refuses (the sample's CAD mesh: 2 faces out, none
+        # back) is closed anyway, and the next round checks what that made
+        for self_check in (True, False):
+            try:
+                ms.meshing_close_holes(maxholesize=64, newfaceselected=False, selfintersection=self_check)
+            except ml.PyMeshLabException:
+                pass
+            if ms.get_topological_measures()["boundary_edges"] == 0:
+                break
         out["faces_removed"] += removed
         out["faces_added"] += ms.current_mesh().face_number() - (before - removed)
     out["left"] = crossing_faces(ms)
