@@ -422,7 +422,7 @@ def test_cutting_out_crossing_faces_leaves_the_other_meshes_of_the_set():
     the mesh set still holds the mesh decimate measures its deviation against (this once cleared it)."""
     import pymeshlab as ml
 
-    from stages.mesh.cleanup import crossing_faces, remove_crossing_faces
+    from stages.mesh.solid import crossing_faces, remove_crossing_faces
 
     v1, f1 = sphere(20.0, 20)
     v2, f2 = sphere(20.0, 20, (15.0, 0, 0))
@@ -440,7 +440,7 @@ def test_solid_remesh_keeps_a_clean_surface_and_makes_crossing_faces_a_valid_sol
     boundary of what ray parity calls inside, the two spheres less their lens (2 V - 2 V_lens, the lens
     counted twice), and the STL as a CAD program reads it is a valid solid."""
     from stages.mesh import stl_check
-    from stages.mesh.cleanup import remesh_solid
+    from stages.mesh.solid import remesh_solid
 
     r, cell = 20.0, 0.5
     v, f = sphere(r, 80)

@@ -10,7 +10,8 @@ Artifacts in OUT/mesh/:
 Scale, in order of preference: metric --poses; ArUco markers of known size, triangulated with the
 recovered cameras; a known distance between two markers. Without one the mesh stays in SfM units.
 
-The package: markers.py (scale), cleanup.py (pymeshlab repair, closing, decimation), ground.py
+The package: markers.py (scale), cleanup.py (pymeshlab repair, closing, decimation), solid.py (the
+re-extraction as a solid, crossing faces), planes.py (planar regions, flattening), step.py (STEP), ground.py
 (closing the underside onto the ground), export.py (measures, files); run() below ties them together.
 """
 from __future__ import annotations
