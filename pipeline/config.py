@@ -76,6 +76,11 @@ class SfmConfig:
     """Random seed for COLMAP's RANSAC and mapper (deterministic results on the CPU)."""
     num_threads: int = -1
     """Threads for extraction, matching and mapping (-1: all cores)."""
+    deterministic_mapping: bool = True
+    """Run mapping and bundle adjustment on one thread: Ceres sums residuals across threads in whatever
+    order they finish, so on several threads the same photos give poses a few thousandths of a degree
+    apart from run to run (and a marginal photo may register on one run and not the next). Extraction
+    and matching stay parallel (seeded, order-independent)."""
 
 
 @dataclass

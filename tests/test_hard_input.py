@@ -68,7 +68,9 @@ def test_mask_of_wrong_size_names_the_file(tmp_path, turntable):
 
 def test_photos_of_different_sizes_and_cameras_in_one_folder(tmp_path, turntable):
     """Half the photos from a second camera with a smaller sensor (other size, other EXIF model): each
-    camera gets its own intrinsics and every photo registers at the right pose."""
+    camera gets its own intrinsics and every photo registers at the right pose; a second run on two
+    threads gives the same model to the bit (COLMAP's threads once numbered the photos in the order
+    they finished, and one photo in 16 registered on some runs only)."""
     import cv2
     from PIL import Image
 
@@ -90,3 +92,16 @@ def test_photos_of_different_sizes_and_cameras_in_one_folder(tmp_path, turntable
     pe = s["pose_error"]
     # measured 0.13 deg; 1.4 deg when the principal points were left free to trade off against the poses
     assert pe["rotation_error_deg_median"] < 0.5 and pe["center_error_rel_median"] < 0.01
+
+    import sqlite3
+
+    again = _run(photos, tmp_path / "ws2", truth=turntable / "transforms.json")
+    assert again["sfm"]["pose_error"] == pe
+    for name in ("images.bin", "cameras.bin", "points3D.bin"):
+        assert (tmp_path / "ws/sfm/sparse/0" / name).read_bytes() == (tmp_path / "ws2/sfm/sparse/0" / name).read_bytes()
+    db = sqlite3.connect(tmp_path / "ws/sfm/database.db")
+    rows = db.execute("SELECT image_id, camera_id, name FROM images ORDER BY image_id").fetchall()
+    frames = dict(db.execute("SELECT data_id, frame_id FROM frame_data").fetchall())
+    db.close()
+    assert [r[0] for r in rows] == list(range(1, 17)) and rows == sorted(rows, key=lambda r: (r[1], r[2]))
+    assert all(frames[r[0]] == r[0] for r in rows)

@@ -28,14 +28,14 @@ import numpy as np
 
 from pipeline.runner import StageContext, StageError
 
-from .features import _camera_groups, _extraction_options, _prior_params, choose_feature_images
+from .features import _camera_groups, _extraction_options, _prior_params, choose_feature_images, renumber_images_by_name
 from .ingest import (IMAGE_EXTENSIONS, MAX_PIXELS, alpha_is_valid_region, content_hash, ingest, ingest_photo,  # noqa: F401
                      key_extra, list_photos)
 from .known_poses import _known_pose_model
 from .mapping import _map, _match, _refine_principal_point, scene_geometry
 
 NAME = "sfm"
-VERSION = 5
+VERSION = 6
 REQUIRES: tuple = ()
 SECTION = "sfm"
 
@@ -86,6 +86,7 @@ def run(ctx: StageContext) -> dict:
                                       else pycolmap.CameraMode.PER_IMAGE,
                                       reader_options=ropts, extraction_options=_extraction_options(cfg, peak_threshold),
                                       device=pycolmap.Device.cpu)
+        renumber_images_by_name(db_path)
         timings["features"] = time.perf_counter() - t
         db = pycolmap.Database.open(str(db_path))
         n_kp = {im.name: db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()}

@@ -48,6 +48,44 @@ def _extraction_options(cfg, peak_threshold: float | None = None):
     return opts
 
 
+def renumber_images_by_name(db_path: Path) -> int:
+    """Give the database's images ids in (camera, name) order, and each one's frame the same id.
+
+    COLMAP's parallel extraction writes images in the order its threads finish, so the same photos got
+    different ids from run to run; matching pairs and the mapper's choices follow the ids, and so did
+    the poses (and whether a marginal photo registered). Run after extraction, before matching.
+    Returns how many images moved."""
+    import sqlite3
+
+    db = sqlite3.connect(str(db_path))
+    try:
+        rows = db.execute("SELECT image_id, camera_id, name FROM images").fetchall()
+        new_id = {old: i + 1 for i, (old, _, _) in enumerate(sorted(rows, key=lambda r: (r[1], r[2])))}
+        frame_of = dict(db.execute("SELECT data_id, frame_id FROM frame_data WHERE sensor_type = 0").fetchall())
+        moved = sum(old != new for old, new in new_id.items())
+        if moved == 0 and all(frame_of.get(i) == i for i in new_id):
+            return 0
+        db.execute("PRAGMA foreign_keys = OFF")
+        shift = 1 << 30  # two passes through ids no image has, so no unique index sees a clash
+        with db:
+            for old, new in new_id.items():
+                for table in ("images", "keypoints", "descriptors"):
+                    db.execute(f"UPDATE {table} SET image_id = ? WHERE image_id = ?", (new + shift, old))
+                frame = frame_of.get(old)
+                if frame is not None:
+                    db.execute("UPDATE frames SET frame_id = ? WHERE frame_id = ?", (new + shift, frame))
+                    db.execute("UPDATE frame_data SET frame_id = ?, data_id = ? WHERE data_id = ? AND sensor_type = 0",
+                               (new + shift, new + shift, old))
+            for table in ("images", "keypoints", "descriptors", "frames"):
+                key = "frame_id" if table == "frames" else "image_id"
+                db.execute(f"UPDATE {table} SET {key} = {key} - ? WHERE {key} > ?", (shift, shift))
+            db.execute("UPDATE frame_data SET frame_id = frame_id - ?, data_id = data_id - ? WHERE data_id > ?",
+                       (shift, shift, shift))
+        return moved
+    finally:
+        db.close()
+
+
 def contrast_normalised(grey: np.ndarray, clip_limit: float, tiles: int = 8) -> np.ndarray:
     """The grey image the feature detector sees: CLAHE (contrast-limited adaptive histogram equalisation)
     lifts a dark or flat-lit photo's local contrast to what SIFT's fixed peak threshold expects (a dark

@@ -16,14 +16,23 @@ def _match(db_path: Path, n_images: int, cfg) -> str:
 
     mopts = pycolmap.FeatureMatchingOptions()
     mopts.num_threads = cfg.num_threads
+    # COLMAP's verification RANSAC is unseeded by default: on several threads the pairs' random streams
+    # depend on which thread takes which pair, so a marginal photo registered on one run and not the next
+    vopts = pycolmap.TwoViewGeometryOptions()
+    vopts.ransac.random_seed = cfg.seed
     if n_images <= cfg.exhaustive_max_images:
-        pycolmap.match_exhaustive(str(db_path), matching_options=mopts, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(str(db_path), matching_options=mopts, verification_options=vopts,
+                                  device=pycolmap.Device.cpu)
         return "exhaustive"
     popts = pycolmap.SequentialPairingOptions()
     popts.overlap = cfg.sequential_overlap
     pycolmap.match_sequential(str(db_path), matching_options=mopts, pairing_options=popts,
-                              device=pycolmap.Device.cpu)
+                              verification_options=vopts, device=pycolmap.Device.cpu)
     return "sequential"
+
+
+def mapping_threads(cfg) -> int:
+    return 1 if cfg.deterministic_mapping else cfg.num_threads
 
 
 def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
@@ -37,7 +46,7 @@ def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
                              "use 'auto', 'always' or 'never'")
         opts.ba_refine_principal_point = cfg.refine_principal_point == "always"
         opts.random_seed = cfg.seed
-        opts.num_threads = cfg.num_threads
+        opts.num_threads = mapping_threads(cfg)
         opts.multiple_models = True
         opts.min_model_size = 3
         return pycolmap.incremental_mapping(str(db_path), str(image_dir), str(sparse_dir), opts)
@@ -45,7 +54,7 @@ def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
         opts = pycolmap.GlobalPipelineOptions()
         opts.min_num_matches = cfg.min_num_matches
         opts.random_seed = cfg.seed
-        opts.num_threads = cfg.num_threads
+        opts.num_threads = mapping_threads(cfg)
         return pycolmap.global_mapping(str(db_path), str(image_dir), str(sparse_dir), opts)
     raise StageError(f"sfm.mapper is '{cfg.mapper}'; use 'incremental' or 'global'")
 
@@ -65,7 +74,7 @@ def _refine_principal_point(rec, cfg, notes: list) -> float:
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_principal_point = True
     opts.print_summary = False
-    opts.ceres.solver_options.num_threads = cfg.num_threads
+    opts.ceres.solver_options.num_threads = mapping_threads(cfg)
     before = {cid: (float(c.principal_point_x), float(c.principal_point_y)) for cid, c in rec.cameras.items()}
     pycolmap.bundle_adjustment(rec, opts)
     shifts = {cid: math.hypot(c.principal_point_x - before[cid][0], c.principal_point_y - before[cid][1])
