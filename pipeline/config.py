@@ -44,10 +44,18 @@ class SfmConfig:
     known_pose_epipolar_px: float = 4.0
     """With --poses: a match is kept when it lies within this many pixels (COLMAP's RANSAC default) of the epipolar line the known
     cameras give (instead of RANSAC's verdict); 0: RANSAC's."""
+    pairing: str = "auto"
+    """Which photo pairs are matched: 'exhaustive' (every pair), 'sequential' (each photo with the next
+    ``sequential_overlap`` in name order: video frames, a walk-around shot in order), 'retrieval' (each
+    photo with the ``retrieval_neighbours`` that look most alike, by a visual-word index built from the
+    photos' own features: any order), or 'auto': exhaustive up to ``exhaustive_max_images``, retrieval
+    above it (a folder's name order need not be the order the photos were taken in)."""
     exhaustive_max_images: int = 60
-    """Exhaustive matching up to this many images, sequential matching above it."""
+    """'auto' matches every pair up to this many images."""
     sequential_overlap: int = 10
     """Neighbours matched per image in sequential matching."""
+    retrieval_neighbours: int = 30
+    """Most alike photos matched per photo in retrieval matching."""
     mapper: str = "incremental"
     """'incremental' (COLMAP's default) or 'global' (COLMAP's global mapper, GLOMAP)."""
     refine_principal_point: str = "auto"

@@ -67,6 +67,7 @@ def run(ctx: StageContext) -> dict:
                                                                         cfg)
     timings["feature_images"] = time.perf_counter() - t
     pose_verification = None
+    retrieval: dict = {}
     if ctx.run.poses:
         t = time.perf_counter()
         rec, matcher, pose_verification = _known_pose_model(ctx, kept, db_path, image_dir, sparse_dir, feature_dir,
@@ -92,7 +93,7 @@ def run(ctx: StageContext) -> dict:
         n_kp = {im.name: db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()}
         db.close()
         t = time.perf_counter()
-        matcher = _match(db_path, len(kept), cfg)
+        matcher, retrieval = _match(db_path, len(kept), cfg)
         db = pycolmap.Database.open(str(db_path))
         n_pairs = db.num_verified_image_pairs()
         db.close()
@@ -188,6 +189,7 @@ def run(ctx: StageContext) -> dict:
                      "params": [float(p) for p in c.params]} for c in cams.values()],
         "models_found": models_found,
         "matcher": matcher,
+        "retrieval": retrieval,
         "mapper": cfg.mapper if pose_source == "sfm" else "triangulation of given poses",
         "pose_source": pose_source,
         "points_bounds": [pts.min(0).tolist(), pts.max(0).tolist()] if len(pts) else None,

@@ -104,7 +104,7 @@ def _known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_
                                   extraction_options=_extraction_options(ctx.config, peak_threshold),
                                   device=pycolmap.Device.cpu)
     renumber_images_by_name(db_path)
-    matcher = _match(db_path, len(assignments), ctx.config)
+    matcher, _ = _match(db_path, len(assignments), ctx.config)
     pose_by_name = {a[1]: a[2] for a in assignments}
     verified = None
     if ctx.config.known_pose_epipolar_px > 0:

@@ -11,7 +11,40 @@ import numpy as np
 from pipeline.runner import StageError
 
 
-def _match(db_path: Path, n_images: int, cfg) -> str:
+def build_visual_index(db_path: Path, index_path: Path, seed: int = 0, max_descriptors: int = 100_000,
+                       descriptors_per_word: int = 64) -> dict:
+    """A visual-word index (COLMAP's VisualIndex) trained on the photos' own SIFT descriptors: no
+    pre-trained vocabulary to download, and words that fit this scene. Every photo contributes
+    descriptors in proportion to what it has, taken at a fixed stride (the same index on every run)."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        ids = sorted(im.image_id for im in db.read_all_images())
+        counts = {i: db.num_descriptors_for_image(i) for i in ids}
+        stride = max(1, -(-sum(counts.values()) // max_descriptors))
+        chunks = [db.read_descriptors(i).to_float().data[::stride] for i in ids if counts[i]]
+    finally:
+        db.close()
+    train = np.ascontiguousarray(np.concatenate(chunks), np.float32) if chunks else np.zeros((0, 128), np.float32)
+    if len(train) < 40 * 16:
+        raise StageError(f"only {len(train)} SIFT descriptors in {len(ids)} photos: too few to tell which photos "
+                         "overlap. The surfaces look textureless; try a textured background or --poses.")
+    opts = pycolmap.VisualIndex.BuildOptions()
+    opts.num_visual_words = int(min(65536, max(16, len(train) // descriptors_per_word)))
+    opts.num_threads = 1  # k-means sums over threads in finishing order: one thread, one index
+    # COLMAP's defaults (100 iterations, 3 rounds) took 147 s for 80 photos; 10 iterations of one round
+    # take ~5 s and every photo of a shuffled 80-photo folder still found its neighbours
+    opts.num_iterations, opts.num_rounds = 10, 1
+    pycolmap.set_random_seed(int(seed))  # k-means draws from COLMAP's process-wide generator
+    index = pycolmap.VisualIndex.create(int(train.shape[1]), 64)
+    index.build(opts, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, train))
+    index.write(str(index_path))
+    return {"visual_words": int(opts.num_visual_words), "training_descriptors": int(len(train))}
+
+
+def _match(db_path: Path, n_images: int, cfg) -> tuple[str, dict]:
+    """Match the chosen pairs and verify them; returns the pairing used and what it needed."""
     import pycolmap
 
     mopts = pycolmap.FeatureMatchingOptions()
@@ -20,15 +53,33 @@ def _match(db_path: Path, n_images: int, cfg) -> str:
     # depend on which thread takes which pair, so a marginal photo registered on one run and not the next
     vopts = pycolmap.TwoViewGeometryOptions()
     vopts.ransac.random_seed = cfg.seed
-    if n_images <= cfg.exhaustive_max_images:
+    pairing = cfg.pairing
+    if pairing == "auto":
+        pairing = "exhaustive" if n_images <= cfg.exhaustive_max_images else "retrieval"
+    info: dict = {}
+    if pairing == "exhaustive":
         pycolmap.match_exhaustive(str(db_path), matching_options=mopts, verification_options=vopts,
                                   device=pycolmap.Device.cpu)
-        return "exhaustive"
-    popts = pycolmap.SequentialPairingOptions()
-    popts.overlap = cfg.sequential_overlap
-    pycolmap.match_sequential(str(db_path), matching_options=mopts, pairing_options=popts,
-                              verification_options=vopts, device=pycolmap.Device.cpu)
-    return "sequential"
+    elif pairing == "sequential":
+        popts = pycolmap.SequentialPairingOptions()
+        popts.overlap = cfg.sequential_overlap
+        pycolmap.match_sequential(str(db_path), matching_options=mopts, pairing_options=popts,
+                                  verification_options=vopts, device=pycolmap.Device.cpu)
+    elif pairing == "retrieval":
+        t = time.perf_counter()
+        index_path = db_path.parent / "visual_index.bin"
+        info = build_visual_index(db_path, index_path, cfg.seed)
+        info["index_seconds"] = round(time.perf_counter() - t, 3)
+        popts = pycolmap.VocabTreePairingOptions()
+        popts.vocab_tree_path = str(index_path)
+        popts.num_images = int(cfg.retrieval_neighbours)
+        popts.num_threads = cfg.num_threads
+        pycolmap.match_vocabtree(str(db_path), matching_options=mopts, pairing_options=popts,
+                                 verification_options=vopts, device=pycolmap.Device.cpu)
+        info["neighbours"] = int(cfg.retrieval_neighbours)
+    else:
+        raise StageError(f"sfm.pairing is '{cfg.pairing}'; use 'auto', 'exhaustive', 'sequential' or 'retrieval'")
+    return pairing, info
 
 
 def mapping_threads(cfg) -> int:
