@@ -363,6 +363,9 @@ class MeshConfig:
     the ground when markers give it, or when the fused surface's largest open rim is flat with every
     camera above it (the object stood on something: `levelled_by: rim plane`), Poisson when the cameras
     surround the object, holes otherwise (an open scene seen from one side)."""
+    poisson_trim_voxels: float = 0.0
+    """With Poisson closing: its faces farther than this many fusion voxels from every fused vertex are cut
+    out and the holes capped instead (0: keep Poisson's smooth dome over what no camera saw)."""
     ground_rim_voxels: float = 5.0
     """A boundary loop that comes within this many TSDF voxels of the ground is the underside's rim."""
     smooth_steps: int = 0

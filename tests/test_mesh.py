@@ -162,6 +162,24 @@ def test_cleanup_removes_junk_and_closes_small_holes():
     assert len(df) <= 500 and mesh_measures(dv, df)["watertight"]  # decimation ran after hole closing
 
 
+def test_poisson_trim_caps_what_no_fused_surface_supports_instead_of_a_dome():
+    """A sphere (r 0.5) with everything above z = 0.2 unseen: Poisson bulges a dome up to z ~ 0.4; with
+    mesh.poisson_trim_voxels = 3 the faces more than 3 voxels from the seen surface go and the hole is
+    capped just above the cut. Both come out closed."""
+    from pipeline.config import MeshConfig
+
+    v, f = sphere(0.5, 60)
+    f = f[np.all(v[f][..., 2] < 0.2, axis=1)]
+    voxel, top = 0.02, {}
+    for trim in (0.0, 3.0):
+        cfg = MeshConfig(poisson_trim_voxels=trim, max_faces=0)
+        cv, cf, _, steps = clean_mesh(v, f, np.full_like(v, 0.5), cfg, poisson_voxel=voxel, voxel=voxel)
+        assert mesh_measures(cv, cf)["watertight"], trim
+        top[trim] = float(cv[:, 2].max())
+    assert steps["poisson"]["faces_trimmed"] > 0
+    assert top[0.0] > 0.35 and top[3.0] < 0.2 + 4.5 * voxel, top
+
+
 def test_fan_fill_closes_two_holes_that_touch_at_a_vertex():
     """Two holes sharing one rim vertex (two border edges leave it: the rim pymeshlab refuses): each is
     closed by its own fan, so no edge stays open and the volume is the sphere's."""

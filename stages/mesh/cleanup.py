@@ -17,7 +17,7 @@ def poisson_depth(extent: float, voxel: float, lo: int = 5, hi: int = 10) -> int
     return int(min(hi, max(lo, math.ceil(math.log2(max(extent / max(1.5 * voxel, 1e-12), 2.0))))))
 
 
-def poisson_surface(ms, depth: int, log=None) -> dict:
+def poisson_surface(ms, depth: int, log=None, trim_distance: float = 0.0) -> dict:
     """Replace the current mesh with the screened Poisson surface of its vertices and normals: one
     closed surface through what was fused, smooth where nothing was (the top and underside no camera
     saw, holes where no view agreed on a depth). Colours come from the nearest input vertex."""
@@ -31,11 +31,19 @@ def poisson_surface(ms, depth: int, log=None) -> dict:
     ms.generate_surface_reconstruction_screened_poisson(depth=int(depth), pointweight=4.0, preclean=True)
     out = ms.current_mesh()
     v, f = out.vertex_matrix().copy(), out.face_matrix().copy()
-    _, nearest = cKDTree(src_v).query(v, workers=-1)
+    distance, nearest = cKDTree(src_v).query(v, workers=-1)
     rgba = np.concatenate([src_c[nearest], np.ones((len(v), 1))], 1)
+    info = {"octree_depth": int(depth), "faces_in": int(faces_before), "faces_out": int(len(f))}
+    if trim_distance > 0:
+        # where no fused surface is near, Poisson invents a dome (the unseen top and underside): cut it
+        # out and let the hole capping close it with the least surface instead
+        unsupported = np.all(distance[f] > trim_distance, axis=1)
+        f = f[~unsupported]
+        info["faces_trimmed"] = int(unsupported.sum())
     ms.clear()
     ms.add_mesh(ml.Mesh(vertex_matrix=v, face_matrix=f, v_color_matrix=rgba))
-    info = {"octree_depth": int(depth), "faces_in": int(faces_before), "faces_out": int(len(f))}
+    if trim_distance > 0:
+        ms.meshing_remove_unreferenced_vertices()
     if log:
         log(f"[mesh] closed by a screened Poisson surface (octree depth {depth}): {info['faces_out']} faces")
     return info
@@ -72,7 +80,8 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     ms.meshing_repair_non_manifold_vertices()
     if poisson_voxel is not None and ground is None:
         extent = float(np.max(np.ptp(ms.current_mesh().vertex_matrix(), axis=0)))
-        steps["poisson"] = poisson_surface(ms, poisson_depth(extent, poisson_voxel), log)
+        steps["poisson"] = poisson_surface(ms, poisson_depth(extent, poisson_voxel), log,
+                                           cfg.poisson_trim_voxels * poisson_voxel)
         # the reconstruction can leave bubbles of its own: keep the main surface
         largest = _largest_component_faces(ms)
         ms.meshing_remove_connected_component_by_face_number(
