@@ -271,6 +271,10 @@ class DepthConfig:
     on fountain)."""
     chunk_rays: int = 8192
     """Rays rendered at once: bounds memory at any image size."""
+    ray_workers: int = 0
+    """Render (and refine) the views on this many Ray actors, each on one core with its own copy of the
+    field and the photos: a local Ray instance, or the cluster named by RAY_ADDRESS or already joined
+    (0: in this process, on all its threads)."""
     photometric_refine: bool = True
     """Move each rendered depth to where the photos agree best along its ray (normalised cross-correlation
     of a patch with nearby views, a plane sweep). Fixes the soft density layer's bias (a voxel behind

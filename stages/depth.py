@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -228,14 +229,176 @@ def _resize(img: np.ndarray, size: tuple[int, int], all_of_block: bool = False) 
     return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 
+class DepthViews:
+    """What one view's depth needs, loaded once per process (the stage's own, or each Ray worker's):
+    the field, the photos at the working size and their noise levels. ``compute(index)`` is the
+    per-view work (render, photometric refinement or plane sweep); it reads, and writes nothing."""
+
+    def __init__(self, rays_dir: Path, nerf_dir: Path, cfg, device: str, trained: bool):
+        import cv2
+        import torch
+
+        from pipeline import stereo
+        from stages.nerf import load_model
+
+        self.cfg, self.rays_dir = cfg, Path(rays_dir)
+        cams = json.loads((self.rays_dir / "cameras.json").read_text())
+        scene = json.loads((self.rays_dir / "scene.json").read_text())
+        self.aabb = np.asarray(scene["aabb_norm"], np.float64)
+        self.centre = self.aabb.mean(0)
+        split = json.loads((Path(nerf_dir) / "split.json").read_text())
+        self.device = torch.device(device)
+        self.model = spec = self.background = None
+        if cfg.source == "nerf":
+            if not trained:
+                raise StageError("nerf.model is 'none' (no radiance field was trained): set depth.source=sweep, "
+                                 "or train one (nerf.model=grid)")
+            self.model, spec = load_model(Path(nerf_dir), self.device)
+            self.background = torch.tensor(spec["background"], dtype=torch.float32, device=self.device)
+        # the sweep trains nothing, so nothing is held out from it: every view takes part
+        self.names = split["train"] + (split["holdout"] if cfg.include_holdout or cfg.source == "sweep" else [])
+        self.o_all = np.load(self.rays_dir / "rays_o.npy", mmap_mode="r")
+        self.d_all = np.load(self.rays_dir / "rays_d.npy", mmap_mode="r")
+        rgb_all = np.load(self.rays_dir / "rgb.npy", mmap_mode="r")
+        valid_path = self.rays_dir / "valid.npy"
+        real_all = np.load(valid_path, mmap_mode="r") if valid_path.exists() else None
+        self.by_name = {c["name"]: c for c in cams}
+        self.scale = min(working_scale(self.by_name[n], self.aabb, cfg.max_pixels_across_box) for n in self.names)
+        self.work = [scaled_camera(self.by_name[n], self.scale) for n in self.names]
+
+        def photo(i):
+            """(rgb uint8, grey float32, real bool or None, mask bool or None) of view i at the working size."""
+            c, wc = self.by_name[self.names[i]], self.work[i]
+            size = (wc["width"], wc["height"])
+            px = np.asarray(rgb_all[c["offset"]:c["offset"] + c["height"] * c["width"]]).reshape(c["height"], c["width"], 3)
+            rgb = _resize(px, size)
+            real = None
+            if real_all is not None:
+                r = np.asarray(real_all[c["offset"]:c["offset"] + c["height"] * c["width"]]).reshape(c["height"], c["width"]) > 0
+                real = None if r.all() else _resize(r, size, all_of_block=True)
+            mask = None
+            if c.get("has_mask"):
+                m = cv2.imread(str(self.rays_dir / "masks" / (self.names[i] + ".png")), cv2.IMREAD_GRAYSCALE)
+                mask = None if m is None else _resize(m, size) > 127
+            return rgb, gray_image(rgb), real, mask
+
+        self.photos = [photo(i) for i in range(len(self.names))]
+        self.grays = [p[1] for p in self.photos]
+        self.grays_t = [torch.from_numpy(g) for g in self.grays]
+        self.min_std = [stereo.textured_threshold(g, cfg.texture_noise_factor) for g in self.grays]
+
+    def compute(self, index: int) -> tuple[dict, np.ndarray, dict, dict]:
+        """View ``index``: (its views.json row, z_depth, the arrays of its .npz, seconds and counts)."""
+        import torch
+
+        from pipeline.geometry import pixel_centers, pixels_to_rays
+
+        cfg, model, device = self.cfg, self.model, self.device
+        name = self.names[index]
+        c, wc = self.by_name[name], self.work[index]
+        H, W = wc["height"], wc["width"]
+        rgb_photo, _, real, mask = self.photos[index]
+        far_z = c["near_far"][1]
+        row, arrays, tally = {}, {}, {"refine_s": 0.0, "refined": 0, "rejected": 0, "refinable": 0}
+        if model is not None:
+            if self.scale >= 1.0:
+                sl = slice(c["offset"], c["offset"] + H * W)
+                o = torch.from_numpy(np.array(self.o_all[sl], np.float32))
+                d = torch.from_numpy(np.array(self.d_all[sl], np.float32))
+            else:
+                o_np, d_np = pixels_to_rays(pixel_centers(H, W), np.asarray(wc["K"]), np.asarray(c["c2w"]))
+                o, d = torch.from_numpy(o_np.astype(np.float32)), torch.from_numpy(d_np.astype(np.float32))
+            o, d = o.to(device), d.to(device)
+            nf = torch.tensor(c["near_far"], dtype=torch.float32, device=device).expand(H * W, 2)
+            out = render_view(model, o, d, nf, self.background, cfg.chunk_rays, cfg.normals)
+            t = out["depth_median" if cfg.fused_depth == "median" else "depth_expected"]
+            t = np.where(t > 0, t, np.nan)  # 0 is "no crossing" from the renderer
+            z = ray_distance_to_z(t, np.asarray(d.cpu()), np.asarray(c["c2w"])).reshape(H, W)
+            conf = out["opacity"].reshape(H, W)
+            ok, dropped = valid_depth(z, conf, cfg.min_opacity, far_z, mask, real)
+            z_rendered = np.where(ok, z, 0.0).astype(np.float32)
+            arrays.update(z_depth_rendered=z_rendered, ray_depth_median=out["depth_median"].reshape(H, W).astype(np.float32),
+                          ray_depth_expected=out["depth_expected"].reshape(H, W).astype(np.float32),
+                          rgb=(np.clip(out["rgb"].reshape(H, W, 3), 0, 1) * 255 + 0.5).astype(np.uint8))
+            if "normals" in out:
+                arrays["normals"] = out["normals"].reshape(H, W, 3).astype(np.float16)
+            if cfg.photometric_refine:
+                t0 = time.perf_counter()
+                z_ref, score, row = refine_view(cfg, z_rendered, ok, index, self.grays_t, self.work, self.centre,
+                                                self.min_std[index])
+                tally["refine_s"] = time.perf_counter() - t0
+                tally["refinable"] = int(ok.sum())
+                tally["refined"] = int(round(row["refined_fraction"] * ok.sum()))
+                kept = ok & (z_ref > 0)
+                dropped["photometric_reject"] = int((ok & ~kept).sum())
+                tally["rejected"] = dropped["photometric_reject"]
+                beyond = kept & (z_ref > far_z)  # the sweep may step past the far bound
+                dropped["beyond_far"] += int(beyond.sum())
+                ok = kept & ~beyond
+                z = z_ref
+                arrays["photometric_score"] = score
+        else:
+            t0 = time.perf_counter()
+            z, score, row = sweep_view(cfg, index, self.grays, self.work, self.aabb, self.centre, self.min_std[index])
+            tally["refine_s"] = time.perf_counter() - t0
+            conf = np.clip(score, 0.0, 1.0).astype(np.float32)
+            ok, dropped = valid_depth(z, np.ones_like(z), 0.0, far_z, mask, real)
+            dropped["no_photo_agreement"] = dropped.pop("not_positive")
+            dropped.pop("low_opacity")
+            arrays.update(photometric_score=score, rgb=rgb_photo)
+        arrays["confidence"] = np.asarray(conf, np.float32)
+        z_out = np.where(ok, z, 0.0).astype(np.float32)
+        return {"name": name, "width": W, "height": H, "K": wc["K"], "dropped": dropped, **row}, z_out, arrays, tally
+
+
+def _ray_views(views: DepthViews, args: tuple, selected: list[int], workers: int, log):
+    """Each selected view's ``compute`` on Ray actors (one per worker, each loading the field and the
+    photos once), yielded in the order asked whatever order they finish in; ``None`` where Ray is not
+    installed. An actor that dies is restarted and its view retried by Ray (max_restarts, max_task_retries)."""
+    try:
+        import ray
+    except ImportError:
+        log("[depth] warning: depth.ray_workers is set but Ray is not installed: rendering in this process")
+        return None
+
+    def results():
+        import os
+
+        started_here = not ray.is_initialized()
+        if started_here:
+            address = os.environ.get("RAY_ADDRESS") or None
+            ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                     **({} if address else {"num_cpus": workers}))
+        try:
+            gpus = 1.0 / workers if views.device.type == "cuda" else 0
+            actor = ray.remote(num_cpus=1, num_gpus=gpus, max_restarts=3, max_task_retries=3)(_DepthActor)
+            actors = [actor.remote(*args) for _ in range(workers)]
+            refs = [actors[k % workers].compute.remote(index) for k, index in enumerate(selected)]
+            for ref in refs:
+                yield ray.get(ref)
+        finally:
+            if started_here:
+                ray.shutdown()
+
+    return results()
+
+
+class _DepthActor:
+    def __init__(self, *args):
+        import torch
+
+        torch.set_num_threads(1)  # one core per actor: Ray places them
+        self.views = DepthViews(*args)
+
+    def compute(self, index):
+        return self.views.compute(index)
+
+
 def run(ctx: StageContext) -> dict:
     import cv2
-    import torch
     from tqdm import tqdm
 
     from pipeline import stereo
-    from pipeline.geometry import pixel_centers, pixels_to_rays
-    from stages.nerf import load_model
 
     cfg = ctx.config
     if cfg.fused_depth not in ("median", "expected"):
@@ -250,120 +413,37 @@ def run(ctx: StageContext) -> dict:
         import dataclasses
 
         cfg = dataclasses.replace(cfg, source="nerf" if trained else "sweep")
-    cams = json.loads((rays_dir / "cameras.json").read_text())
-    scene = json.loads((rays_dir / "scene.json").read_text())
-    aabb = np.asarray(scene["aabb_norm"], np.float64)
-    centre = aabb.mean(0)
-    split = json.loads((nerf_dir / "split.json").read_text())
-    device = torch.device(ctx.device)
-    model = spec = background = None
-    if cfg.source == "nerf":
-        if not trained:
-            raise StageError("nerf.model is 'none' (no radiance field was trained): set depth.source=sweep, "
-                             "or train one (nerf.model=grid)")
-        model, spec = load_model(nerf_dir, device)
-        background = torch.tensor(spec["background"], dtype=torch.float32, device=device)
-    # the sweep trains nothing, so nothing is held out from it: every view takes part
-    names = split["train"] + (split["holdout"] if cfg.include_holdout or cfg.source == "sweep" else [])
-    o_all = np.load(rays_dir / "rays_o.npy", mmap_mode="r")
-    d_all = np.load(rays_dir / "rays_d.npy", mmap_mode="r")
-    rgb_all = np.load(rays_dir / "rgb.npy", mmap_mode="r")
-    valid_path = rays_dir / "valid.npy"
-    real_all = np.load(valid_path, mmap_mode="r") if valid_path.exists() else None
-    by_name = {c["name"]: c for c in cams}
-    scale = min(working_scale(by_name[n], aabb, cfg.max_pixels_across_box) for n in names)
-    work = [scaled_camera(by_name[n], scale) for n in names]
+    args = (rays_dir, nerf_dir, cfg, ctx.device, trained)
+    views = DepthViews(*args)
+    names, work, by_name, scale, model = views.names, views.work, views.by_name, views.scale, views.model
     if scale < 1.0:
         ctx.log(f"[depth] depth maps at {100 * scale:.0f} % of the photos' size ({work[0]['width']}x{work[0]['height']}): "
                 f"finer than the box's longest side / {cfg.max_pixels_across_box} is more than fusion resolves")
-
-    def photo(i):
-        """(rgb uint8, grey float32, real bool or None, mask bool or None) of view i at the working size."""
-        c, wc = by_name[names[i]], work[i]
-        size = (wc["width"], wc["height"])
-        px = np.asarray(rgb_all[c["offset"]:c["offset"] + c["height"] * c["width"]]).reshape(c["height"], c["width"], 3)
-        rgb = _resize(px, size)
-        real = None
-        if real_all is not None:
-            r = np.asarray(real_all[c["offset"]:c["offset"] + c["height"] * c["width"]]).reshape(c["height"], c["width"]) > 0
-            real = None if r.all() else _resize(r, size, all_of_block=True)
-        mask = None
-        if c.get("has_mask"):
-            m = cv2.imread(str(rays_dir / "masks" / (names[i] + ".png")), cv2.IMREAD_GRAYSCALE)
-            mask = None if m is None else _resize(m, size) > 127
-        return rgb, gray_image(rgb), real, mask
-
-    photos = [photo(i) for i in range(len(names))]
-    grays = [p[1] for p in photos]
-    grays_t = [torch.from_numpy(g) for g in grays]
-    min_std = [stereo.textured_threshold(g, cfg.texture_noise_factor) for g in grays]
+    min_std = views.min_std
     (ctx.out_dir / "preview").mkdir()
     selected, selection = list(range(len(names))), None
     if cfg.view_selection:
         from pipeline.view_selection import select_views
 
-        selected, selection = select_views(work, aabb, cfg.views_per_point, cfg.view_min_angle_deg)
+        selected, selection = select_views(work, views.aabb, cfg.views_per_point, cfg.view_min_angle_deg)
         ctx.log(f"[depth] view selection: depth maps for {len(selected)} of {len(names)} views (each part of the "
                 f"box from up to {cfg.views_per_point} directions {cfg.view_min_angle_deg:g} deg apart); all of "
                 "them serve as photometric neighbours")
+    results = None
+    if cfg.ray_workers > 0 and len(selected) > 1:
+        results = _ray_views(views, args, selected, min(cfg.ray_workers, len(selected)), ctx.log)
+        if results is not None:
+            ctx.log(f"[depth] {len(selected)} views on {min(cfg.ray_workers, len(selected))} Ray workers")
+    if results is None:
+        results = (views.compute(index) for index in selected)
     rows, depths, refine_s, refined, rejected, refinable = [], [], 0.0, 0, 0, 0
-    for index in tqdm(selected, desc=f"[depth] {'rendering' if model else 'plane sweep'}", unit="view", leave=False):
-        name = names[index]
-        c, wc = by_name[name], work[index]
-        H, W = wc["height"], wc["width"]
-        rgb_photo, _, real, mask = photos[index]
-        far_z = c["near_far"][1]
-        row, arrays = {}, {}
-        if model is not None:
-            if scale >= 1.0:
-                sl = slice(c["offset"], c["offset"] + H * W)
-                o = torch.from_numpy(np.array(o_all[sl], np.float32))
-                d = torch.from_numpy(np.array(d_all[sl], np.float32))
-            else:
-                o_np, d_np = pixels_to_rays(pixel_centers(H, W), np.asarray(wc["K"]), np.asarray(c["c2w"]))
-                o, d = torch.from_numpy(o_np.astype(np.float32)), torch.from_numpy(d_np.astype(np.float32))
-            o, d = o.to(device), d.to(device)
-            nf = torch.tensor(c["near_far"], dtype=torch.float32, device=device).expand(H * W, 2)
-            out = render_view(model, o, d, nf, background, cfg.chunk_rays, cfg.normals)
-            t = out["depth_median" if cfg.fused_depth == "median" else "depth_expected"]
-            t = np.where(t > 0, t, np.nan)  # 0 is "no crossing" from the renderer
-            z = ray_distance_to_z(t, np.asarray(d.cpu()), np.asarray(c["c2w"])).reshape(H, W)
-            conf = out["opacity"].reshape(H, W)
-            ok, dropped = valid_depth(z, conf, cfg.min_opacity, far_z, mask, real)
-            z_rendered = np.where(ok, z, 0.0).astype(np.float32)
-            arrays.update(z_depth_rendered=z_rendered, ray_depth_median=out["depth_median"].reshape(H, W).astype(np.float32),
-                          ray_depth_expected=out["depth_expected"].reshape(H, W).astype(np.float32),
-                          rgb=(np.clip(out["rgb"].reshape(H, W, 3), 0, 1) * 255 + 0.5).astype(np.uint8))
-            if "normals" in out:
-                arrays["normals"] = out["normals"].reshape(H, W, 3).astype(np.float16)
-            if cfg.photometric_refine:
-                t0 = time.perf_counter()
-                z_ref, score, row = refine_view(cfg, z_rendered, ok, index, grays_t, work, centre, min_std[index])
-                refine_s += time.perf_counter() - t0
-                refinable += int(ok.sum())
-                refined += int(round(row["refined_fraction"] * ok.sum()))
-                kept = ok & (z_ref > 0)
-                dropped["photometric_reject"] = int((ok & ~kept).sum())
-                rejected += dropped["photometric_reject"]
-                beyond = kept & (z_ref > far_z)  # the sweep may step past the far bound
-                dropped["beyond_far"] += int(beyond.sum())
-                ok = kept & ~beyond
-                z = z_ref
-                arrays["photometric_score"] = score
-        else:
-            t0 = time.perf_counter()
-            z, score, row = sweep_view(cfg, index, grays, work, aabb, centre, min_std[index])
-            refine_s += time.perf_counter() - t0
-            conf = np.clip(score, 0.0, 1.0).astype(np.float32)
-            ok, dropped = valid_depth(z, np.ones_like(z), 0.0, far_z, mask, real)
-            dropped["no_photo_agreement"] = dropped.pop("not_positive")
-            dropped.pop("low_opacity")
-            arrays.update(photometric_score=score, rgb=rgb_photo)
-        arrays["confidence"] = np.asarray(conf, np.float32)
-        z_out = np.where(ok, z, 0.0).astype(np.float32)
+    for row, z_out, arrays, tally in tqdm(results, total=len(selected), unit="view", leave=False,
+                                          desc=f"[depth] {'rendering' if model else 'plane sweep'}"):
+        refine_s += tally["refine_s"]
+        refined, rejected, refinable = refined + tally["refined"], rejected + tally["rejected"], refinable + tally["refinable"]
         depths.append(z_out)
-        np.savez_compressed(ctx.out_dir / f"{name}.npz", z_depth=z_out, **arrays)
-        rows.append({"name": name, "width": W, "height": H, "K": wc["K"], "dropped": dropped, **row})
+        np.savez_compressed(ctx.out_dir / f"{row['name']}.npz", z_depth=z_out, **arrays)
+        rows.append(row)
 
     # from here on, the views that got a depth map
     names, work = [names[i] for i in selected], [work[i] for i in selected]

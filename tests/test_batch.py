@@ -108,3 +108,36 @@ def test_ray_batch_survives_a_killed_worker_and_gives_the_serial_meshes(serial, 
     for f in shelf:
         assert _same_mesh(out, serial[0], f.name), f.name
     assert not [p for p in out.rglob("*") if p.name.endswith((".tmp", ".partial"))]
+
+
+def test_depth_views_on_two_ray_workers_match_the_in_process_ones(posed_full_run, tmp_path):
+    """depth.ray_workers=2: each view rendered and refined by one of two Ray actors (a local Ray
+    instance), written by the stage in view order: the same depth maps as the stage's own loop."""
+    import shutil
+
+    import numpy as np
+
+    from conftest import POSED_FULL_SETS
+    from pipeline.config import load_config
+    from pipeline.runner import reconstruct
+
+    base, run, _ = posed_full_run
+    ws = tmp_path / "ws"
+    shutil.copytree(base, ws)
+    for stage in ("depth", "fuse", "mesh"):
+        shutil.rmtree(ws / stage)
+    logs = []
+    report = reconstruct(run, ws, load_config("tiny", overrides=POSED_FULL_SETS + ["depth.ray_workers=2"]),
+                         until="depth", log=logs.append)
+    assert any("on 2 Ray workers" in line for line in logs), logs
+    ours = json.loads((ws / "depth" / "views.json").read_text())["views"]
+    theirs = json.loads((base / "depth" / "views.json").read_text())["views"]
+    assert [v["name"] for v in ours] == [v["name"] for v in theirs] and len(ours) > 1
+    for v in theirs:
+        with np.load(base / "depth" / f"{v['name']}.npz") as a, np.load(ws / "depth" / f"{v['name']}.npz") as b:
+            assert sorted(a.files) == sorted(b.files)
+            za, zb = a["z_depth"], b["z_depth"]
+            assert ((za > 0) == (zb > 0)).mean() > 0.999
+            both = (za > 0) & (zb > 0)
+            assert np.abs(za[both] - zb[both]).max() < 1e-4 * float(za[both].max()), v["name"]
+    assert report["depth"]["views"] == len(theirs)
