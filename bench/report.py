@@ -363,6 +363,24 @@ def scale_table(path: Path | None = None) -> list[str]:
         L += ["| exponent | | " + " | ".join(f"{ex[k]:.2f}" if k in ex else "-" for k in stages) + " | | | |", ""]
     return L
 
+def batch_table(path: Path | None = None) -> list[str]:
+    """Folders on a local two-worker Ray cluster against one by one, from bench/batch.json (`python -m bench.batch`)."""
+    path = Path(path or ROOT / "bench" / "batch.json")
+    if not path.exists():
+        return []
+    e = json.loads(path.read_text())
+    L = ["## Batch on Ray", "",
+         f"`python -m bench.batch` ({e.get('date')}): {e['folders']} synthetic folders of {e['views']} photos at "
+         f"{e['size'][0]}x{e['size'][1]} with their cameras, preset `{e['preset']}`; one by one (each its own process, "
+         f"all cores) **{e['one_by_one_seconds']:.0f} s**, `python -m pipeline batch` on a local two-worker Ray cluster "
+         f"**{e['ray_two_workers_seconds']:.0f} s** wall (statuses: {', '.join(e['ray_status'])}).", "",
+         "| folder | faces | same faces | largest vertex gap (of the diagonal) | same file bytes |", "|---|---:|---|---:|---|"]
+    for name, m in e["meshes"].items():
+        gap = "-" if m["max_vertex_gap_rel"] is None else f"{m['max_vertex_gap_rel']:.1e}"
+        L.append(f"| {name} | {m['faces']} | {'yes' if m['same_faces'] else 'no'} | {gap} | {'yes' if m['same_bytes'] else 'no'} |")
+    return L + [""]
+
+
 def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
     import os
 
@@ -404,6 +422,7 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
     L += loaded_table()
     L += cad_table()
     L += scale_table()
+    L += batch_table()
     for scene in scenes:
         if scene.startswith("rv-"):
             continue  # in the suite's tables
