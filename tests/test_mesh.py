@@ -435,6 +435,30 @@ def test_crossing_faces_are_told_from_coplanar_neighbours():
     assert set(true_crossings(v, f[:2], [0, 1]).tolist()) == set()
 
 
+def test_two_sheets_pinched_at_one_position_are_cut_apart_and_closed():
+    """Two closed boxes touching at a corner, the corner a vertex of each: manifold in memory, but an STL
+    reader merges the two corners into one non-manifold vertex (what pymeshlab's own repair of a
+    non-manifold vertex leaves too). The check on arrays sees it as the STL check does; the repair cuts
+    the faces around it and closes both boxes again: two valid pieces."""
+    import pymeshlab as ml
+
+    from stages.mesh.export import solid_check
+    from stages.mesh.solid import pinched_face_ids, remove_crossing_faces
+
+    box = o3d.geometry.TriangleMesh.create_box(1, 1, 1).subdivide_midpoint(3)
+    v1, f1 = np.asarray(box.vertices), np.asarray(box.triangles)
+    v, f = np.concatenate([v1, v1 + 1.0]), np.concatenate([f1, f1 + len(v1)])
+    assert mesh_measures(v, f)["vertex_manifold"]
+    assert not solid_check(v, f)["vertex_manifold"] and not solid_check(v, f)["valid_solid"]
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=v, face_matrix=f.astype(np.int32)))
+    assert len(pinched_face_ids(ms)) == 9  # the faces around that corner: 6 in one box, 3 in the other
+    out = remove_crossing_faces(ms)
+    m = ms.current_mesh()
+    assert out["pinched_left"] == 0 and solid_check(m.vertex_matrix(), m.face_matrix())["valid_solid"]
+    assert mesh_measures(m.vertex_matrix(), m.face_matrix())["components"] == 2
+
+
 def test_cutting_out_crossing_faces_leaves_the_other_meshes_of_the_set():
     """Two spheres through each other: their crossing band is cut out (fewer crossing faces after), and
     the mesh set still holds the mesh decimate measures its deviation against (this once cleared it)."""

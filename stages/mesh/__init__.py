@@ -30,7 +30,7 @@ from .ground import _join_pinched, boundary_loops, close_to_ground, ground_outli
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 14
+VERSION = 15
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 

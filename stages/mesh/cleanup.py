@@ -191,25 +191,37 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
     full = ml.Mesh(vertex_matrix=np.asarray(vertices, np.float64), face_matrix=np.asarray(triangles, np.int32),
                    v_color_matrix=rgba)
     ms.add_mesh(full)
-    ms.add_mesh(full)
-    variant, repaired = None, None
+    variant, repaired, attempts = None, None, []
     if len(triangles) > target_faces:
-        # the first collapse whose result crosses nowhere and stays closed where the input was: neither
-        # setting alone is safe (the planar quadric bridged a box's through-hole; without it the sample's
-        # CAD mesh had 90 crossing faces, with it none)
+        from .export import solid_check
+
+        # the first collapse that comes back from a float32 STL crossing nowhere, manifold, and closed
+        # where the input was: neither quadric setting is safe alone (the planar quadric bridged a box's
+        # through-hole; without it the sample's CAD mesh had 72 crossing faces, with it 2; 3 % more or
+        # fewer faces gave the same)
         closed_in = ms.get_topological_measures()["boundary_edges"] == 0
-        for variant in (False, True):
-            if variant:
-                ms.set_current_mesh(0)
-                ms.add_mesh(full)
-            ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), preserveboundary=True,
+
+        def collapse(target: int, planar: bool) -> None:
+            ms.set_current_mesh(0)
+            ms.add_mesh(full)
+            ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target), preserveboundary=True,
                                                         preservenormal=True, preservetopology=True,
-                                                        planarquadric=variant, optimalplacement=True, autoclean=True)
-            topo = ms.get_topological_measures()
-            if crossing_faces(ms) == 0 and topo["non_two_manifold_edges"] == 0 and (
-                    topo["boundary_edges"] == 0 or not closed_in):
+                                                        planarquadric=planar, optimalplacement=True, autoclean=True)
+
+        found = False
+        for variant in (False, True):
+            collapse(target_faces, variant)
+            m = ms.current_mesh()
+            check = solid_check(m.vertex_matrix(), m.face_matrix())
+            attempts.append({"planar_quadric": variant, **{k: check[k] for k in (
+                "closed", "edge_manifold", "vertex_manifold", "self_intersecting_faces")}})
+            found = check["edge_manifold"] and check["vertex_manifold"] and \
+                check["self_intersecting_faces"] == 0 and (check["closed"] or not closed_in)
+            if found:
                 break
-        else:  # both crossed somewhere: cut those faces out and refill (the sample: 4 of 20 000)
+        if not found:  # every try crossed somewhere: cut those faces out and refill
+            variant = True
+            collapse(target_faces, variant)
             repaired = remove_crossing_faces(ms)
     m = ms.current_mesh()
     v, f, c = m.vertex_matrix().copy(), m.face_matrix().copy(), m.vertex_color_matrix()[:, :3].copy()
@@ -218,7 +230,7 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
     back = ms.get_hausdorff_distance(sampledmesh=0, targetmesh=cur, samplevert=True, sampleface=True, samplenum=samples)
     diag = float(np.linalg.norm(np.ptp(np.asarray(vertices, np.float64), axis=0)))
     info = {"faces": int(len(f)), "faces_full": int(len(triangles)), "planar_quadric": variant,
-            "crossing_faces_repaired": repaired,
+            "crossing_faces_repaired": repaired, "attempts": attempts,
             "deviation_max": float(max(there["max"], back["max"])),
             "deviation_mean": float(0.5 * (there["mean"] + back["mean"]))}
     info.update({"deviation_max_rel_diagonal": info["deviation_max"] / diag,

@@ -93,6 +93,20 @@ def stl_check(path: Path) -> dict:
 
     ms = ml.MeshSet()
     ms.load_new_mesh(str(path))
+    return {"file": Path(path).name, **_solid_check(ms)}
+
+
+def solid_check(vertices, triangles) -> dict:
+    """stl_check on arrays: the mesh as it comes back from a float32 STL, without writing one."""
+    import pymeshlab as ml
+
+    v32 = np.asarray(vertices, np.float32)
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=v32.astype(np.float64), face_matrix=np.asarray(triangles, np.int32)))
+    return _solid_check(ms)
+
+
+def _solid_check(ms) -> dict:
     ms.meshing_remove_duplicate_vertices()
     topo = ms.get_topological_measures()
     ms.compute_selection_by_self_intersections_per_face()
@@ -102,7 +116,7 @@ def stl_check(path: Path) -> dict:
     edge_ok = int(topo.get("non_two_manifold_edges", 0)) == 0
     vertex_ok = int(topo.get("non_two_manifold_vertices", 0)) == 0
     closed = int(topo.get("boundary_edges", 0)) == 0
-    return {"file": Path(path).name, "closed": closed, "edge_manifold": edge_ok, "vertex_manifold": vertex_ok,
+    return {"closed": closed, "edge_manifold": edge_ok, "vertex_manifold": vertex_ok,
             "self_intersecting_faces": crossing, "flagged_without_crossing": int(len(flagged) - crossing),
             "valid_solid": closed and edge_ok and vertex_ok and crossing == 0}
 

@@ -22,21 +22,26 @@ def crossing_faces(ms) -> int:
     return int(len(crossing_face_ids(ms)))
 
 
-def remove_crossing_faces(ms, rounds: int = 3) -> dict:
+def remove_crossing_faces(ms, rounds: int = 4) -> dict:
     """Faces that cross another are cut out and their holes closed (refusing new crossings), a few
-    rounds. Marching cubes leaves the odd folded pair where the inside is one cell thin (a balanced
-    robovision capture: 2 of 265 554 faces)."""
+    rounds, each cutting one ring of neighbours wider than the last (a refill in a hole as tight as the
+    crossing pair can fold the same way again: the sample's CAD mesh kept 2 crossing faces). Marching
+    cubes leaves the odd folded pair where the inside is one cell thin (a balanced robovision capture:
+    2 of 265 554 faces)."""
     import pymeshlab as ml
 
     out = {"faces_removed": 0, "faces_added": 0, "left": 0}
-    for _ in range(rounds):
-        bad = crossing_face_ids(ms)
+    for ring in range(rounds):
+        bad = np.union1d(crossing_face_ids(ms), pinched_face_ids(ms))
         if len(bad) == 0:
             break
         m = ms.current_mesh()
         before = m.face_number()
         keep = np.ones(before, bool)
         keep[bad] = False
+        faces = m.face_matrix()
+        for _ in range(ring):
+            keep &= ~np.isin(faces, np.unique(faces[~keep])).any(axis=1)
         mesh = ml.Mesh(vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix()[keep],
                        v_color_matrix=m.vertex_color_matrix()) if m.has_vertex_color() else \
             ml.Mesh(vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix()[keep])
@@ -49,7 +54,8 @@ def remove_crossing_faces(ms, rounds: int = 3) -> dict:
         # back) is closed anyway, and the next round checks what that made
         for self_check in (True, False):
             try:
-                ms.meshing_close_holes(maxholesize=64, newfaceselected=False, selfintersection=self_check)
+                ms.meshing_close_holes(maxholesize=64 * (ring + 1), newfaceselected=False,
+                                       selfintersection=self_check)
             except ml.PyMeshLabException:
                 pass
             if ms.get_topological_measures()["boundary_edges"] == 0:
@@ -57,7 +63,20 @@ def remove_crossing_faces(ms, rounds: int = 3) -> dict:
         out["faces_removed"] += removed
         out["faces_added"] += ms.current_mesh().face_number() - (before - removed)
     out["left"] = crossing_faces(ms)
+    out["pinched_left"] = int(len(pinched_face_ids(ms)))
     return out
+
+
+def pinched_face_ids(ms) -> np.ndarray:
+    """Faces around a vertex that shares its float32 position with another: pymeshlab's repair of a
+    non-manifold vertex splits it in place, and the STL reader merges it back (not a solid)."""
+    m = ms.current_mesh()
+    v32 = np.asarray(m.vertex_matrix(), np.float32)
+    _, inverse, counts = np.unique(v32, axis=0, return_inverse=True, return_counts=True)
+    shared = counts[inverse.reshape(-1)] > 1
+    if not shared.any():
+        return np.zeros(0, np.int64)
+    return np.nonzero(shared[m.face_matrix()].any(axis=1))[0]
 
 
 PARITY_DIRECTIONS = np.array([[0.5773, 0.5774, 0.5775], [-0.7071, 0.0113, 0.7070], [0.1044, -0.9945, 0.0089]])
