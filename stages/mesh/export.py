@@ -207,11 +207,18 @@ def true_crossings(vertices, triangles, candidates) -> np.ndarray:
     tri = v[f]
     centre = tri.mean(1)
     reach = np.linalg.norm(tri - centre[:, None], axis=2).max(1)
-    tree = cKDTree(centre)
+    # the few large faces (caps over holes) are checked against every candidate; a ball query as wide as
+    # the largest face made every query return thousands (an open facade: 220 s for one STL check)
+    r_small = float(np.percentile(reach, 99))
+    small = np.nonzero(reach <= r_small)[0]
+    large = np.nonzero(reach > r_small)[0]
+    tree = cKDTree(centre[small])
     eps = 1e-9 * float(np.linalg.norm(np.ptp(v, axis=0)))
     hit = []
     for i in cand:
-        js = np.array(tree.query_ball_point(centre[i], reach[i] + reach.max()), np.int64)
+        js = np.concatenate([small[np.array(tree.query_ball_point(centre[i], reach[i] + r_small), np.int64)], large])
+        near = np.linalg.norm(centre[js] - centre[i], axis=1) <= reach[i] + reach[js]
+        js = js[near]
         js = js[(js != i) & ~np.isin(f[js], f[i]).any(1)]
         if len(js) and (~_separated(np.repeat(tri[i][None], len(js), 0), tri[js], eps)).any():
             hit.append(i)
