@@ -84,11 +84,13 @@ class SfmConfig:
     """Random seed for COLMAP's RANSAC and mapper (deterministic results on the CPU)."""
     num_threads: int = -1
     """Threads for extraction, matching and mapping (-1: all cores)."""
-    deterministic_mapping: bool = True
-    """Run mapping and bundle adjustment on one thread: Ceres sums residuals across threads in whatever
-    order they finish, so on several threads the same photos give poses a few thousandths of a degree
-    apart from run to run (and a marginal photo may register on one run and not the next). Extraction
-    and matching stay parallel (seeded, order-independent)."""
+    deterministic: bool = True
+    """Match, map and bundle-adjust on one thread, so that the same photos give the same model to the bit.
+    On several threads COLMAP's matches depended on the process's state (after a whole pipeline had run
+    in the same process, one more run of the same photos matched differently) and Ceres sums residuals
+    in whatever order its threads finish; a marginal photo registered on one run and not the next. The
+    cost: the full-size fountain's matching 12.7 s instead of 7.5 s. Extraction stays parallel (its
+    photo ids are renumbered by name)."""
 
 
 @dataclass

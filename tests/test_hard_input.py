@@ -68,9 +68,10 @@ def test_mask_of_wrong_size_names_the_file(tmp_path, turntable):
 
 def test_photos_of_different_sizes_and_cameras_in_one_folder(tmp_path, turntable):
     """Half the photos from a second camera with a smaller sensor (other size, other EXIF model): each
-    camera gets its own intrinsics and every photo registers at the right pose; a second run on two
-    threads gives the same model to the bit (COLMAP's threads once numbered the photos in the order
-    they finished, and one photo in 16 registered on some runs only)."""
+    camera gets its own intrinsics and every photo registers at the right pose; a second run gives the
+    same model to the bit (COLMAP's threads once numbered the photos in the order they finished, and
+    matched differently after a whole pipeline had run in the process: one photo in 16 registered on
+    some runs only)."""
     import cv2
     from PIL import Image
 

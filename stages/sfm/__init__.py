@@ -35,7 +35,7 @@ from .known_poses import _known_pose_model
 from .mapping import _map, _match, _refine_principal_point, scene_geometry
 
 NAME = "sfm"
-VERSION = 6
+VERSION = 7
 REQUIRES: tuple = ()
 SECTION = "sfm"
 

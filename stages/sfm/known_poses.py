@@ -9,7 +9,7 @@ import numpy as np
 from pipeline.runner import StageContext, StageError
 
 from .features import _extraction_options, renumber_images_by_name
-from .mapping import _match, mapping_threads
+from .mapping import _match, deterministic_threads
 
 
 def verify_with_known_poses(db_path: Path, c2w_by_name: dict, max_epipolar_px: float, min_matches: int) -> dict:
@@ -124,7 +124,7 @@ def _known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_
         rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(w2c[:3, :4]))
     db.close()
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = mapping_threads(ctx.config)
+    opts.num_threads = deterministic_threads(ctx.config)
     opts.random_seed = ctx.config.seed
     (sparse_dir / "0").mkdir(parents=True)
     rec = pycolmap.triangulate_points(rec, str(db_path), str(image_dir), str(sparse_dir / "0"), options=opts)

@@ -48,7 +48,7 @@ def _match(db_path: Path, n_images: int, cfg) -> tuple[str, dict]:
     import pycolmap
 
     mopts = pycolmap.FeatureMatchingOptions()
-    mopts.num_threads = cfg.num_threads
+    mopts.num_threads = deterministic_threads(cfg)
     # COLMAP's verification RANSAC is unseeded by default: on several threads the pairs' random streams
     # depend on which thread takes which pair, so a marginal photo registered on one run and not the next
     vopts = pycolmap.TwoViewGeometryOptions()
@@ -82,8 +82,9 @@ def _match(db_path: Path, n_images: int, cfg) -> tuple[str, dict]:
     return pairing, info
 
 
-def mapping_threads(cfg) -> int:
-    return 1 if cfg.deterministic_mapping else cfg.num_threads
+def deterministic_threads(cfg) -> int:
+    """Threads for matching, mapping and bundle adjustment: one where sfm.deterministic asks for it."""
+    return 1 if cfg.deterministic else cfg.num_threads
 
 
 def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
@@ -97,7 +98,7 @@ def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
                              "use 'auto', 'always' or 'never'")
         opts.ba_refine_principal_point = cfg.refine_principal_point == "always"
         opts.random_seed = cfg.seed
-        opts.num_threads = mapping_threads(cfg)
+        opts.num_threads = deterministic_threads(cfg)
         opts.multiple_models = True
         opts.min_model_size = 3
         return pycolmap.incremental_mapping(str(db_path), str(image_dir), str(sparse_dir), opts)
@@ -105,7 +106,7 @@ def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
         opts = pycolmap.GlobalPipelineOptions()
         opts.min_num_matches = cfg.min_num_matches
         opts.random_seed = cfg.seed
-        opts.num_threads = mapping_threads(cfg)
+        opts.num_threads = deterministic_threads(cfg)
         return pycolmap.global_mapping(str(db_path), str(image_dir), str(sparse_dir), opts)
     raise StageError(f"sfm.mapper is '{cfg.mapper}'; use 'incremental' or 'global'")
 
@@ -125,7 +126,7 @@ def _refine_principal_point(rec, cfg, notes: list) -> float:
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_principal_point = True
     opts.print_summary = False
-    opts.ceres.solver_options.num_threads = mapping_threads(cfg)
+    opts.ceres.solver_options.num_threads = deterministic_threads(cfg)
     before = {cid: (float(c.principal_point_x), float(c.principal_point_y)) for cid, c in rec.cameras.items()}
     pycolmap.bundle_adjustment(rec, opts)
     shifts = {cid: math.hypot(c.principal_point_x - before[cid][0], c.principal_point_y - before[cid][1])
