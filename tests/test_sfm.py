@@ -107,6 +107,7 @@ def test_colmap_model_folder_as_poses(turntable, turntable_run, tmp_path):
         assert f.distortion["k1"] == pytest.approx(given[f.name].distortion["k1"], abs=1e-12)
 
 
+@pytest.mark.slow  # 80 photos rendered and registered: ~50 s, which `make test` on CI cannot spare
 def test_a_shuffled_80_photo_folder_registers_fully_by_retrieval(tmp_path):
     """80 photos whose names say nothing about their order: beyond the exhaustive limit, pairs come from
     a visual-word index trained on the photos' own features. Every photo registers at the right pose, the
