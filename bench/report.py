@@ -312,13 +312,18 @@ def loaded_table(path: Path | None = None) -> list[str]:
 
 
 
+def _bench_json(path: Path | None, default_name: str) -> dict | None:
+    """A side benchmark's figures (bench/<name>.json unless a path is given); None where it was never run."""
+    path = Path(path or ROOT / "bench" / default_name)
+    return json.loads(path.read_text()) if path.exists() else None
+
+
 def cad_table(path: Path | None = None) -> list[str]:
     """The CAD deliverable from bench/cad.json (`python -m bench.cad`): decimation, STL and STEP validity,
     FreeCAD's own check and its seconds."""
-    path = Path(path or ROOT / "bench" / "cad.json")
-    if not path.exists():
+    e = _bench_json(path, "cad.json")
+    if e is None:
         return []
-    e = json.loads(path.read_text())
     L = ["## CAD deliverable", "",
          f"`python -m bench.cad` ({e.get('measured')}): `--cad` (20 000 faces) from the bench's cached workspaces, "
          "the mesh stage rerun; FreeCAD 0.20 (`freecadcmd`, bench/freecad_check.py) turns `mesh_cad.stl` into a "
@@ -342,10 +347,9 @@ def cad_table(path: Path | None = None) -> list[str]:
 
 def scale_table(path: Path | None = None) -> list[str]:
     """Seconds and memory per stage against the photo count, from bench/scale.json (`make bench-scale`)."""
-    path = Path(path or ROOT / "bench" / "scale.json")
-    if not path.exists():
+    e = _bench_json(path, "scale.json")
+    if e is None:
         return []
-    e = json.loads(path.read_text())
     stages = ("sfm", "rays", "nerf", "depth", "fuse", "mesh")
     L = ["## Growth with the number of photos", "",
          f"`make bench-scale` ({e.get('measured')}): the synthetic turntable at {e['size'][0]}x{e['size'][1]}, "
@@ -363,12 +367,12 @@ def scale_table(path: Path | None = None) -> list[str]:
         L += ["| exponent | | " + " | ".join(f"{ex[k]:.2f}" if k in ex else "-" for k in stages) + " | | | |", ""]
     return L
 
+
 def batch_table(path: Path | None = None) -> list[str]:
     """Folders on a local two-worker Ray cluster against one by one, from bench/batch.json (`python -m bench.batch`)."""
-    path = Path(path or ROOT / "bench" / "batch.json")
-    if not path.exists():
+    e = _bench_json(path, "batch.json")
+    if e is None:
         return []
-    e = json.loads(path.read_text())
     L = ["## Batch on Ray", "",
          f"`python -m bench.batch` ({e.get('date')}): {e['folders']} synthetic folders of {e['views']} photos at "
          f"{e['size'][0]}x{e['size'][1]} with their cameras, preset `{e['preset']}`; one by one (each its own process, "
