@@ -33,7 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.datasets import SHARED_DATA, load_middlebury, load_robovision, load_strecha  # noqa: E402
+from pipeline.datasets import SHARED_DATA, load_dtu_neus, load_middlebury, load_robovision, load_strecha  # noqa: E402
 
 BENCH = ROOT / "bench"
 RESULTS = BENCH / "results.json"
@@ -58,7 +58,7 @@ FIXED_CAPACITY = ["nerf.voxel_size=0.0001", "nerf.shrink_box=false", "nerf.max_r
 @dataclass
 class Scene:
     name: str
-    kind: str  # synthetic | strecha | middlebury | robovision
+    kind: str  # synthetic | strecha | middlebury | robovision | nerf_synthetic | dtu
     folder: str = ""
     overrides: list = field(default_factory=list)
     description: str = ""
@@ -84,8 +84,12 @@ SCENES = {
                         "PMVS reference cloud (metres)"),
 }
 SCENES["chair"] = Scene("chair", "nerf_synthetic", "nerf_synthetic_chair_subset", [],
-                        "NeRF-synthetic chair: 25 training views 200x200 with true poses and alpha masks (composited "
+                        "NeRF-synthetic chair: 25 training views 200x200 with true poses, their alpha as soft masks (targets composited "
                         "on white), its 13 held-out views; PSNR only (field and held-out evaluation, no mesh)")
+SCENES["dtu65"] = Scene("dtu65", "dtu", "dtu_scan65_neus_x4", [],
+                        "DTU scan65 (a skull: real photos, fine relief), 49 photos 400x300 with object masks and the "
+                        "robot's true cameras; every 8th photo held out (7 of 49), composited on white; no reference "
+                        "geometry here, so PSNR only")
 ROBOVISION_SUITE = ["robovision_mvs_2016_10_24__17_43_02", "robovision_mvs_2016_10_24__17_44_51",
                     "robovision_mvs_2016_10_24__18_25_52", "robovision_mvs_2016_10_24__18_26_46",
                     "robovision_mvs_2016_10_24__18_27_23", "robovision_mvs_2016_10_25__12_11_32",
@@ -132,6 +136,7 @@ LISTS = {
     "standard": [
         J("sample", "ours-sfm", 0),
         J("chair", "ours", 30), J("chair", "ours", 120), J("chair", "ours", 0),
+        J("dtu65", "ours", 0), J("dtu65", "ours", 120),
         J("synthetic", "ours", 15), J("synthetic", "ours", 30), J("synthetic", "ours", 60), J("synthetic", "ours", 120),
         J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
         J("synthetic", "fixed", 15), J("synthetic", "fixed", 60),
@@ -177,6 +182,8 @@ def prepare_scene(scene: Scene) -> dict:
     data.mkdir(parents=True, exist_ok=True)
     if scene.kind == "nerf_synthetic":
         return prepare_nerf_synthetic(folder, data)
+    if scene.kind == "dtu":
+        return prepare_dtu(folder, data)
     if scene.kind == "strecha":
         frames, image_dir, ref = load_strecha(folder), folder / "images", None
     elif scene.kind == "middlebury":
@@ -190,13 +197,22 @@ def prepare_scene(scene: Scene) -> dict:
 
 
 def prepare_nerf_synthetic(folder: Path, data: Path) -> dict:
-    """Blender-format training and held-out frames -> photos composited on white (the usual evaluation),
-    masks from alpha, an OpenCV transforms.json and the held-out list, all under ``data``."""
+    """Blender-format training and held-out frames -> each frame's colour as a photo and its alpha as a
+    soft mask (0-255), an OpenCV transforms.json and the held-out list, all under ``data``.
+
+    The field's targets are then photo x mask + white x (1 - mask), which is the usual evaluation image
+    (composited on white) to the 8-bit rounding. A mask thresholded at alpha 0.5 instead turned the
+    object's anti-aliased rim to white or to its full colour, in the training targets and in the
+    held-out images alike: the chair at 2000 steps read 32.41 dB held-out against 33.31 dB like this."""
     import cv2
 
     from pipeline.cameras import Frame, write_transforms_json
 
     images, masks = data / "images", data / "masks"
+    stamp = data / "soft-alpha"
+    if not stamp.exists():  # photos and masks from before the soft masks
+        shutil.rmtree(images, ignore_errors=True)
+        shutil.rmtree(masks, ignore_errors=True)
     images.mkdir(exist_ok=True)
     masks.mkdir(exist_ok=True)
     frames, held = [], []
@@ -208,21 +224,40 @@ def prepare_nerf_synthetic(folder: Path, data: Path) -> dict:
             rgba = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
             h, w = rgba.shape[:2]
             if not (images / name).exists():
-                a = rgba[..., 3:4].astype(np.float64) / 255.0
-                rgb = rgba[..., :3].astype(np.float64) * a + 255.0 * (1.0 - a)
-                cv2.imwrite(str(images / name), np.clip(rgb + 0.5, 0, 255).astype(np.uint8))
-                cv2.imwrite(str(masks / name), np.where(rgba[..., 3] > 127, 255, 0).astype(np.uint8))
+                cv2.imwrite(str(images / name), rgba[..., :3])
+                cv2.imwrite(str(masks / name), rgba[..., 3])
             f = 0.5 * w / np.tan(0.5 * float(meta["camera_angle_x"]))
             K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
             c2w = np.asarray(fr["transform_matrix"], dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])
             frames.append(Frame(name=name, K=K, width=w, height=h, c2w=c2w))
             if split == "test":
                 held.append(name)
+    stamp.touch()
     tj = data / "transforms.json"
     write_transforms_json(tj, frames, prefix="")
     (data / "holdout.txt").write_text("\n".join(held) + "\n")
     return {"image_dir": images, "mask_dir": masks, "poses": tj, "truth_mesh": None, "holdout": data / "holdout.txt",
             "until": "nerf"}
+
+
+def prepare_dtu(folder: Path, data: Path) -> dict:
+    """IDR / NeuS-layout DTU: its photos as they are, masks renamed after their photos (``mask/000.png``
+    belongs to ``image/000000.png``), the cameras as transforms.json, every 8th photo held out."""
+    import shutil
+
+    from pipeline.cameras import write_transforms_json
+
+    frames = load_dtu_neus(folder)
+    masks = data / "masks"
+    masks.mkdir(exist_ok=True)
+    for i, fr in enumerate(frames):
+        if not (masks / fr.name).exists():
+            shutil.copyfile(folder / "mask" / f"{i:03d}.png", masks / fr.name)
+    tj = data / "transforms.json"
+    write_transforms_json(tj, frames, prefix="")
+    (data / "holdout.txt").write_text("\n".join(fr.name for fr in frames[::8]) + "\n")
+    return {"image_dir": folder / "image", "mask_dir": masks, "poses": tj, "truth_mesh": None,
+            "holdout": data / "holdout.txt", "until": "nerf"}
 
 
 # ---------------------------------------------------------------------------------------- figures

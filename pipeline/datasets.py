@@ -78,3 +78,29 @@ def load_robovision(folder: Path) -> list[Frame]:
         c2w[:3, :4] = m
         frames.append(Frame(name=img.name, K=K, width=int(par("ImageWidth")), height=int(par("ImageHeight")), c2w=c2w))
     return frames
+
+
+def load_dtu_neus(folder: Path) -> list[Frame]:
+    """DTU in the IDR / NeuS layout: ``cameras_sphere.npz`` with ``world_mat_i`` = K [R | t] (world to
+    camera, OpenCV axes, millimetres, pixel centres at integers: +0.5 here) for ``image/NNNNNN.png``.
+    The ``scale_mat_i`` that maps the object into the unit sphere is not applied: the cameras stay in
+    the robot's millimetres."""
+    import cv2
+    from PIL import Image
+
+    folder = Path(folder)
+    cams = np.load(folder / "cameras_sphere.npz")
+    frames = []
+    for i, img in enumerate(sorted((folder / "image").glob("*.png"))):
+        P = cams[f"world_mat_{i}"][:3].astype(np.float64)
+        K, R, c_h = cv2.decomposeProjectionMatrix(P)[:3]
+        K = K / K[2, 2]
+        C = (c_h[:3] / c_h[3]).ravel()
+        K[0, 2] += 0.5
+        K[1, 2] += 0.5
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = R.T, C
+        with Image.open(img) as im:
+            w, h = im.size
+        frames.append(Frame(name=img.name, K=K, width=w, height=h, c2w=c2w))
+    return frames

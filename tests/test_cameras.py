@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.cameras import Frame, PosesError, load_transforms_json, write_transforms_json
-from pipeline.datasets import load_middlebury, load_strecha
+from pipeline.datasets import load_dtu_neus, load_middlebury, load_strecha
 from pipeline.geometry import look_at, project
 
 from conftest import shared_set
@@ -72,3 +72,26 @@ def test_shared_loaders_put_the_scene_in_front_of_every_camera(name, loader):
         uv, z = project(x[None], f.K, f.c2w)
         assert z[0] > 0
         assert 0 < uv[0, 0] < f.width and 0 < uv[0, 1] < f.height
+
+
+def test_dtu_loader_reproduces_the_files_projection_matrices():
+    """Each camera projects points exactly as its world_mat does (our pixel centres at +0.5), with a
+    proper rotation, and the object's centre (the scale_mat's) lands inside every photo."""
+    folder = shared_set("dtu_scan65_neus_x4")
+    frames = load_dtu_neus(folder)
+    cams = np.load(folder / "cameras_sphere.npz")
+    assert len(frames) == 49
+    rng = np.random.default_rng(0)
+    centre = cams["scale_mat_0"][:3, 3].astype(np.float64)
+    pts = centre + rng.uniform(-100, 100, (50, 3))
+    for i, f in enumerate(frames):
+        R = f.c2w[:3, :3]
+        assert np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
+        P = cams[f"world_mat_{i}"][:3].astype(np.float64)
+        h = np.c_[pts, np.ones(len(pts))] @ P.T
+        uv_file = h[:, :2] / h[:, 2:]
+        uv, z = project(pts, f.K, f.c2w)
+        assert np.all(z > 0)
+        assert np.abs(uv - (uv_file + 0.5)).max() < 1e-6
+        c_uv, _ = project(centre[None], f.K, f.c2w)
+        assert 0 < c_uv[0, 0] < f.width and 0 < c_uv[0, 1] < f.height
