@@ -10,6 +10,7 @@ each job ends (a crash keeps the finished jobs), then bench/report.py writes BEN
 Methods
   ours      the grid field, capacity sized from the scene (the product)
   ours-sfm  the same with poses recovered by SfM instead of given (pose error measured)
+  ours-tv   the same tuned for held-out PSNR (total variation over the first half of 3000 steps)
   fixed     the same field with capacity not sized by the scene: the whole box at nerf.max_resolution
   vanilla   the seed's positional-encoding MLP NeRF, same pipeline otherwise
   sgbm      no NeRF: OpenCV StereoSGBM depth on rectified neighbouring pairs, same TSDF and mesh stages
@@ -105,6 +106,10 @@ SUITE_SCENES = [n for n in SCENES if n.startswith("rv-")]
 NERF_ON_SUITE = ["nerf.model=grid", "depth.source=nerf", "rays.downscale=4", "nerf.max_resolution=128"]
 """The field on the suite, as an ablation: the photos at 320x256 (at full size one step takes ~2 s on
 2 cores), its depths fused the same way as the plane sweep's."""
+TV_FOR_PSNR = ["nerf.tv_density=0.0001", "nerf.tv_colour=0.00003", "nerf.tv_until=0.5", "nerf.max_steps=3000"]
+"""The field tuned for held-out PSNR, not the default: total variation for the first half of a 3000-step
+schedule. It lifts the chair by ~0.9 dB and costs the sample's mesh (F 0.977 -> 0.938 at 1 %,
+bench/NOTES.md), so `ours` keeps it off."""
 SUITE_METHODS = {
     "ours": [],
     "nerf": NERF_ON_SUITE,
@@ -136,7 +141,8 @@ LISTS = {
     "standard": [
         J("sample", "ours-sfm", 0),
         J("chair", "ours", 30), J("chair", "ours", 120), J("chair", "ours", 0),
-        J("dtu65", "ours", 0), J("dtu65", "ours", 120),
+        J("chair", "ours-tv", 0), J("chair", "ours-tv", 120),
+        J("dtu65", "ours", 0), J("dtu65", "ours", 120), J("dtu65", "ours-tv", 0),
         J("synthetic", "ours", 15), J("synthetic", "ours", 30), J("synthetic", "ours", 60), J("synthetic", "ours", 120),
         J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
         J("synthetic", "fixed", 15), J("synthetic", "fixed", 60),
@@ -371,7 +377,7 @@ def run_pipeline_job(scene: Scene, prep: dict, job: dict) -> dict:
     if scene.name in SUITE_SCENES:
         extra = SUITE_METHODS[method]
     else:
-        extra = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY,
+        extra = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY, "ours-tv": TV_FOR_PSNR,
                  "vanilla": ["nerf.model=vanilla", "nerf.eval_max_views=1",
                              "nerf.train_probe_views=0"]}[method]
     cfg, sets = _config(scene, job, extra)

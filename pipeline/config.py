@@ -213,15 +213,25 @@ class NerfConfig:
     (bench/NOTES.md)."""
     tv_colour: float = 0.0
     """The same on the colour (SH) grid: 1e-4 alone 32.17 dB, 1e-3 29.39 dB on the chair."""
+    tv_until: float = 1.0
+    """Total variation acts until this fraction of the schedule, then the grid fits the photos alone."""
     background: str = "constant"
     """What is behind the box: 'constant' (one learnt colour) or 'envmap' (a colour per ray direction,
     ``env_resolution``; without masks only). Not the envmap by default: on a ring of cameras looking in,
     every training pixel has a direction of its own, so the map learns the photos and the field stays
     empty (a walnut, 10 training views at 320x256: held-out 7.9 dB with the map, 9.1 dB with an 8x16
-    map, 23.5 dB with a constant background, whose training views are at 24.2 dB). 'auto' is 'constant'."""
+    map, 23.5 dB with a constant background, whose training views are at 24.2 dB). 'grid': a coarse
+    density and colour grid over the box's contracted surroundings (field.OutsideGrid; without masks
+    only). 'auto' is 'constant'."""
     env_resolution: list[int] = field(default_factory=lambda: [64, 128])
     """Latitude x longitude texels of the environment map (64 x 128: 2.8 degrees a texel)."""
     env_lr: float = 0.05
+    outside_resolution: int = 64
+    """background 'grid': vertices along each axis of the grid over the contracted surroundings (the box
+    itself is its middle half, so the box gets resolution / 2 of them)."""
+    outside_samples: int = 32
+    """background 'grid': samples a ray from where it leaves the box out to infinity."""
+    outside_lr: float = 0.05
     depth_weight: float = 0.0
     """Weight of the depth supervision (0: none): rays through pixels whose depth the photos agree on
     (the rays stage's photo-consistent points and the sparse SfM points, training views only) have their

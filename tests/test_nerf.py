@@ -212,6 +212,21 @@ def test_each_regulariser_does_what_it_is_for(views, key):
         assert d1 < 0.8 * d0, (d0, d1, tv0, tv1)
 
 
+def test_total_variation_stops_where_tv_until_says(views):
+    """tv_until=0 is no smoothing at all (the same field, bit for bit); tv_until=0.5 smooths the first
+    half of the schedule and leaves the grid smoother than none, less smooth than smoothing throughout."""
+    base = _small_cfg(max_steps=40)
+    fields = {}
+    for name, kw in {"none": {}, "zero": {"tv_density": 0.05, "tv_until": 0.0},
+                     "half": {"tv_density": 0.05, "tv_until": 0.5}, "all": {"tv_density": 0.05}}.items():
+        t = _trainer(views, dataclasses.replace(base, **kw))
+        t.fit()
+        fields[name] = (_params(t), _held_weights_spread(t)[1])
+    assert all(torch.equal(fields["none"][0][k], fields["zero"][0][k]) for k in fields["none"][0])
+    tv = {k: v[1] for k, v in fields.items()}
+    assert tv["all"] < tv["half"] < tv["none"], tv
+
+
 def test_interrupted_training_resumes_to_the_uninterrupted_result(views, tmp_path):
     cfg = _small_cfg(max_steps=30)
     ref = _trainer(views, cfg)

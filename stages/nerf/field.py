@@ -17,6 +17,75 @@ from .grid import trilinear
 from .sh import num_coeffs, sh_basis
 
 
+def contract(u: torch.Tensor) -> torch.Tensor:
+    """(...,3) box coordinates (the box is [-1,1]^3) -> the cube [-2,2]^3: inside the box unchanged,
+    outside squeezed along the ray from the centre so that n box half-sizes away lands at 2 - 1/n
+    (mip-NeRF 360's contraction, in the max-norm so that the box maps onto itself)."""
+    n = u.abs().amax(-1, keepdim=True)
+    far = n > 1.0
+    n_safe = torch.where(far, n, torch.ones_like(n))
+    return torch.where(far, (2.0 - 1.0 / n_safe) * u / n_safe, u)
+
+
+class OutsideGrid(torch.nn.Module):
+    """What lies beyond the object box, for photos without masks: a coarse density and colour grid over
+    the contracted surroundings of the box it was made for (the first, unshrunk one), rendered along each
+    ray from where the ray leaves the object grid's box out to infinity, and composited behind it.
+
+    Without it the room, the table and the far wall had to be explained by density inside the object box
+    (or by one colour per ray direction, which a ring of cameras cannot share): kermit's field reached
+    26 dB on its training views and 17 dB held-out. Samples are even in s = 1 - t0 / t (even in disparity
+    beyond t0); density is per unit of contracted length, so the intervals out to infinity stay finite."""
+
+    def __init__(self, aabb: torch.Tensor, res: int = 64, samples: int = 32, alpha_init: float = 0.01):
+        super().__init__()
+        aabb = aabb.double().float()
+        self.register_buffer("centre", (aabb[0] + aabb[1]) / 2)
+        self.register_buffer("half_size", (aabb[1] - aabb[0]) / 2)
+        self.res, self.samples, self.alpha_init = int(res), int(samples), float(alpha_init)
+        self.grid = torch.nn.Parameter(torch.zeros(1, 4, self.res, self.res, self.res))
+        """Channel 0 raw density, 1-3 colour logits; grid_sample's (D,H,W) axes are (z,y,x)."""
+        self.sky = torch.nn.Parameter(torch.zeros(3))
+        """The colour of whatever the grid leaves transparent."""
+
+    @property
+    def shift(self) -> float:
+        # a fresh grid: each of the ~samples intervals over the contracted length ~1 has alpha_init
+        x = -math.log(1.0 - self.alpha_init) * self.samples
+        return math.log(math.expm1(x))
+
+    def points(self, rays_o, rays_d, t):
+        """(R,S) distances -> (R,S,3) contracted coordinates in [-2,2]."""
+        x = rays_o[:, None, :] + t[..., None] * rays_d[:, None, :]
+        return contract((x - self.centre) / self.half_size)
+
+    def render(self, rays_o: torch.Tensor, rays_d: torch.Tensor, t_start: torch.Tensor,
+               jitter: torch.Tensor | None = None) -> torch.Tensor:
+        """(R,3) colour behind ``t_start`` (R,) along each ray."""
+        R, S = rays_o.shape[0], self.samples
+        dev = rays_o.device
+        edges = torch.arange(S + 1, device=dev, dtype=rays_o.dtype) / S
+        u = jitter[:, None] if jitter is not None else torch.full((R, 1), 0.5, device=dev)
+        s_mid = (torch.arange(S, device=dev, dtype=rays_o.dtype)[None] + u) / S
+        t0 = t_start.clamp_min(1e-6)[:, None]
+        far = 1.0 - 1e-6
+        t_edges = t0 / (1.0 - edges.clamp(max=far))[None]
+        t_mid = t0 / (1.0 - s_mid.clamp(max=far))
+        pe = self.points(rays_o, rays_d, t_edges)
+        delta = (pe[:, 1:] - pe[:, :-1]).norm(dim=-1)
+        pm = self.points(rays_o, rays_d, t_mid)
+        g = F.grid_sample(self.grid, (pm / 2.0).view(1, R, S, 1, 3), mode="bilinear", padding_mode="border",
+                          align_corners=True)[0, :, :, :, 0]  # (4, R, S)
+        sigma = F.softplus(g[0] + self.shift)
+        weights, _, _ = render.render_weights(sigma, delta)
+        rgb = (weights[..., None] * torch.sigmoid(g[1:]).permute(1, 2, 0)).sum(1)
+        return rgb + (1.0 - weights.sum(-1, keepdim=True)) * torch.sigmoid(self.sky)
+
+    def spec(self) -> dict:
+        return {"res": self.res, "samples": self.samples, "alpha_init": self.alpha_init,
+                "aabb": torch.stack([self.centre - self.half_size, self.centre + self.half_size]).tolist()}
+
+
 class GridField(torch.nn.Module):
     kind = "grid"
 
@@ -36,6 +105,8 @@ class GridField(torch.nn.Module):
         """While training: the corner indices read from (density, colour) this step."""
         self.env_res = tuple(int(r) for r in env_res) if env_res else None
         self.env = torch.nn.Parameter(torch.zeros(3, *self.env_res)) if self.env_res else None
+        self.outside: OutsideGrid | None = None
+        """Without masks, optionally: the surroundings of the box (OutsideGrid), behind it on every ray."""
         """Without masks: the colour behind the box by ray direction (an equirectangular map), so that what
         the photos show beyond the object (the far side of a camera ring, a wall) need not be explained
         by density inside the box. Cameras on a ring look in different directions, so each one's
@@ -83,6 +154,16 @@ class GridField(torch.nn.Module):
         grid = torch.stack([lon, lat], -1).view(1, -1, 1, 2).to(self.env.dtype)
         out = F.grid_sample(self.env[None], grid, mode="bilinear", padding_mode="border", align_corners=False)
         return torch.sigmoid(out[0, :, :, 0].T)
+
+    def behind(self, rays_o, rays_d, near, background, jitter=None):
+        """The (R,3) or (3,) colour each ray meets behind the grid's box: the environment map, the
+        outside grid from where the ray leaves the box, or ``background``."""
+        if self.env is not None:
+            return self.background_rgb(rays_d)
+        if self.outside is not None:
+            _, t_exit, hit = render.ray_aabb(rays_o, rays_d, self.aabb)
+            return self.outside.render(rays_o, rays_d, torch.where(hit, torch.maximum(t_exit, near), near), jitter)
+        return background
 
     # ------------------------------------------------------------------ capacity changes
     @torch.no_grad()
@@ -149,12 +230,17 @@ class GridField(torch.nn.Module):
     def spec(self) -> dict:
         return {"kind": self.kind, "res": list(self.res), "sh_degree": self.sh_degree,
                 "aabb": self.aabb.tolist(), "alpha_init": self.alpha_init, "step_voxels": self.step_voxels,
-                "env_res": list(self.env_res) if self.env_res else None}
+                "env_res": list(self.env_res) if self.env_res else None,
+                "outside": self.outside.spec() if self.outside is not None else None}
 
     @classmethod
     def from_spec(cls, spec: dict) -> "GridField":
-        return cls(torch.tensor(spec["aabb"]), tuple(spec["res"]), spec["sh_degree"], spec["alpha_init"],
-                   spec["step_voxels"], spec.get("env_res"))
+        field = cls(torch.tensor(spec["aabb"]), tuple(spec["res"]), spec["sh_degree"], spec["alpha_init"],
+                    spec["step_voxels"], spec.get("env_res"))
+        out = spec.get("outside")
+        if out:
+            field.outside = OutsideGrid(torch.tensor(out["aabb"]), out["res"], out["samples"], out["alpha_init"])
+        return field
 
 
 # ---------------------------------------------------------------------------------- marching
@@ -268,8 +354,7 @@ def render_grid_fused(field: GridField, rays_o, rays_d, near, far, background, j
     gradient is taken: in training, the samples behind a surface still get their (tiny) gradient, and
     Adam, which normalises it, moves them as the torch path does; stopping there cost 0.4 dB held-out
     at 600 steps on the sample."""
-    if field.env is not None:
-        background = field.background_rgb(rays_d)
+    background = field.behind(rays_o, rays_d, near, background, jitter)
     save = torch.is_grad_enabled() and (field.density.requires_grad or field.colour.requires_grad)
     if terminate is None:
         terminate = not save
@@ -303,8 +388,7 @@ def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=
         return render_grid_fused(field, rays_o, rays_d, near, far, background, jitter, colour_weight_threshold,
                                  terminate)
     R = rays_o.shape[0]
-    if field.env is not None:
-        background = field.background_rgb(rays_d)
+    background = field.behind(rays_o, rays_d, near, background, jitter)
     ray_ids, ts, pos, K = march(field, rays_o, rays_d, near, far, jitter)
     pts = rays_o[ray_ids] + ts[:, None] * rays_d[ray_ids]
     sigma = field.sigma(pts) if len(pts) else torch.zeros(0, device=rays_o.device)

@@ -20,7 +20,7 @@ import torch
 from pipeline.metrics import psnr, ssim
 
 from . import render
-from .field import GridField, render_grid
+from .field import GridField, OutsideGrid, render_grid
 from .vanilla import VanillaNeRF, render_vanilla
 
 
@@ -342,11 +342,12 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
         self.bg_raw = torch.zeros(3, device=device, requires_grad=not has_masks)
-        if cfg.background not in ("auto", "constant", "envmap"):
-            raise TrainingError(f"nerf.background must be 'auto', 'constant' or 'envmap', not {cfg.background!r}")
+        if cfg.background not in ("auto", "constant", "envmap", "grid"):
+            raise TrainingError(f"nerf.background must be 'auto', 'constant', 'envmap' or 'grid', not {cfg.background!r}")
         use_env = cfg.model == "grid" and not has_masks and cfg.background == "envmap"
+        use_outside = cfg.model == "grid" and not has_masks and cfg.background == "grid"
         env_res = tuple(cfg.env_resolution) if use_env else None
-        if use_env:
+        if use_env or use_outside:
             self.bg_raw.requires_grad_(False)
         self.depth_prior = None
         if depth_prior is not None and cfg.depth_weight > 0 and len(depth_prior[0]):
@@ -369,6 +370,12 @@ class Trainer:
                         f"(pixel footprint {why['pixel_footprint']:.4f}, voxel {why['voxel_size_target']:.4f} "
                         f"normalised units); coarse-to-fine levels {[list(l) for l in self.levels]}")
             self.model = GridField(aabb_t, self.levels[0], 0, cfg.alpha_init, cfg.step_voxels, env_res).to(device)
+            if use_outside:
+                self.model.outside = OutsideGrid(aabb_t, cfg.outside_resolution, cfg.outside_samples,
+                                                 cfg.alpha_init).to(device)
+                self.decide(f"background: a {cfg.outside_resolution}^3 grid over the contracted surroundings of the "
+                            f"box, {cfg.outside_samples} samples a ray behind it (no masks: the photos show more than "
+                            "the object)")
             if env_res:
                 self.decide(f"background: an environment map of {env_res[0]}x{env_res[1]} directions (no masks: the "
                             "photos show more than the object)")
@@ -474,6 +481,8 @@ class Trainer:
             aux = [{"params": [self.bg_raw], "lr": 1e-2}] if self.bg_raw.requires_grad else []
             if self.model.env is not None:
                 aux.append({"params": [self.model.env], "lr": cfg.env_lr})
+            if self.model.outside is not None:
+                aux.append({"params": list(self.model.outside.parameters()), "lr": cfg.outside_lr})
             if aux:
                 self.aux_opt = torch.optim.Adam(aux)
         else:
@@ -564,6 +573,8 @@ class Trainer:
         (grid.tv_gradient_rows), added to their gradient before the optimiser step."""
         from .grid import _fused, tv_gradient_rows
 
+        if self.progress() > self.cfg.tv_until:
+            return
         m = self.model
         for p, weight, reads in ((m.density, self.cfg.tv_density, self.touched[0]),
                                  (m.colour, self.cfg.tv_colour, self.touched[1])):
