@@ -365,6 +365,17 @@ def scale_table(path: Path | None = None) -> list[str]:
                      f" | {r.get('depth_views')} | {r.get('fscore') or 0:.3f} | {r['wall_seconds']:.0f} |")
         ex = v.get("exponents", {})
         L += ["| exponent | | " + " | ".join(f"{ex[k]:.2f}" if k in ex else "-" for k in stages) + " | | | |", ""]
+    big = _bench_json(None if path is None else Path(path).with_name("scale_200.json"), "scale_200.json")
+    if big is not None:
+        r = big
+        cells = [f"{r['seconds'].get(k, 0):.1f} ({r['peak_rss_mb'].get(k) or 0:.0f})" for k in stages]
+        L += [f"### {r['views']} views at {r['width']}x{r['height']} (bench/scale_200.json, by hand: "
+              f"`{' '.join(r.get('sets', []))}`, preset `{r.get('preset')}`)", "",
+              "| views | MP | " + " | ".join(stages) + " | depth maps | F | wall s |",
+              "|---:|---:|" + "---:|" * len(stages) + "---:|---:|---:|",
+              f"| {r['views']} | {r['megapixels']:.1f} | " + " | ".join(cells) +
+              f" | {r.get('depth_views')} | {r.get('fscore') or 0:.3f} | {r['wall_seconds']:.0f} |",
+              "", f"Peak memory of the whole run {max(r['peak_rss_mb'].values()) / 1024:.1f} GB (the 16 GiB target).", ""]
     return L
 
 
