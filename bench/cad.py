@@ -21,9 +21,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.run import SCENES, WORK, prepare_scene  # noqa: E402
+from pipeline.__main__ import cad_sets  # noqa: E402
 
 OUT = ROOT / "bench" / "cad.json"
-CASES = [("sample", "loaded/quiet", []), ("sample", "loaded/quiet", ["mesh.flatten_planes=true"]),
+CASES = [("sample", "loaded/quiet", []), ("sample", "loaded/quiet", ["mesh.flatten_planes=false"]),
          ("rv-2016_10_25__12_12_50", "rv-2016_10_25__12_12_50/ours-balanced", [])]
 """(scene, workspace under bench/runs to start from, overrides). The sample is `make reconstruct`'s own
 (bench.loaded's quiet run, through the CLI: SfM cameras, ArUco scale); the capture has its true cameras."""
@@ -76,7 +77,7 @@ def run_case(scene_name: str, source: str, sets: list[str]) -> dict:
     else:
         scene = SCENES[scene_name]
         prep = prepare_scene(scene)
-        cfg = load_config("balanced", overrides=list(scene.overrides) + sets + ["mesh.target_faces=20000"])
+        cfg = load_config("balanced", overrides=cad_sets(list(scene.overrides) + sets))
         run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"],
                         truth=prep["poses"], truth_mesh=prep["truth_mesh"], holdout=prep.get("holdout"))
         rep = reconstruct(run, ws, cfg, log=lambda s: None)

@@ -325,18 +325,19 @@ def cad_table(path: Path | None = None) -> list[str]:
     if e is None:
         return []
     L = ["## CAD deliverable", "",
-         f"`python -m bench.cad` ({e.get('measured')}): `--cad` (20 000 faces) from the bench's cached workspaces, "
+         f"`python -m bench.cad` ({e.get('measured')}): `--cad` (20 000 faces, planar regions snapped flat unless "
+         "`mesh.flatten_planes=false`) from the bench's cached workspaces, "
          "the mesh stage rerun; FreeCAD 0.20 (`freecadcmd`, bench/freecad_check.py) turns `mesh_cad.stl` into a "
          "solid (Part.makeShapeFromMesh, makeSolid, isValid) and reads `mesh.step`. Targets: deviation mean <= 0.1 %, "
          "max <= 0.3 % of the diagonal; FreeCAD <= 30 s each.", "",
-         "| scene | overrides | full faces | mesh.stl solid | CAD max % | CAD mean % | mesh_cad.stl solid | STEP valid | "
+         "| scene | overrides | planes | full faces | mesh.stl solid | CAD max % | CAD mean % | mesh_cad.stl solid | STEP valid | "
          "STEP s (write) | FreeCAD STL->solid | s | FreeCAD STEP read | s | Chamfer % | flatness |",
-         "|---|---|---:|---|---:|---:|---|---|---:|---|---:|---|---:|---:|---|"]
+         "|---|---|---:|---:|---|---:|---:|---|---|---:|---|---:|---|---:|---:|---|"]
     for r in e.get("rows", []):
         fc = r.get("freecad", {})
         st, sp = fc.get("stl", {}), fc.get("step", {})
         step = r.get("step") or {}
-        L.append(f"| {r['scene']} | {' '.join(r.get('sets') or []) or '-'} | {r.get('faces_full')} | "
+        L.append(f"| {r['scene']} | {' '.join(r.get('sets') or []) or '-'} | {r.get('planes', '-')} | {r.get('faces_full')} | "
                  f"{(r.get('stl_check') or {}).get('valid_solid')} | {r.get('deviation_max_pct', 0):.3f} | "
                  f"{r.get('deviation_mean_pct', 0):.4f} | {(r.get('cad_stl_check') or {}).get('valid_solid')} | "
                  f"{step.get('valid')} | {step.get('seconds', '-')} | {st.get('solid_valid', fc.get('skipped', '-'))} | "

@@ -11,6 +11,15 @@ from .runner import STAGE_ORDER, PipelineError, RunInputs, reconstruct
 
 CAD_TARGET_FACES = 20000
 """``--cad``'s face count: a CAD kernel turns it into a solid in seconds (the full mesh took FreeCAD 629 s)."""
+CAD_SETS = [f"mesh.target_faces={CAD_TARGET_FACES}", "mesh.flatten_planes=true"]
+"""What ``--cad`` sets, each unless the user set that key: the decimated copy, and planar regions snapped
+flat (one B-rep face each in mesh.step). On the sample the flattening took the decimated copy's largest
+deviation from 0.36 % to 0.23 % of the diagonal and the truth Chamfer from 0.29 % to 0.25 %."""
+
+
+def cad_sets(sets: list[str]) -> list[str]:
+    given = {x.split("=", 1)[0] for x in sets}
+    return list(sets) + [s for s in CAD_SETS if s.split("=", 1)[0] not in given]
 
 SAMPLE_SCENE = "turntable"
 
@@ -44,8 +53,8 @@ def parse_pixel_point(text: str) -> list:
 
 def cmd_reconstruct(args) -> int:
     sets = list(args.set or [])
-    if args.cad and not any(x.startswith("mesh.target_faces") for x in sets):
-        sets.append(f"mesh.target_faces={CAD_TARGET_FACES}")
+    if args.cad:
+        sets = cad_sets(sets)
     if args.marker_size_mm:
         sets.append(f"mesh.marker_size_mm={args.marker_size_mm}")
     if args.known_distance:
@@ -91,8 +100,8 @@ def cmd_batch(args) -> int:
     from .batch import run_batch
 
     sets = list(args.set or [])
-    if args.cad and not any(x.startswith("mesh.target_faces") for x in sets):
-        sets.append(f"mesh.target_faces={CAD_TARGET_FACES}")
+    if args.cad:
+        sets = cad_sets(sets)
     res = run_batch([Path(f) for f in args.folders], Path(args.out), args.preset, sets, use_ray=not args.no_ray,
                     address=args.ray_address, workers=args.workers)
     failed = [r for r in res["folders"] if r.get("status") != "ok"]
@@ -158,7 +167,8 @@ def main(argv=None) -> int:
                    help="distance in mm between two points, each given as PHOTO:U,V;PHOTO:U,V (the same point "
                         "in two or more photos), for metric scale")
     r.add_argument("--cad", action="store_true",
-                   help=f"also write a decimated mesh for CAD (mesh/mesh_cad.stl, mesh.target_faces={CAD_TARGET_FACES})")
+                   help=f"CAD deliverables: a decimated mesh (mesh/mesh_cad.stl, mesh.target_faces={CAD_TARGET_FACES}) and "
+                        "mesh.step, planar regions snapped flat (mesh.flatten_planes)")
     r.add_argument("--force", action="append", choices=STAGE_ORDER, help="recompute this stage (repeatable)")
     r.add_argument("--from", dest="from_stage", choices=STAGE_ORDER, help="recompute from this stage on")
     r.add_argument("--until", choices=STAGE_ORDER, help="stop after this stage")

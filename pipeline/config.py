@@ -397,7 +397,7 @@ class MeshConfig:
     flatten_planes: bool = False
     """Find the mesh's planar regions and snap their vertices onto the fitted planes (where two or three
     meet, onto their edge or corner), before the solid re-extraction; per region the RMS distance from
-    its plane before and after goes into mesh.json (``cleanup.planes``)."""
+    its plane before and after goes into mesh.json (``cleanup.planes``). ``--cad`` turns it on."""
     plane_tolerance_voxels: float = 1.5
     """A face belongs to a plane when its corners are within this many fusion voxels of it ..."""
     plane_max_angle_deg: float = 30.0
@@ -407,7 +407,7 @@ class MeshConfig:
     target_faces: int = 0
     """Beside the full mesh, a decimated one for CAD with about this many faces (mesh_cad.stl / .ply;
     quadric edge collapse keeping boundaries, normals and topology), and its deviation from the full mesh
-    in mesh.json (0: none; ``--cad`` sets 20000)."""
+    in mesh.json (0: none; ``--cad`` sets 20000 and ``flatten_planes``)."""
     level: bool = True
     """Level the mesh: the marker/ground plane (when found) becomes z = 0, else principal axes."""
     marker_dictionary: str = "DICT_4X4_50"

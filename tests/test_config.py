@@ -28,3 +28,13 @@ def test_wrong_type_and_override():
 def test_unknown_preset_lists_known():
     with pytest.raises(ConfigError, match="known presets: .*balanced"):
         load_config("turbo")
+
+
+def test_cad_switch_sets_its_keys_unless_the_user_did():
+    from pipeline.__main__ import cad_sets
+
+    cfg = load_config("balanced", overrides=cad_sets([]))
+    assert cfg.mesh.target_faces == 20000 and cfg.mesh.flatten_planes is True
+    mine = cad_sets(["mesh.flatten_planes=false", "mesh.target_faces=5000", "nerf.seed=3"])
+    cfg = load_config("balanced", overrides=mine)
+    assert cfg.mesh.target_faces == 5000 and cfg.mesh.flatten_planes is False and cfg.nerf.seed == 3
