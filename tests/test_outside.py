@@ -108,6 +108,7 @@ def test_the_object_grid_composites_over_the_outside_and_both_survive_their_spec
         field.density.fill_(30.0)  # an opaque box hides it
         full = render_grid(field, o, d, near, far, torch.zeros(3))
         assert float(full["opacity"].min()) > 0.999
+    assert field.params() == 12 ** 3 * (1 + 3) + 4 * 8 ** 3 + 3  # the outside grid counts as capacity too
     again = GridField.from_spec(field.spec())
     again.load_state_dict(field.state_dict())
     assert again.outside is not None and torch.equal(again.outside.grid, field.outside.grid)

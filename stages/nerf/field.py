@@ -134,7 +134,10 @@ class GridField(torch.nn.Module):
         return (x - lo) * scale
 
     def params(self) -> int:
-        return self.density.numel() + self.colour.numel()
+        """Every learnt value: the two grids, and the environment map or the outside grid behind them."""
+        extra = (self.env.numel() if self.env is not None else 0) + \
+            (sum(p.numel() for p in self.outside.parameters()) if self.outside is not None else 0)
+        return self.density.numel() + self.colour.numel() + extra
 
     # ------------------------------------------------------------------ evaluation
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
