@@ -229,8 +229,9 @@ class NerfConfig:
     outside_resolution: int = 64
     """background 'grid': vertices along each axis of the grid over the contracted surroundings (the box
     itself is its middle half, so the box gets resolution / 2 of them)."""
-    outside_samples: int = 32
-    """background 'grid': samples a ray from where it leaves the box out to infinity."""
+    outside_samples: int = 64
+    """background 'grid': samples a ray from where it leaves the box out to infinity (the fountain at
+    max_resolution 128, 120 s: 19.66 dB held-out with 32, 20.07 dB with 64)."""
     outside_lr: float = 0.05
     depth_weight: float = 0.0
     """Weight of the depth supervision (0: none): rays through pixels whose depth the photos agree on
