@@ -11,6 +11,7 @@ Methods
   ours      the grid field, capacity sized from the scene (the product)
   ours-sfm  the same with poses recovered by SfM instead of given (pose error measured)
   ours-tv   the same tuned for held-out PSNR (total variation over the first half of 3000 steps)
+  outside   without masks: the field forced, a small object grid with the outside grid behind it
   fixed     the same field with capacity not sized by the scene: the whole box at nerf.max_resolution
   vanilla   the seed's positional-encoding MLP NeRF, same pipeline otherwise
   sgbm      no NeRF: OpenCV StereoSGBM depth on rectified neighbouring pairs, same TSDF and mesh stages
@@ -110,6 +111,9 @@ TV_FOR_PSNR = ["nerf.tv_density=0.0001", "nerf.tv_colour=0.00003", "nerf.tv_unti
 """The field tuned for held-out PSNR, not the default: total variation for the first half of a 3000-step
 schedule. It lifts the chair by ~0.9 dB and costs the sample's mesh (F 0.977 -> 0.938 at 1 %,
 bench/NOTES.md), so `ours` keeps it off."""
+OUTSIDE_FIELD = ["nerf.model=grid", "nerf.background=grid", "nerf.max_resolution=96"]
+"""Without masks, a field forced with the outside grid behind a small object grid (bench/NOTES.md: the
+fountain at 20.06 dB held-out with 2.7 M parameters)."""
 SUITE_METHODS = {
     "ours": [],
     "nerf": NERF_ON_SUITE,
@@ -148,6 +152,7 @@ LISTS = {
         J("synthetic", "fixed", 15), J("synthetic", "fixed", 60),
         J("synthetic", "vanilla", 60), J("synthetic", "sgbm", 0), J("synthetic", "nerfacto", 60),
         J("fountain", "ours", 30), J("fountain", "sgbm", 0), J("fountain", "ours", 120), J("fountain", "fixed", 30),
+        J("fountain", "outside", 120),
         J("fountain-full", "ours", 0),
         J("robovision", "ours", 30), J("robovision", "sgbm", 0), J("robovision", "ours", 120),
         J("robovision", "fixed", 30),
@@ -378,6 +383,7 @@ def run_pipeline_job(scene: Scene, prep: dict, job: dict) -> dict:
         extra = SUITE_METHODS[method]
     else:
         extra = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY, "ours-tv": TV_FOR_PSNR,
+                 "outside": OUTSIDE_FIELD,
                  "vanilla": ["nerf.model=vanilla", "nerf.eval_max_views=1",
                              "nerf.train_probe_views=0"]}[method]
     cfg, sets = _config(scene, job, extra)
