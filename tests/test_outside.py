@@ -41,7 +41,7 @@ def _constant(grid: OutsideGrid, sigma: float, rgb_logit=(0.0, 0.0, 0.0)):
 def test_constant_density_behind_the_box_composites_like_a_slab():
     """A ray leaving the box along an axis crosses contracted length exactly 1 out to infinity, so a
     constant density sigma (per contracted unit) lets exp(-sigma) of the sky through."""
-    g = OutsideGrid(BOX, res=8, samples=64)
+    g = OutsideGrid(BOX, res=8, samples=64, alpha_init=0.01)
     sky = torch.tensor([0.9, 0.1, 0.4])
     with torch.no_grad():
         g.sky.copy_(torch.logit(sky))
@@ -58,7 +58,7 @@ def test_constant_density_behind_the_box_composites_like_a_slab():
 
 
 def test_empty_surroundings_show_the_sky_and_rays_from_far_away_stay_finite():
-    g = OutsideGrid(BOX, res=8, samples=16)
+    g = OutsideGrid(BOX, res=8, samples=16, alpha_init=0.01)
     _constant(g, 0.0)
     far_origin = torch.tensor([[1e7, -3e6, 2e6]], dtype=torch.float32)
     o = torch.cat([far_origin, torch.tensor([[1.0, 0.0, 0.0]])])
@@ -72,7 +72,7 @@ def test_empty_surroundings_show_the_sky_and_rays_from_far_away_stay_finite():
 
 def test_outside_render_gradients_match_finite_differences_in_float64():
     torch.manual_seed(0)
-    g = OutsideGrid(BOX, res=4, samples=8).double()
+    g = OutsideGrid(BOX, res=4, samples=8, alpha_init=0.01).double()
     with torch.no_grad():
         g.grid.normal_(0.0, 1.0)
     o = torch.tensor([[1.0, 0.0, 0.0], [-4.0, 1.0, 0.3], [1.0, 0.5, 0.2]], dtype=torch.float64)
@@ -92,7 +92,7 @@ def test_outside_render_gradients_match_finite_differences_in_float64():
 def test_the_object_grid_composites_over_the_outside_and_both_survive_their_spec():
     aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
     field = GridField(aabb, (12, 12, 12), 0)
-    field.outside = OutsideGrid(aabb, res=8, samples=16)
+    field.outside = OutsideGrid(aabb, res=8, samples=16, alpha_init=0.01)
     _constant(field.outside, 3.0, (3.0, 3.0, -3.0))  # a yellowish wall all around
     with torch.no_grad():
         field.density.fill_(-30.0)  # an empty box: every ray sees the wall

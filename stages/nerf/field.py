@@ -37,7 +37,7 @@ class OutsideGrid(torch.nn.Module):
     26 dB on its training views and 17 dB held-out. Samples are even in s = 1 - t0 / t (even in disparity
     beyond t0); density is per unit of contracted length, so the intervals out to infinity stay finite."""
 
-    def __init__(self, aabb: torch.Tensor, res: int = 64, samples: int = 32, alpha_init: float = 0.01):
+    def __init__(self, aabb: torch.Tensor, res: int, samples: int, alpha_init: float):
         super().__init__()
         aabb = aabb.double().float()
         self.register_buffer("centre", (aabb[0] + aabb[1]) / 2)
@@ -105,12 +105,12 @@ class GridField(torch.nn.Module):
         """While training: the corner indices read from (density, colour) this step."""
         self.env_res = tuple(int(r) for r in env_res) if env_res else None
         self.env = torch.nn.Parameter(torch.zeros(3, *self.env_res)) if self.env_res else None
-        self.outside: OutsideGrid | None = None
-        """Without masks, optionally: the surroundings of the box (OutsideGrid), behind it on every ray."""
         """Without masks: the colour behind the box by ray direction (an equirectangular map), so that what
         the photos show beyond the object (the far side of a camera ring, a wall) need not be explained
         by density inside the box. Cameras on a ring look in different directions, so each one's
         background lands on its own part of the map."""
+        self.outside: OutsideGrid | None = None
+        """Without masks, optionally: the surroundings of the box (OutsideGrid), behind it on every ray."""
 
     # ------------------------------------------------------------------ geometry of the grid
     @property
