@@ -13,8 +13,20 @@ from pipeline.datasets import SHARED_DATA  # noqa: E402
 from pipeline.synth import SynthOptions, render_scene  # noqa: E402
 
 
+@pytest.hookimpl(trylast=True)
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: longer cases, run by `make test-all` only")
+    # Importing pycolmap installs glog's crash handler in place of pytest's faulthandler, and glog writes
+    # into pytest's capture of fd 2, which dies with the process: a segfault in CI printed nothing but
+    # "Segmentation fault". Import it first, then put faulthandler back (enable() alone keeps glog's
+    # handler) on a copy of the real stderr, so that a crash names its test and line.
+    import faulthandler
+    import os
+
+    import pycolmap  # noqa: F401
+
+    faulthandler.disable()
+    faulthandler.enable(file=os.dup(sys.stderr.fileno()), all_threads=True)
 
 
 def small_options(**kw) -> SynthOptions:
