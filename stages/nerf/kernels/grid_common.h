@@ -12,6 +12,9 @@ struct Cell {
   float f[3];       // fractions inside the cell
 };
 
+// a cell has a far corner on every axis: fewer than 2 vertices would read past the grid's rows
+inline bool resolution_ok(int64_t rx, int64_t ry, int64_t rz) { return rx >= 2 && ry >= 2 && rz >= 2; }
+
 inline Cell locate(const float* x, int64_t rx, int64_t ry, int64_t rz) {
   const int64_t r[3] = {rx, ry, rz};
   const int64_t stride[3] = {ry * rz, rz, 1};

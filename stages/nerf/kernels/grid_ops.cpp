@@ -21,7 +21,8 @@ using grid_common::locate;
 
 namespace {
 
-void check(const torch::Tensor& grid, const torch::Tensor& xyz) {
+void check(const torch::Tensor& grid, const torch::Tensor& xyz, int64_t rx, int64_t ry, int64_t rz) {
+  TORCH_CHECK(grid_common::resolution_ok(rx, ry, rz), "grid_ops: at least 2 vertices on every axis");
   TORCH_CHECK(grid.device().is_cpu() && xyz.device().is_cpu(), "grid_ops: CPU tensors only");
   TORCH_CHECK(grid.scalar_type() == torch::kFloat32 && xyz.scalar_type() == torch::kFloat32,
               "grid_ops: float32 only");
@@ -33,7 +34,7 @@ void check(const torch::Tensor& grid, const torch::Tensor& xyz) {
 // out (M, C) and the corner indices (M, 8) the read touched
 std::vector<torch::Tensor> trilinear_forward(torch::Tensor grid, torch::Tensor xyz, int64_t rx, int64_t ry,
                                              int64_t rz) {
-  check(grid, xyz);
+  check(grid, xyz, rx, ry, rz);
   grid = grid.contiguous();
   xyz = xyz.contiguous();
   const int64_t M = xyz.size(0), C = grid.size(1);
@@ -68,9 +69,10 @@ std::vector<torch::Tensor> trilinear_forward(torch::Tensor grid, torch::Tensor x
 // need atomics, and one thread already streams the samples faster than the torch path's index_add_.
 void trilinear_backward_grid_into(torch::Tensor grad, torch::Tensor grad_out, torch::Tensor xyz, int64_t rx,
                                   int64_t ry, int64_t rz) {
-  check(grad_out, xyz);
+  check(grad_out, xyz, rx, ry, rz);
   TORCH_CHECK(grad.is_contiguous() && grad.size(0) == rx * ry * rz && grad.size(1) == grad_out.size(1),
               "grid_ops: the gradient buffer does not match the grid");
+  TORCH_CHECK(grad_out.size(0) == xyz.size(0), "grid_ops: one output gradient row per point");
   grad_out = grad_out.contiguous();
   xyz = xyz.contiguous();
   const int64_t M = xyz.size(0), C = grad_out.size(1);
@@ -102,7 +104,7 @@ torch::Tensor trilinear_backward_grid(torch::Tensor grad_out, torch::Tensor xyz,
 // d loss / d xyz (M, 3): the derivative of the trilinear weights, clamping ignored (as in grid.py)
 torch::Tensor trilinear_backward_xyz(torch::Tensor grid, torch::Tensor grad_out, torch::Tensor xyz, int64_t rx,
                                      int64_t ry, int64_t rz) {
-  check(grid, xyz);
+  check(grid, xyz, rx, ry, rz);
   grid = grid.contiguous();
   grad_out = grad_out.contiguous();
   xyz = xyz.contiguous();
@@ -203,6 +205,9 @@ void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, t
                      double lr, double beta1, double beta2, double c1, double c2, double eps, bool zero_grad_rows) {
   TORCH_CHECK(param.is_contiguous() && m.is_contiguous() && v.is_contiguous() && grad.is_contiguous(),
               "grid_ops: contiguous state");
+  TORCH_CHECK(param.dim() == 2 && grad.sizes() == param.sizes() && m.sizes() == param.sizes() &&
+                  v.sizes() == param.sizes() && mark.numel() == param.size(0) && mark.is_contiguous(),
+              "grid_ops: Adam state, gradient and row mask must match the parameter");
   const int64_t N = param.size(0), C = param.size(1);
   float* p = param.data_ptr<float>();
   float* g = grad.data_ptr<float>();

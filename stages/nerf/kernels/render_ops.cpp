@@ -118,6 +118,7 @@ Setup make_setup(const torch::Tensor& density, const torch::Tensor& colour, cons
                  double step, int64_t degree, double colour_thr, double t_term, bool terminate,
                  int64_t max_samples) {
   TORCH_CHECK(aabb.size() == 6 && res.size() == 3, "render_ops: aabb has 6 values, res 3");
+  TORCH_CHECK(grid_common::resolution_ok(res[0], res[1], res[2]), "render_ops: at least 2 vertices on every axis");
   TORCH_CHECK(density.scalar_type() == torch::kFloat32 && colour.scalar_type() == torch::kFloat32,
               "render_ops: float32 grids only");
   TORCH_CHECK(occupancy.scalar_type() == torch::kBool && occupancy.is_contiguous() && occupancy.dim() == 3,
@@ -142,6 +143,8 @@ Setup make_setup(const torch::Tensor& density, const torch::Tensor& colour, cons
   s.t_term = static_cast<float>(t_term);
   s.terminate = terminate;
   s.max_samples = max_samples;
+  TORCH_CHECK(degree >= 0 && degree <= 2, "render_ops: SH degree 0 to 2 (the per-sample buffers hold 27 "
+              "coefficients); got ", degree);
   s.degree = static_cast<int>(degree);
   s.K = (s.degree + 1) * (s.degree + 1);
   TORCH_CHECK(colour.size(1) == 3 * s.K, "render_ops: colour grid has 3 (degree + 1)^2 channels");
@@ -184,6 +187,8 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   const Setup s = make_setup(density, colour, occupancy, aabb, res, shift, voxel, step, degree, colour_thr,
                              t_term, terminate, max_samples);
   const int64_t R = rays_o.size(0);
+  TORCH_CHECK(rays_o.dim() == 2 && rays_o.size(1) == 3 && rays_d.sizes() == rays_o.sizes() && near.numel() == R &&
+                  far.numel() == R, "render_ops: rays_o, rays_d (R,3) and near, far (R,)");
   const float* O = rays_o.data_ptr<float>();
   const float* D = rays_d.data_ptr<float>();
   const float* NR = near.data_ptr<float>();
@@ -260,6 +265,9 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
         if (!(t < t1)) break;
         const float p[3] = {o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]};
         if (!occupied(s, p)) continue;
+        // count_samples walked the same samples; this keeps a disagreement from writing past the ray's
+        // slots (the neighbour's, or past the buffer for the last ray)
+        if (save && slot >= fs[r + 1]) break;
         float g[3];
         grid_coords(s, p, g);
         const Cell cell = locate(g, s.res[0], s.res[1], s.res[2]);
