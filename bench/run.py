@@ -145,7 +145,7 @@ LISTS = {
     "standard": [
         J("sample", "ours-sfm", 0),
         J("chair", "ours", 30), J("chair", "ours", 120), J("chair", "ours", 0),
-        J("chair", "ours-tv", 0), J("chair", "ours-tv", 120),
+        J("chair", "ours-tv", 0), J("chair", "ours-tv", 120), J("chair", "ours-tv", 600),
         J("dtu65", "ours", 0), J("dtu65", "ours", 120), J("dtu65", "ours-tv", 0),
         J("synthetic", "ours", 15), J("synthetic", "ours", 30), J("synthetic", "ours", 60), J("synthetic", "ours", 120),
         J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
