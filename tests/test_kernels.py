@@ -352,3 +352,33 @@ def test_total_variation_on_the_rows_a_step_read_matches_its_definition_and_the_
     assert torch.equal(outs[0], outs[1])
     _close(outs[0][rows] - 0.25, ref.float(), 1e-5)
     assert torch.equal(outs[0][~mark], torch.full((int((~mark).sum()), 4), 0.25))
+
+
+def test_mismatched_buffers_are_refused_not_read_past():
+    """A shape mismatch that the kernels would otherwise read or write past (an Adam state sized for
+    another grid, a row mask too short, near/far for fewer rays, an SH degree the per-sample buffers do
+    not hold, a grid with one vertex on an axis) raises instead of corrupting memory."""
+    k = kernels.load()
+    p, g = torch.zeros(64, 4), torch.zeros(64, 4)
+    good = dict(m=torch.zeros(64, 4), v=torch.zeros(64, 4), mark=torch.ones(64, dtype=torch.bool))
+    k.row_adam_update(p, g, good["m"], good["v"], good["mark"], 0.1, 0.9, 0.99, 1.0, 1.0, 1e-8, True)
+    for bad in (dict(good, m=torch.zeros(32, 4)), dict(good, v=torch.zeros(64, 3)),
+                dict(good, mark=torch.ones(10, dtype=torch.bool))):
+        with pytest.raises(RuntimeError):
+            k.row_adam_update(p, g, bad["m"], bad["v"], bad["mark"], 0.1, 0.9, 0.99, 1.0, 1.0, 1e-8, True)
+    with pytest.raises(RuntimeError):
+        k.trilinear_forward(torch.zeros(4, 1), torch.zeros(3, 3), 1, 2, 2)
+    with pytest.raises(RuntimeError):
+        k.trilinear_backward_grid_into(torch.zeros(8, 1), torch.zeros(2, 1), torch.zeros(3, 3), 2, 2, 2)
+
+    field, (o, d, near, far, _) = _render_case("random")
+    args = [field.density.detach(), field.colour.detach(), field.occupancy.contiguous()]
+    rest = [[float(v) for v in field.aabb.reshape(-1).tolist()], list(field.res), field.shift, field.voxel_size,
+            field.step]
+    tail = [1e-4, 1e-4, False, 4096, True]
+    out = k.render_forward(*args, o, d, near, far, o.new_zeros(0), *rest, field.sh_degree, *tail)
+    assert int(out[6].sum()) == len(out[7]) > 0  # every slot the count pass made room for is used
+    with pytest.raises(RuntimeError):
+        k.render_forward(*args, o, d, near[:-1], far, o.new_zeros(0), *rest, field.sh_degree, *tail)
+    with pytest.raises(RuntimeError):
+        k.render_forward(*args, o, d, near, far, o.new_zeros(0), *rest, 3, *tail)
