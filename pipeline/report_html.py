@@ -68,6 +68,31 @@ def render_mesh_views(vertices: np.ndarray, triangles: np.ndarray, size: int = 3
     return out
 
 
+def _mesh_beside_photos(ws: Path, vertices, triangles, views: int = 3) -> str:
+    """Figures of the mesh rendered from a few evenly spread cameras, each beside its photo."""
+    import cv2
+    import open3d as o3d
+
+    cams = [c for c in mesh_cameras(ws) if c["photo"] is not None]
+    if not cams:
+        return ""
+    m = o3d.io.read_triangle_mesh(str(ws / "mesh" / "mesh.ply"))
+    colours = np.asarray(m.vertex_colors) if m.has_vertex_colors() and len(m.vertices) == len(vertices) else None
+    figs = []
+    for i in sorted(set(np.linspace(0, len(cams) - 1, min(views, len(cams))).round().astype(int))):
+        c = cams[i]
+        mesh_img = render_mesh_from_camera(vertices, triangles, colours, c["c2w"], c["K"], c["width"], c["height"])
+        photo = cv2.imread(str(c["photo"]), cv2.IMREAD_COLOR)
+        if photo is None:
+            continue
+        photo = cv2.resize(photo, (mesh_img.shape[1], mesh_img.shape[0]), interpolation=cv2.INTER_AREA)
+        ok, buf = cv2.imencode(".png", np.hstack([mesh_img, photo]))
+        if ok:
+            figs.append(f'<figure><img src="{_png_uri(buf.tobytes())}" alt="mesh from {html.escape(c["photo"].name)}">'
+                        f"<figcaption>{html.escape(c['photo'].name)}</figcaption></figure>")
+    return "".join(figs)
+
+
 def _table(rows: list[tuple], head: tuple | None = None) -> str:
     h = "".join(f"<th>{html.escape(str(c))}</th>" for c in head) if head else ""
     body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(c))}</td>" for c in r) + "</tr>" for r in rows)
@@ -123,19 +148,64 @@ def view_data(ws: Path, max_faces: int = VIEW_MAX_FACES) -> dict | None:
             pts = apply_transform(np.asarray(info["output_from_world"]), world)
             pts = pts[:: max(1, len(pts) // VIEW_MAX_POINTS)]
             out["points"] = _b64(pts.astype(np.float32))
-    tf = ws / "mesh" / "transforms.json"
-    if tf.is_file():
-        t = json.loads(tf.read_text())
-        cams = []
-        for fr in t.get("frames", []):
-            c2w = np.asarray(fr["transform_matrix"], np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL -> OpenCV axes
-            k = {key: fr.get(key, t.get(key)) for key in ("fl_x", "fl_y", "cx", "cy", "w", "h")}
-            if None in k.values():
-                continue
-            cams.append({"c2w": c2w.reshape(-1).tolist(), "fx": k["fl_x"], "fy": k["fl_y"], "cx": k["cx"], "cy": k["cy"],
-                         "width": k["w"], "height": k["h"]})
-        out["cameras"] = cams
+    if (ws / "mesh" / "transforms.json").is_file():
+        out["cameras"] = [{"c2w": c["c2w"].reshape(-1).tolist(), "fx": c["K"][0, 0], "fy": c["K"][1, 1], "cx": c["K"][0, 2],
+                           "cy": c["K"][1, 2], "width": c["width"], "height": c["height"]} for c in mesh_cameras(ws)]
     return out
+
+
+def mesh_cameras(ws: Path) -> list[dict]:
+    """The cameras of mesh/transforms.json in the mesh's frame and units: OpenCV c2w, K, size, and the
+    undistorted photo each one took (None where it is not there)."""
+    tf = ws / "mesh" / "transforms.json"
+    if not tf.is_file():
+        return []
+    t = json.loads(tf.read_text())
+    cams = []
+    for fr in t.get("frames", []):
+        c2w = np.asarray(fr["transform_matrix"], np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])  # OpenGL -> OpenCV axes
+        k = {key: fr.get(key, t.get(key)) for key in ("fl_x", "fl_y", "cx", "cy", "w", "h")}
+        if None in k.values():
+            continue
+        photo = (tf.parent / str(fr.get("file_path", ""))).resolve()
+        cams.append({"c2w": c2w, "K": np.array([[k["fl_x"], 0, k["cx"]], [0, k["fl_y"], k["cy"]], [0, 0, 1.0]]),
+                     "width": int(k["w"]), "height": int(k["h"]), "photo": photo if photo.is_file() else None})
+    return cams
+
+
+def render_mesh_from_camera(vertices: np.ndarray, triangles: np.ndarray, colours: np.ndarray | None, c2w: np.ndarray,
+                            K: np.ndarray, width: int, height: int, max_side: int = 320) -> np.ndarray:
+    """The mesh as one of the photos' cameras saw it (BGR uint8, at most ``max_side`` pixels a side):
+    its vertex colours, lightly shaded, white where no face is hit. Put beside the photo, it shows at
+    a glance whether the mesh is the object and where it is not."""
+    import open3d as o3d
+
+    from .geometry import pixel_centers, pixels_to_rays
+
+    s = min(1.0, max_side / max(width, height))
+    w, h = max(1, int(round(width * s))), max(1, int(round(height * s)))
+    Ks = np.diag([w / width, h / height, 1.0]) @ np.asarray(K, np.float64)  # exact in the +0.5 pixel frame
+    v = np.asarray(vertices, np.float64)
+    origin = np.asarray(c2w, np.float64)[:3, 3]  # cast from the camera's centre: float32 keeps far scenes sharp
+    scene = o3d.t.geometry.RaycastingScene()
+    tri = np.asarray(triangles, np.int64)
+    scene.add_triangles(o3d.core.Tensor((v - origin).astype(np.float32)), o3d.core.Tensor(tri.astype(np.uint32)))
+    o, d = pixels_to_rays(pixel_centers(h, w), Ks, c2w)
+    hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o - origin, d], 1).astype(np.float32)))
+    t = hit["t_hit"].numpy()
+    ok = np.isfinite(t)
+    pid = hit["primitive_ids"].numpy()[ok].astype(np.int64)
+    uv = hit["primitive_uvs"].numpy()[ok]
+    n = hit["primitive_normals"].numpy()[ok]
+    rgb = np.full((h * w, 3), 255.0)
+    if colours is None or len(colours) != len(v):
+        base = np.full((len(pid), 3), 0.75)
+    else:
+        c = np.asarray(colours, np.float64)[tri[pid]]  # (M, 3 corners, rgb)
+        base = (1 - uv.sum(1))[:, None] * c[:, 0] + uv[:, :1] * c[:, 1] + uv[:, 1:] * c[:, 2]
+    shade = 0.55 + 0.45 * np.abs((n * d[ok]).sum(1))
+    rgb[ok] = 255.0 * np.clip(base * shade[:, None], 0, 1)
+    return rgb.reshape(h, w, 3)[..., ::-1].round().astype(np.uint8)
 
 
 def viewer_html(ws: Path) -> str:
@@ -254,6 +324,9 @@ def write_report_html(workspace: Path) -> Path:
             imgs = "".join(f'<img src="{_png_uri(b)}" alt="mesh view {i}">'
                            for i, b in enumerate(render_mesh_views(v, f)))
             parts.append(f"<h2>Mesh</h2><div class=grid>{imgs}</div>")
+            seen = _mesh_beside_photos(ws, v, f)
+            if seen:
+                parts.append("<h3>The mesh from the photos' cameras: mesh | photo</h3><div class=grid>" + seen + "</div>")
             parts.append(viewer_html(ws))
         keys = ("units", "scale_source", "vertices", "faces", "watertight", "edge_manifold", "vertex_manifold",
                 "components", "boundary_loops", "area", "volume", "bbox_size", "levelled_by")

@@ -132,7 +132,8 @@ def test_report_page_has_every_section_and_no_missing_image(posed_full_run, tmp_
 
     ws, _, _ = posed_full_run
     page = (ws / "report.html").read_text()
-    for section in ("Stages", "Photos", "Cameras", "Radiance field", "Held-out views", "Depth", "Mesh"):
+    for section in ("Stages", "Photos", "Cameras", "Radiance field", "Held-out views", "Depth", "Mesh",
+                    "The mesh from the photos' cameras"):
         assert f"<h2>{section}" in page or f"<h3>{section}" in page, section
     srcs = re.findall(r'<img src="([^"]+)"', page)
     assert len(srcs) >= 16 + 5
