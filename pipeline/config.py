@@ -72,6 +72,17 @@ class SfmConfig:
     2.9-3.4 % (then 1.1 deg rotation error against 0.13 deg fixed), so 2 % leaves margin on both sides."""
     min_num_matches: int = 15
     """Fewest verified matches for an image pair to count."""
+    guided_matching: bool = False
+    """Match each verified pair once more along the epipolar geometry its RANSAC found (COLMAP's
+    guided matching). More points, less accurate poses, so off. Measured without / with it: kermit 10 /
+    11 of 11 photos registered (697 / 1295 points, reprojection error 0.41 / 0.60 px); the sample's
+    rotation error 0.055 / 0.096 deg; fountain x4 0.28 / 0.37 deg; temple 0.78 / 0.80 deg (no more photos
+    registered on those three)."""
+    abs_pose_min_inliers: int = 15
+    """Fewest 2D-3D inliers for the mapper to register a photo (COLMAP's default is 30). Kermit's
+    seventh photo sees the toy from the far side and shares 87 matches with one neighbour only: with 30
+    it was left out, with 15 it registers on 24 points at 0.48 px. The sample, fountain x4 and temple
+    gave the same models to the digit with 15 as with 30."""
     min_registered_fraction: float = 0.5
     """Fail the stage if fewer than this fraction of photos register."""
     min_baseline_ratio: float = 0.03

@@ -160,3 +160,17 @@ def test_a_set_nothing_can_be_made_of_ends_with_a_clear_error(tmp_path, turntabl
                          cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert "no surface" in out.stderr and "depth/preview" in out.stderr, out.stderr[-800:]
     assert out.returncode != 0 and "Traceback" not in out.stderr and "error:" in out.stderr, out.stderr[-800:]
+
+
+def test_every_kermit_photo_registers(tmp_path):
+    """Bundler's kermit (11 hand-held photos, no poses): all 11 register. kermit006 sees the toy from the
+    far side and shares matches with one neighbour only; COLMAP's default of 30 pose inliers left it out
+    (Bundler's own reference solve misses it too), sfm.abs_pose_min_inliers=15 takes it on 24 points
+    whose reprojection error is that of the others."""
+    folder = shared_set("bundler_kermit")
+    report = reconstruct(RunInputs(image_dir=folder / "images"), tmp_path / "ws", load_config("balanced"),
+                         until="sfm", log=lambda s: None)
+    sfm = report["sfm"]
+    assert sfm["images_registered"] == sfm["images_total"] == 11, sfm.get("unregistered")
+    assert sfm["points"] >= 500
+    assert sfm["reprojection_error_px"] < 0.6

@@ -49,6 +49,7 @@ def _match(db_path: Path, n_images: int, cfg) -> tuple[str, dict]:
 
     mopts = pycolmap.FeatureMatchingOptions()
     mopts.num_threads = deterministic_threads(cfg)
+    mopts.guided_matching = bool(cfg.guided_matching)
     # COLMAP's verification RANSAC is unseeded by default: on several threads the pairs' random streams
     # depend on which thread takes which pair, so a marginal photo registered on one run and not the next
     vopts = pycolmap.TwoViewGeometryOptions()
@@ -101,6 +102,7 @@ def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
         opts.num_threads = deterministic_threads(cfg)
         opts.multiple_models = True
         opts.min_model_size = 3
+        opts.mapper.abs_pose_min_num_inliers = int(cfg.abs_pose_min_inliers)
         return pycolmap.incremental_mapping(str(db_path), str(image_dir), str(sparse_dir), opts)
     if cfg.mapper == "global":
         opts = pycolmap.GlobalPipelineOptions()
