@@ -226,6 +226,14 @@ class NerfConfig:
     """The same on the colour (SH) grid: 1e-4 alone 32.17 dB, 1e-3 29.39 dB on the chair."""
     tv_until: float = 1.0
     """Total variation acts until this fraction of the schedule, then the grid fits the photos alone."""
+    exposure_normalise: bool = True
+    """Train on the photos scaled so that their brightest object pixels (99th percentile of the
+    brightest channel) reach ``exposure_target`` (the gain at most ``exposure_max_gain``, never below
+    1). With masks the targets are the photo over a white background: a dark object's texture then
+    weighs 1/g^2 of what it would beside its silhouette, and the field's depth follows the silhouette.
+    The depth stage takes the field's colours back to the photos' exposure."""
+    exposure_target: float = 0.9
+    exposure_max_gain: float = 8.0
     background: str = "constant"
     """What is behind the box: 'constant' (one learnt colour) or 'envmap' (a colour per ray direction,
     ``env_resolution``; without masks only). Not the envmap by default: on a ring of cameras looking in,

@@ -249,12 +249,14 @@ class DepthViews:
         split = json.loads((Path(nerf_dir) / "split.json").read_text())
         self.device = torch.device(device)
         self.model = spec = self.background = None
+        self.exposure_gain = 1.0
         if cfg.source == "nerf":
             if not trained:
                 raise StageError("nerf.model is 'none' (no radiance field was trained): set depth.source=sweep, "
                                  "or train one (nerf.model=grid)")
             self.model, spec = load_model(Path(nerf_dir), self.device)
             self.background = torch.tensor(spec["background"], dtype=torch.float32, device=self.device)
+            self.exposure_gain = float(spec.get("exposure_gain", 1.0))  # the field's colours / the photos
         # the sweep trains nothing, so nothing is held out from it: every view takes part
         self.names = split["train"] + (split["holdout"] if cfg.include_holdout or cfg.source == "sweep" else [])
         self.o_all = np.load(self.rays_dir / "rays_o.npy", mmap_mode="r")
@@ -319,7 +321,8 @@ class DepthViews:
             z_rendered = np.where(ok, z, 0.0).astype(np.float32)
             arrays.update(z_depth_rendered=z_rendered, ray_depth_median=out["depth_median"].reshape(H, W).astype(np.float32),
                           ray_depth_expected=out["depth_expected"].reshape(H, W).astype(np.float32),
-                          rgb=(np.clip(out["rgb"].reshape(H, W, 3), 0, 1) * 255 + 0.5).astype(np.uint8))
+                          rgb=(np.clip(out["rgb"].reshape(H, W, 3) / self.exposure_gain, 0, 1) * 255 + 0.5
+                               ).astype(np.uint8))
             if "normals" in out:
                 arrays["normals"] = out["normals"].reshape(H, W, 3).astype(np.float16)
             if cfg.photometric_refine:

@@ -350,3 +350,65 @@ def test_padding_rays_are_never_trained_on_nor_scored():
     assert evaluate_views(field, everything, bg)[0]["psnr_db"] < 30
     idx = views.sample(20000, torch.Generator().manual_seed(1))
     assert bool(valid[idx].all()) and len(torch.unique(idx)) == int(valid.sum())
+
+
+def test_exposure_gain_is_taken_from_the_object_pixels_and_bounded():
+    """The gain takes the 99th percentile of the object's brightest channel to the target: a dark
+    object beside a white background gets the object's gain, not 1; a normal photo gets 1 (never
+    darkened); a black one the cap."""
+    from stages.nerf.train import exposure_gain
+
+    rng = np.random.default_rng(0)
+    obj = rng.integers(0, 31, (10000, 3)).astype(np.uint8)  # a dark object: channels 0-30
+    white = np.full((10000, 3), 255, np.uint8)
+    rgb = np.concatenate([obj, white])
+    inside = np.r_[np.ones(10000), np.zeros(10000)]
+    level = np.percentile(obj.max(1), 99) / 255.0
+    assert exposure_gain(rgb, inside, 0.9, 8.0) == pytest.approx(0.9 / level)
+    assert exposure_gain(rgb, np.ones(20000), 0.9, 8.0) == 1.0  # the white background counted: no gain
+    assert exposure_gain(white, np.ones(10000), 0.9, 8.0) == 1.0
+    assert exposure_gain(np.zeros((100, 3), np.uint8), np.ones(100), 0.9, 8.0) == 8.0
+    assert exposure_gain(obj, np.zeros(10000), 0.9, 8.0) == 1.0  # nothing to judge by
+
+
+def test_a_render_at_the_gain_goes_back_to_the_photos_exposure_by_the_over_operator():
+    """A field colour c at opacity a over white, trained at gain g, renders a g c + (1 - a); back at the
+    photos' exposure that is a c + (1 - a) with masks (the white was never brightened), and the whole
+    picture over g without them."""
+    from stages.nerf.train import to_photo_exposure
+
+    c = torch.tensor([[0.1, 0.05, 0.02], [0.08, 0.0, 0.12]])
+    a = torch.tensor([1.0, 0.3])
+    g, white = 4.0, torch.ones(3)
+    rendered = a[:, None] * (g * c) + (1 - a[:, None]) * white
+    assert torch.allclose(to_photo_exposure(rendered, a, white, g, True), a[:, None] * c + (1 - a[:, None]), atol=1e-6)
+    assert torch.allclose(to_photo_exposure(rendered, a, white, g, False), rendered / g)
+    assert torch.equal(to_photo_exposure(rendered, a, white, 1.0, True), rendered)
+
+
+def test_a_dark_capture_trains_at_the_gain_and_gives_back_photo_colours(tmp_path, turntable):
+    """Photos darkened x 0.2: the nerf stage trains at ~5x (its targets the object brightened, over the
+    same white background), and the depth stage's colours come back at the photos' exposure."""
+    import cv2
+
+    dark = tmp_path / "dark"
+    shutil.copytree(turntable, dark)
+    for p in (dark / "images").glob("*.jpg"):
+        img = cv2.imread(str(p)).astype(np.float32)
+        cv2.imwrite(str(p), np.clip(img * 0.2, 0, 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 98])
+    cfg = load_config("tiny", overrides=["nerf.max_steps=60", "nerf.eval_max_views=1"])
+    rep = reconstruct(RunInputs(image_dir=dark / "images", mask_dir=dark / "masks", poses=dark / "transforms.json"),
+                      tmp_path / "ws", cfg, until="depth", log=lambda s: None)
+    gain = rep["nerf"]["exposure_gain"]
+    assert 3.5 < gain < 6.5, gain
+    spec = json.loads((tmp_path / "ws" / "nerf" / "model.json").read_text())
+    assert spec["exposure_gain"] == pytest.approx(gain, rel=1e-3)
+    # the depth stage's colours are the field's divided by the gain: as dark as the photos
+    ws = tmp_path / "ws"
+    name = json.loads((ws / "nerf" / "split.json").read_text())["train"][0]
+    z = np.load(ws / "depth" / f"{name}.npz")
+    photo = cv2.imread(str(ws / "rays" / "images" / f"{name}.png"))[..., ::-1]
+    mask = cv2.imread(str(ws / "rays" / "masks" / f"{name}.png"), cv2.IMREAD_GRAYSCALE) > 127
+    sel = mask & (z["z_depth_rendered"] > 0)
+    ratio = z["rgb"][sel].mean() / photo[sel].mean()
+    assert 0.6 < ratio < 1.4, ratio

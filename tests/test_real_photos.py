@@ -59,7 +59,8 @@ def _chamfer(report):
 def test_a_dark_noisy_capture_registers_and_meshes_like_a_normal_one(tmp_path):
     """Exposure x 0.15 with sensor noise (sigma 1 grey level): every photo registers, at least 500 points,
     and the mesh is within 1.5 x the Chamfer of the normal exposure. Measured: 16/16 registered, 753 points
-    (1099 at normal exposure), Chamfer 1.14 % of the diagonal against 0.77 % (x 1.48: close to the bound)."""
+    (1099 at normal exposure), Chamfer 0.58 % of the diagonal against 0.66 % (x 0.88). Before the field
+    trained at the photos' gain (nerf.exposure_normalise, here ~6x): 1.07 % (x 1.64)."""
     cfg = load_config("tiny", overrides=["mesh.marker_size_mm=50"])
     reports = {}
     for label, extra in (("normal", {}), ("dark", {"exposure": 0.15, "noise_sigma": 1.0})):
@@ -73,11 +74,8 @@ def test_a_dark_noisy_capture_registers_and_meshes_like_a_normal_one(tmp_path):
     assert dark["sfm"]["images_registered"] == dark["sfm"]["images_total"] == 16
     assert dark["sfm"]["points"] >= 500
     assert dark["sfm"]["features_per_photo"]["min"] > 0
-    assert _chamfer(dark) <= 2.0 * _chamfer(normal), (_chamfer(dark), _chamfer(normal))
-    if _chamfer(dark) > 1.5 * _chamfer(normal):
-        # issue 14's bound, not met on every run yet: measured 1.48x (1.14 % / 0.77 %) and 1.63x
-        # (0.88 % / 0.54 %) a few changes apart
-        pytest.xfail(f"dark/normal Chamfer {_chamfer(dark) / _chamfer(normal):.2f}x, over issue 14's 1.5x")
+    assert dark["nerf"]["exposure_gain"] > 3.0
+    assert _chamfer(dark) <= 1.5 * _chamfer(normal), (_chamfer(dark), _chamfer(normal))
 
 
 def test_known_poses_with_almost_no_features_still_give_a_box_and_a_mesh(tmp_path, turntable):

@@ -69,6 +69,29 @@ def training_depth_prior(path, cams_train: list):
     return torch.from_numpy(np.concatenate(local)), torch.from_numpy(np.concatenate(dist).astype(np.float32))
 
 
+def training_exposure_gain(rays_dir, cams: list, names: list, has_masks: bool, cfg) -> float:
+    """nerf.exposure_normalise's gain, from the training views' object pixels (real pixels, and inside
+    the masks where there are masks)."""
+    from .train import exposure_gain
+
+    if not cfg.exposure_normalise or not names:
+        return 1.0
+    rgb = np.load(rays_dir / "rgb.npy", mmap_mode="r")
+    mask = np.load(rays_dir / "mask.npy", mmap_mode="r")
+    valid = np.load(rays_dir / "valid.npy", mmap_mode="r") if (rays_dir / "valid.npy").exists() else None
+    by_name = {c["name"]: c for c in cams}
+    cols, weights = [], []
+    for n in names:
+        c = by_name[n]
+        sl = slice(c["offset"], c["offset"] + c["width"] * c["height"])
+        w = np.asarray(mask[sl]) > 127 if has_masks else np.ones(sl.stop - sl.start, bool)
+        if valid is not None:
+            w &= np.asarray(valid[sl]) > 0
+        cols.append(np.asarray(rgb[sl])[::4])  # every 4th pixel: a percentile needs no more
+        weights.append(w[::4])
+    return exposure_gain(np.concatenate(cols), np.concatenate(weights), cfg.exposure_target, cfg.exposure_max_gain)
+
+
 def run(ctx: StageContext) -> dict:
     import torch
 
@@ -106,8 +129,11 @@ def run(ctx: StageContext) -> dict:
     device = torch.device(ctx.device)
     torch.manual_seed(cfg.seed)
     t_load = time.perf_counter()
-    train = load_views(rays_dir, cams, train_names, device, has_masks)
-    held = load_views(rays_dir, cams, held_names, device, has_masks)
+    gain = training_exposure_gain(rays_dir, cams, train_names, has_masks, cfg)
+    if gain != 1.0:
+        ctx.log(f"[nerf] the photos are dark: trained at {gain:.2f}x their exposure (nerf.exposure_normalise)")
+    train = load_views(rays_dir, cams, train_names, device, has_masks, gain=gain)
+    held = load_views(rays_dir, cams, held_names, device, has_masks, gain=gain)
     eval_names = held_names
     if cfg.eval_max_views and len(held_names) > cfg.eval_max_views:
         pick = np.linspace(0, len(held_names) - 1, cfg.eval_max_views).round().astype(int)
@@ -138,17 +164,20 @@ def run(ctx: StageContext) -> dict:
     model = trainer.model.eval()
     bg = trainer.background().detach()
     t_eval = time.perf_counter()
-    held_eval = held if eval_names == held_names else load_views(rays_dir, cams, eval_names, device, has_masks)
-    rows = evaluate_views(model, held_eval, bg, ctx.out_dir / "holdout", cfg.render_chunk) if held_names else []
+    # scored against the photos as they are: the field's render is taken back to their exposure
+    held_eval = held if eval_names == held_names and gain == 1.0 else load_views(rays_dir, cams, eval_names, device,
+                                                                                 has_masks)
+    rows = evaluate_views(model, held_eval, bg, ctx.out_dir / "holdout", cfg.render_chunk, gain=gain,
+                          has_masks=has_masks) if held_names else []
     eval_seconds = time.perf_counter() - t_eval
     # a few training views too, to show over-fitting next to the held-out figure
     n_probe = max(0, cfg.train_probe_views)
     probe = train_names[:: max(1, len(train_names) // max(n_probe, 1))][:n_probe]
     train_rows = evaluate_views(model, load_views(rays_dir, cams, probe, device, has_masks), bg,
-                                chunk=cfg.render_chunk) if probe else []
+                                chunk=cfg.render_chunk, gain=gain, has_masks=has_masks) if probe else []
 
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, ctx.out_dir / "model.pt")
-    spec = dict(model.spec(), background=bg.cpu().tolist(), has_masks=has_masks)
+    spec = dict(model.spec(), background=bg.cpu().tolist(), has_masks=has_masks, exposure_gain=gain)
     (ctx.out_dir / "model.json").write_text(json.dumps(spec, indent=1))
     (ctx.out_dir / "curve.json").write_text(json.dumps(trainer.curve, indent=1))
     (ctx.out_dir / "split.json").write_text(json.dumps({"train": train_names, "holdout": held_names}, indent=1))
@@ -157,6 +186,7 @@ def run(ctx: StageContext) -> dict:
     params = model.params()
     figures = {
         "model": cfg.model, "steps": trainer.step, "train_seconds": round(trainer.seconds, 2),
+        "exposure_gain": round(gain, 4),
         "stopped_by": trainer.stopped_by, "stop_reason": trainer.stop_reason,
         "converged": trainer.stopped_by == "converged", "max_steps": cfg.max_steps, "params": int(params),
         "param_mb": round(params * 4 / 2**20, 2),

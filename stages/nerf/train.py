@@ -62,7 +62,18 @@ class Views:
         return idx if self.valid_idx is None else self.valid_idx[idx]
 
 
-def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool, background: float = 1.0) -> Views:
+def exposure_gain(rgb: np.ndarray, weight: np.ndarray, target: float, max_gain: float) -> float:
+    """The gain that takes the 99th percentile of the brightest channel of the weighted pixels (rgb
+    (N,3) uint8, weight (N,) > 0 where a pixel counts) to ``target`` (0-1), within [1, max_gain]."""
+    sel = np.asarray(weight) > 0
+    if not sel.any():
+        return 1.0
+    level = float(np.percentile(np.asarray(rgb)[sel].max(1), 99)) / 255.0
+    return float(np.clip(target / max(level, 1e-6), 1.0, max_gain))
+
+
+def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool, background: float = 1.0,
+               gain: float = 1.0) -> Views:
     o = np.load(rays_dir / "rays_o.npy", mmap_mode="r")
     d = np.load(rays_dir / "rays_d.npy", mmap_mode="r")
     c = np.load(rays_dir / "rgb.npy", mmap_mode="r")
@@ -85,6 +96,8 @@ def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool,
     cat = {k: torch.from_numpy(np.concatenate(v) if v else np.zeros((0,))) for k, v in parts.items()}
     mask = cat["m"].float().div(255.0) if has_masks else torch.ones(len(cat["m"]))
     rgb = cat["c"].float().div(255.0).reshape(-1, 3)
+    if gain != 1.0:
+        rgb = rgb.mul(gain).clamp_(max=1.0)
     rgb = rgb * mask[:, None] + background * (1 - mask[:, None])
     valid = cat["v"] > 0
     everywhere = bool(valid.all())
@@ -716,15 +729,30 @@ class Trainer:
         return {"samples_per_ray": float(np.mean(samples[-200:])) if samples else 0.0}
 
 
-def evaluate_views(model, views: Views, background, out_dir: Path | None = None, chunk: int = 8192):
-    """Full-image PSNR and SSIM on ``views``; writes rendered | real side by side when out_dir is set."""
+def to_photo_exposure(rgb, opacity, background, gain: float, has_masks: bool):
+    """A render of a field trained at ``gain`` x the photos' exposure, taken back to the photos': with
+    masks only the field's own light is scaled (the white behind the object was never brightened),
+    without them the whole picture."""
+    if gain == 1.0:
+        return rgb
+    if not has_masks:
+        return rgb / gain
+    behind = (1 - opacity)[..., None] * torch.as_tensor(background, dtype=rgb.dtype).reshape(-1)[:3]
+    return (rgb - behind) / gain + behind
+
+
+def evaluate_views(model, views: Views, background, out_dir: Path | None = None, chunk: int = 8192,
+                   gain: float = 1.0, has_masks: bool = True):
+    """Full-image PSNR and SSIM on ``views`` (photos at their own exposure: a field trained at ``gain``
+    is rendered back to it); writes rendered | real side by side when out_dir is set."""
     import cv2
 
     rendered = render_views(model, views, background, chunk=chunk)
     rows, start = [], 0
     for name, (H, W), r in zip(views.names, views.sizes, rendered):
         real = views.rgb[start:start + H * W].cpu().reshape(H, W, 3)
-        pred = r["rgb"].clamp(0, 1)
+        pred = to_photo_exposure(r["rgb"], r["opacity"], background.detach().cpu() if torch.is_tensor(background)
+                                 else background, gain, has_masks).clamp(0, 1)
         row = {"name": name}
         if views.valid is not None:
             # padding pixels have no real colour: out of PSNR, and shown as the real image to SSIM
