@@ -68,16 +68,13 @@ def render_mesh_views(vertices: np.ndarray, triangles: np.ndarray, size: int = 3
     return out
 
 
-def _mesh_beside_photos(ws: Path, vertices, triangles, views: int = 3) -> str:
+def _mesh_beside_photos(ws: Path, vertices, triangles, colours, views: int = 3) -> str:
     """Figures of the mesh rendered from a few evenly spread cameras, each beside its photo."""
     import cv2
-    import open3d as o3d
 
     cams = [c for c in mesh_cameras(ws) if c["photo"] is not None]
     if not cams:
         return ""
-    m = o3d.io.read_triangle_mesh(str(ws / "mesh" / "mesh.ply"))
-    colours = np.asarray(m.vertex_colors) if m.has_vertex_colors() and len(m.vertices) == len(vertices) else None
     figs = []
     for i in sorted(set(np.linspace(0, len(cams) - 1, min(views, len(cams))).round().astype(int))):
         c = cams[i]
@@ -317,14 +314,15 @@ def write_report_html(workspace: Path) -> Path:
     # mesh
     mesh = report.get("mesh")
     if mesh and (ws / "mesh" / "mesh.ply").is_file():
-        from .evaluate import load_geometry
+        import open3d as o3d
 
-        v, f = load_geometry(ws / "mesh" / "mesh.ply")
-        if f is not None:
+        m = o3d.io.read_triangle_mesh(str(ws / "mesh" / "mesh.ply"))
+        if len(m.triangles):
+            v, f = np.asarray(m.vertices, np.float64), np.asarray(m.triangles, np.int64)
             imgs = "".join(f'<img src="{_png_uri(b)}" alt="mesh view {i}">'
                            for i, b in enumerate(render_mesh_views(v, f)))
             parts.append(f"<h2>Mesh</h2><div class=grid>{imgs}</div>")
-            seen = _mesh_beside_photos(ws, v, f)
+            seen = _mesh_beside_photos(ws, v, f, np.asarray(m.vertex_colors) if m.has_vertex_colors() else None)
             if seen:
                 parts.append("<h3>The mesh from the photos' cameras: mesh | photo</h3><div class=grid>" + seen + "</div>")
             parts.append(viewer_html(ws))

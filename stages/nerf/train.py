@@ -737,7 +737,7 @@ def to_photo_exposure(rgb, opacity, background, gain: float, has_masks: bool):
         return rgb
     if not has_masks:
         return rgb / gain
-    behind = (1 - opacity)[..., None] * torch.as_tensor(background, dtype=rgb.dtype).reshape(-1)[:3]
+    behind = (1 - opacity)[..., None] * torch.as_tensor(background, dtype=rgb.dtype, device=rgb.device)
     return (rgb - behind) / gain + behind
 
 
@@ -751,8 +751,7 @@ def evaluate_views(model, views: Views, background, out_dir: Path | None = None,
     rows, start = [], 0
     for name, (H, W), r in zip(views.names, views.sizes, rendered):
         real = views.rgb[start:start + H * W].cpu().reshape(H, W, 3)
-        pred = to_photo_exposure(r["rgb"], r["opacity"], background.detach().cpu() if torch.is_tensor(background)
-                                 else background, gain, has_masks).clamp(0, 1)
+        pred = to_photo_exposure(r["rgb"], r["opacity"], background, gain, has_masks).clamp(0, 1)
         row = {"name": name}
         if views.valid is not None:
             # padding pixels have no real colour: out of PSNR, and shown as the real image to SSIM
