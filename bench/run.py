@@ -153,7 +153,7 @@ LISTS = {
         J("synthetic", "vanilla", 60), J("synthetic", "sgbm", 0), J("synthetic", "nerfacto", 60),
         J("fountain", "ours", 30), J("fountain", "sgbm", 0), J("fountain", "ours", 120), J("fountain", "fixed", 30),
         J("fountain", "outside", 120),
-        J("fountain-full", "ours", 0),
+        J("fountain-full", "ours", 0), J("fountain-full", "outside", 120),
         J("robovision", "ours", 30), J("robovision", "sgbm", 0), J("robovision", "ours", 120),
         J("robovision", "fixed", 30),
         J("fountain", "vanilla", 60), J("robovision", "vanilla", 60),
