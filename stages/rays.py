@@ -3,7 +3,8 @@
 Artifacts in OUT/rays/:
   images/<name>.png   undistorted (and optionally downscaled) RGB views
   masks/<name>.png    the same for masks, when the photos had any
-  rays_o.npy, rays_d.npy  (N,3) float32 origins and unit directions in the normalised frame
+  rays_o.npy, rays_d.npy  (N,3) float32 origins and unit directions in the normalised frame (the depth
+                      stage reads them; training makes the same rays from cameras.json per batch)
   rgb.npy (N,3) uint8, mask.npy (N,) uint8 (255 = object, or everywhere when there are no masks)
   valid.npy (N,) uint8  255 on real pixels, 0 on padding (undistortion had no source pixel, or the
                       photo's alpha marked it): later stages neither learn from, score nor fuse it

@@ -113,6 +113,44 @@ def views(turntable_posed_run):
             [by[n] for n in train_n], np.asarray(scene["aabb_norm"]))
 
 
+def test_views_make_the_rays_stage_rays_and_colours_from_cameras_and_pixels(turntable_posed_run):
+    """load_views keeps 8-bit pixels and cameras, not 49 bytes a ray: every column it makes on demand
+    equals what the rays stage wrote (rays through the pixel centres) and what the old float bundle held."""
+    from stages.nerf.train import load_views
+
+    ws, _ = turntable_posed_run
+    rays = ws / "rays"
+    cams = json.loads((rays / "cameras.json").read_text())
+    names = [cams[3]["name"], cams[0]["name"], cams[5]["name"]]  # out of order: offsets must follow
+    by = {c["name"]: c for c in cams}
+    o_all, d_all = np.load(rays / "rays_o.npy", mmap_mode="r"), np.load(rays / "rays_d.npy", mmap_mode="r")
+    c_all, m_all = np.load(rays / "rgb.npy", mmap_mode="r"), np.load(rays / "mask.npy", mmap_mode="r")
+    sl = [slice(by[n]["offset"], by[n]["offset"] + by[n]["width"] * by[n]["height"]) for n in names]
+    o_ref = torch.from_numpy(np.concatenate([o_all[s] for s in sl]))
+    d_ref = torch.from_numpy(np.concatenate([d_all[s] for s in sl]))
+    nf_ref = torch.cat([torch.tensor(by[n]["near_far"]).expand(s.stop - s.start, 2) for n, s in zip(names, sl)])
+    mask = torch.from_numpy(np.concatenate([m_all[s] for s in sl])).float() / 255
+    rgb = torch.from_numpy(np.concatenate([c_all[s] for s in sl])).float() / 255
+    gain, bg = 1.7, 0.25
+    rgb_ref = (rgb * gain).clamp(max=1) * mask[:, None] + bg * (1 - mask[:, None])
+    views = load_views(rays, cams, names, "cpu", True, background=bg, gain=gain)
+    assert len(views) == len(o_ref) and views.sizes == [(by[n]["height"], by[n]["width"]) for n in names]
+    idx = torch.randint(0, len(o_ref), (5000,), generator=torch.Generator().manual_seed(0))
+    idx = torch.cat([idx, torch.tensor([0, sl[0].stop - sl[0].start - 1, sl[0].stop - sl[0].start, len(o_ref) - 1])])
+    torch.testing.assert_close(views.origins[idx], o_ref[idx], atol=1e-6, rtol=0)
+    torch.testing.assert_close(views.directions[idx], d_ref[idx], atol=1e-6, rtol=0)
+    assert torch.equal(views.near_far[idx, 1], nf_ref[idx, 1].float())
+    torch.testing.assert_close(views.rgb[idx], rgb_ref[idx], atol=1e-6, rtol=0)
+    torch.testing.assert_close(views.mask[idx], mask[idx], atol=0, rtol=0)
+    whole = slice(sl[0].stop - sl[0].start, sl[0].stop - sl[0].start + 700)  # a slice across a row end
+    torch.testing.assert_close(views.directions[whole], d_ref[whole], atol=1e-6, rtol=0)
+    torch.testing.assert_close(views.rgb.clone(), rgb_ref, atol=1e-6, rtol=0)
+    # without masks every pixel is object: the photo itself, at the gain
+    plain = load_views(rays, cams, names, "cpu", False, gain=gain)
+    torch.testing.assert_close(plain.rgb[idx], (rgb[idx] * gain).clamp(max=1), atol=1e-6, rtol=0)
+    assert torch.equal(plain.mask[idx], torch.ones(len(idx)))
+
+
 def _trainer(views, cfg, log=None, checkpoint=None):
     from stages.nerf.train import Trainer
 

@@ -33,7 +33,8 @@ class TrainingError(RuntimeError):
 
 @dataclass
 class Views:
-    """Rays of a set of views, in memory on the training device."""
+    """Rays of a set of views on the training device: per-ray columns that are tensors, or (from
+    ``load_views``) made on demand from the cameras and the photos' 8-bit pixels."""
 
     names: list
     origins: torch.Tensor
@@ -50,7 +51,8 @@ class Views:
     """(N,) bool, False on padding pixels (no real photo behind them); None when every pixel is real."""
 
     def __post_init__(self):
-        self.valid_idx = None if self.valid is None else torch.nonzero(self.valid).squeeze(1)
+        # int32: 4 bytes a real pixel where int64 would double a bundle's resident size
+        self.valid_idx = None if self.valid is None else torch.nonzero(self.valid).squeeze(1).to(torch.int32)
 
     def __len__(self):
         return self.origins.shape[0]
@@ -59,7 +61,7 @@ class Views:
         """``count`` random ray indices, drawn from the valid rays only."""
         n = len(self) if self.valid_idx is None else len(self.valid_idx)
         idx = torch.randint(0, n, (count,), generator=generator).to(self.origins.device)
-        return idx if self.valid_idx is None else self.valid_idx[idx]
+        return idx if self.valid_idx is None else self.valid_idx[idx].long()
 
 
 def exposure_gain(rgb: np.ndarray, weight: np.ndarray, target: float, max_gain: float) -> float:
@@ -72,37 +74,113 @@ def exposure_gain(rgb: np.ndarray, weight: np.ndarray, target: float, max_gain: 
     return float(np.clip(target / max(level, 1e-6), 1.0, max_gain))
 
 
+class _Column:
+    """A per-ray column of a Views, made on demand for the rays asked for (``column[idx]``,
+    ``column[a:b]``, ``column[idx, j]``) instead of held for every pixel: a bundle of many large photos
+    stays at the photos' own bytes in memory. ``clone()`` makes the whole column."""
+
+    def __init__(self, count: int, width: int | None, dtype, device):
+        self.shape = (count,) if width is None else (count, width)
+        self.dtype, self.device = dtype, torch.device(device)
+
+    def __len__(self):
+        return self.shape[0]
+
+    def _rows(self, idx) -> torch.Tensor:
+        raise NotImplementedError
+
+    def __getitem__(self, key):
+        col = None
+        if isinstance(key, tuple):
+            key, col = key
+        if isinstance(key, slice):
+            key = torch.arange(*key.indices(self.shape[0]), device=self.device)
+        idx = torch.as_tensor(key, device=self.device).long()
+        out = self._rows(idx.reshape(-1)).reshape(*idx.shape, *self.shape[1:])
+        return out if col is None else out[..., col]
+
+    def clone(self) -> torch.Tensor:
+        return self[:]
+
+
+class CameraRays(_Column):
+    """Origins, unit directions or near/far of every pixel's ray, from its view's camera (the rays stage's
+    pixel-centre rays, ``pipeline.geometry.pixels_to_rays``, computed in float64 as it does)."""
+
+    def __init__(self, cams: list, what: str, device):
+        sizes = [c["width"] * c["height"] for c in cams]
+        super().__init__(sum(sizes), 2 if what == "near_far" else 3, torch.float32, device)
+        self.what = what
+        self.starts = torch.tensor(np.cumsum([0] + sizes[:-1]), dtype=torch.int64, device=self.device)
+        self.width = torch.tensor([c["width"] for c in cams], dtype=torch.int64, device=self.device)
+        self.K = torch.tensor(np.array([c["K"] for c in cams], np.float64), device=self.device)
+        self.c2w = torch.tensor(np.array([c["c2w"] for c in cams], np.float64), device=self.device)
+        self.near_far = torch.tensor(np.array([c["near_far"] for c in cams], np.float32), device=self.device)
+
+    def _rows(self, idx):
+        view = torch.searchsorted(self.starts, idx, right=True) - 1
+        if self.what == "near_far":
+            return self.near_far[view]
+        c2w = self.c2w[view]
+        if self.what == "origins":
+            return c2w[:, :3, 3].float()
+        pix = idx - self.starts[view]
+        width = self.width[view]
+        u = (pix % width).double() + 0.5
+        v = torch.div(pix, width, rounding_mode="floor").double() + 0.5
+        K = self.K[view]
+        x = (u - K[:, 0, 2] - K[:, 0, 1] * (v - K[:, 1, 2]) / K[:, 1, 1]) / K[:, 0, 0]
+        y = (v - K[:, 1, 2]) / K[:, 1, 1]
+        d = torch.stack([x, y, torch.ones_like(x)], 1)
+        d = torch.einsum("nij,nj->ni", c2w[:, :3, :3], d)
+        return (d / torch.linalg.norm(d, dim=1, keepdim=True)).float()
+
+
+class PixelColours(_Column):
+    """Target colours (``what`` 'rgb': photo x gain, over the background where there is a mask) or mask
+    values (``what`` 'mask') from the photos' own 8-bit pixels."""
+
+    def __init__(self, rgb_u8: torch.Tensor, mask_u8: torch.Tensor, has_masks: bool, background: float,
+                 gain: float, what: str):
+        super().__init__(len(rgb_u8), 3 if what == "rgb" else None, torch.float32, rgb_u8.device)
+        self.rgb_u8, self.mask_u8, self.has_masks = rgb_u8, mask_u8, has_masks
+        self.background, self.gain, self.what = background, gain, what
+
+    def _rows(self, idx):
+        mask = self.mask_u8[idx].float().div(255.0) if self.has_masks else torch.ones(len(idx), device=self.device)
+        if self.what == "mask":
+            return mask
+        rgb = self.rgb_u8[idx].float().div(255.0)
+        if self.gain != 1.0:
+            rgb = rgb.mul(self.gain).clamp_(max=1.0)
+        return rgb * mask[:, None] + self.background * (1 - mask[:, None])
+
+
 def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool, background: float = 1.0,
                gain: float = 1.0) -> Views:
-    o = np.load(rays_dir / "rays_o.npy", mmap_mode="r")
-    d = np.load(rays_dir / "rays_d.npy", mmap_mode="r")
+    """The views ``names`` of the rays stage's bundle: their photos' 8-bit colours, masks and valid flags
+    (5 bytes a pixel), with each ray's origin, direction and near/far made from its camera when a batch
+    asks for it (the bundle's float rays are 32 bytes a pixel and are not read)."""
     c = np.load(rays_dir / "rgb.npy", mmap_mode="r")
     m = np.load(rays_dir / "mask.npy", mmap_mode="r")
     # bundles from before the valid-pixel flag have none: every pixel counts as real
     v = np.load(rays_dir / "valid.npy", mmap_mode="r") if (rays_dir / "valid.npy").exists() else None
     by_name = {cam["name"]: cam for cam in cams}
-    parts = {k: [] for k in ("o", "d", "c", "m", "nf", "v")}
-    sizes = []
-    for n in names:
-        cam = by_name[n]
+    chosen = [by_name[n] for n in names]
+    parts = {k: [] for k in ("c", "m", "v")}
+    for cam in chosen:
         sl = slice(cam["offset"], cam["offset"] + cam["width"] * cam["height"])
-        parts["o"].append(np.asarray(o[sl]))
-        parts["d"].append(np.asarray(d[sl]))
         parts["c"].append(np.asarray(c[sl]))
         parts["m"].append(np.asarray(m[sl]))
         parts["v"].append(np.asarray(v[sl]) if v is not None else np.full(sl.stop - sl.start, 255, np.uint8))
-        parts["nf"].append(np.broadcast_to(np.asarray(cam["near_far"], np.float32), (sl.stop - sl.start, 2)))
-        sizes.append((cam["height"], cam["width"]))
-    cat = {k: torch.from_numpy(np.concatenate(v) if v else np.zeros((0,))) for k, v in parts.items()}
-    mask = cat["m"].float().div(255.0) if has_masks else torch.ones(len(cat["m"]))
-    rgb = cat["c"].float().div(255.0).reshape(-1, 3)
-    if gain != 1.0:
-        rgb = rgb.mul(gain).clamp_(max=1.0)
-    rgb = rgb * mask[:, None] + background * (1 - mask[:, None])
+    cat = {k: torch.from_numpy(np.concatenate(x) if x else np.zeros((0,), np.uint8)) for k, x in parts.items()}
+    rgb_u8, mask_u8 = cat["c"].reshape(-1, 3).to(device), cat["m"].to(device)
     valid = cat["v"] > 0
     everywhere = bool(valid.all())
-    return Views(list(names), cat["o"].reshape(-1, 3).float().to(device), cat["d"].reshape(-1, 3).float().to(device),
-                 rgb.to(device), mask.to(device), cat["nf"].reshape(-1, 2).float().to(device), sizes,
+    return Views(list(names), CameraRays(chosen, "origins", device), CameraRays(chosen, "directions", device),
+                 PixelColours(rgb_u8, mask_u8, has_masks, background, gain, "rgb"),
+                 PixelColours(rgb_u8, mask_u8, has_masks, background, gain, "mask"),
+                 CameraRays(chosen, "near_far", device), [(cam["height"], cam["width"]) for cam in chosen],
                  None if everywhere else valid.to(device))
 
 
@@ -411,7 +489,7 @@ class Trainer:
         n_pool = len(held) if pool is None else len(pool)
         n_val = min(cfg.eval_rays, n_pool)
         pick = torch.randperm(n_pool, generator=val)[:n_val]
-        self.val_idx = (pick if pool is None else pool[pick]).to(device) if n_val else None
+        self.val_idx = (pick if pool is None else pool[pick].long()).to(device) if n_val else None
 
     def decide(self, text: str) -> None:
         self.decisions.append(text)
