@@ -113,7 +113,8 @@ def _ratios(rows) -> list[str]:
             parts.append(f"parameters ×{o['nerf_param_mb'] / r['nerf_param_mb']:.2f}")
         if r.get("peak_rss_mb") and o.get("peak_rss_mb"):
             parts.append(f"peak memory ×{o['peak_rss_mb'] / r['peak_rss_mb']:.2f}")
-        lines.append(f"- ours {o['budget_s']} s vs {_label(r)} {r['budget_s']} s: " + ", ".join(parts))
+        if parts:  # a field-less `ours` and a PSNR-only peer share no figure
+            lines.append(f"- ours {o['budget_s']} s vs {_label(r)} {r['budget_s']} s: " + ", ".join(parts))
     return lines
 
 

@@ -77,7 +77,8 @@ SCENES = {
     "fountain": Scene("fountain", "strecha", "strecha_fountain-P11_x4", ["rays.downscale=2"],
                       "EPFL fountain-P11, 11 photos 768x512 (used at 384x256), ground-truth cameras"),
     "fountain-full": Scene("fountain-full", "strecha", "strecha_fountain-P11_full", [],
-                           "EPFL fountain-P11 at full size: 11 photos 3072x2048 (6.3 MP), ground-truth cameras"),
+                           "EPFL fountain-P11 at full size: 11 photos 3072x2048 (6.3 MP; the balanced preset works them at 1600x1067, its "
+                           "sfm.max_image_side), ground-truth cameras"),
     "temple": Scene("temple", "middlebury", "middlebury_templeRing_subset", [],
                     "Middlebury templeRing subset, 19 photos 640x480, ground-truth cameras"),
     "robovision": Scene("robovision", "robovision", "robovision_mvs_2016_10_25__12_12_50",
@@ -151,7 +152,7 @@ LISTS = {
         J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
         J("synthetic", "fixed", 15), J("synthetic", "fixed", 60),
         J("synthetic", "vanilla", 60), J("synthetic", "sgbm", 0), J("synthetic", "nerfacto", 60),
-        J("fountain", "ours", 30), J("fountain", "sgbm", 0), J("fountain", "ours", 120), J("fountain", "fixed", 30),
+        J("fountain", "ours", 0), J("fountain", "sgbm", 0), J("fountain", "fixed", 30),
         J("fountain", "outside", 120),
         J("fountain-full", "ours", 0), J("fountain-full", "outside", 120),
         J("robovision", "ours", 30), J("robovision", "sgbm", 0), J("robovision", "ours", 120),
