@@ -145,6 +145,8 @@ def test_views_make_the_rays_stage_rays_and_colours_from_cameras_and_pixels(turn
     whole = slice(sl[0].stop - sl[0].start, sl[0].stop - sl[0].start + 700)  # a slice across a row end
     torch.testing.assert_close(views.directions[whole], d_ref[whole], atol=1e-6, rtol=0)
     torch.testing.assert_close(views.rgb.clone(), rgb_ref, atol=1e-6, rtol=0)
+    pick = mask > 0.5  # a boolean mask selects as it does on a tensor
+    torch.testing.assert_close(views.origins[pick], o_ref[pick], atol=1e-6, rtol=0)
     # without masks every pixel is object: the photo itself, at the gain
     plain = load_views(rays, cams, names, "cpu", False, gain=gain)
     torch.testing.assert_close(plain.rgb[idx], (rgb[idx] * gain).clamp(max=1), atol=1e-6, rtol=0)

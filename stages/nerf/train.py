@@ -95,7 +95,8 @@ class _Column:
             key, col = key
         if isinstance(key, slice):
             key = torch.arange(*key.indices(self.shape[0]), device=self.device)
-        idx = torch.as_tensor(key, device=self.device).long()
+        idx = torch.as_tensor(key, device=self.device)
+        idx = torch.nonzero(idx).squeeze(1) if idx.dtype == torch.bool else idx.long()
         out = self._rows(idx.reshape(-1)).reshape(*idx.shape, *self.shape[1:])
         return out if col is None else out[..., col]
 
