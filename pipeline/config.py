@@ -272,6 +272,9 @@ class NerfConfig:
     """Seconds between checkpoints (an interrupted run resumes from the last)."""
     train_probe_views: int = 3
     """Training views also rendered at the end, to show over-fitting beside the held-out figure."""
+    train_probe_max_pixels: int = 262144
+    """... each on at most this many pixels (every s-th row and column of a larger view; 0: all): the
+    figure shows a trend, and three 1600x1067 views rendered whole took longer than the training."""
     eval_max_views: int = 0
     """Full-image evaluation on at most this many held-out views, evenly spread (0: all of them);
     the vanilla model renders a 200x200 view in about two minutes on 2 CPU cores."""

@@ -90,6 +90,31 @@ def test_rendered_depth_matches_the_true_depth(nerf_run, turntable):
         assert np.mean(opacity[~np.isfinite(truth)] < 0.5) > 0.95
 
 
+def test_training_probe_on_every_sth_pixel_is_the_full_render_subsampled(nerf_run):
+    """nerf.train_probe_max_pixels: a large view is scored on every s-th row and column; those pixels are
+    exactly the full render's, and their PSNR estimates the whole view's."""
+    from stages.nerf import load_model
+    from stages.nerf.train import evaluate_views, load_views, probe_stride, render_views
+
+    ws, _, _ = nerf_run
+    model, spec = load_model(ws / "nerf")
+    cams = json.loads((ws / "rays" / "cameras.json").read_text())
+    views = load_views(ws / "rays", cams, [cams[1]["name"]], "cpu", True)
+    bg = torch.tensor(spec["background"])
+    H, W = views.sizes[0]
+    full = render_views(model, views, bg)[0]
+    part = render_views(model, views, bg, stride=3)[0]
+    assert part["rgb"].shape == (len(range(0, H, 3)), len(range(0, W, 3)), 3)
+    torch.testing.assert_close(part["rgb"], full["rgb"][::3, ::3], atol=1e-6, rtol=0)
+    thirds = len(range(0, H, 3)) * len(range(0, W, 3))  # what stride 3 renders
+    assert probe_stride(H, W, 0) == 1 and probe_stride(H, W, H * W) == 1
+    assert probe_stride(H, W, thirds) == 3 and probe_stride(H, W, thirds - 1) == 4
+    whole = evaluate_views(model, views, bg)[0]
+    sub = evaluate_views(model, views, bg, max_pixels=thirds)[0]
+    assert "stride" not in whole and sub["stride"] == 3
+    assert abs(sub["psnr_db"] - whole["psnr_db"]) < 0.5, (sub, whole)
+
+
 # ------------------------------------------------------------------ trainer-level behaviour
 
 

@@ -174,7 +174,8 @@ def run(ctx: StageContext) -> dict:
     n_probe = max(0, cfg.train_probe_views)
     probe = train_names[:: max(1, len(train_names) // max(n_probe, 1))][:n_probe]
     train_rows = evaluate_views(model, load_views(rays_dir, cams, probe, device, has_masks), bg,
-                                chunk=cfg.render_chunk, gain=gain, has_masks=has_masks) if probe else []
+                                chunk=cfg.render_chunk, gain=gain, has_masks=has_masks,
+                                max_pixels=cfg.train_probe_max_pixels) if probe else []
 
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, ctx.out_dir / "model.pt")
     spec = dict(model.spec(), background=bg.cpu().tolist(), has_masks=has_masks, exposure_gain=gain)

@@ -339,21 +339,48 @@ def render_rays(model, rays_o, rays_d, near, far, background, generator=None, ji
 PER_RAY = ("rgb", "opacity", "depth_expected", "depth_median")
 
 
+def probe_stride(height: int, width: int, max_pixels: int) -> int:
+    """Every how many rows and columns a view is sampled so that at most ``max_pixels`` are rendered
+    (1: all; 0 max_pixels: all)."""
+    if max_pixels <= 0 or height * width <= max_pixels:
+        return 1
+    stride = max(2, int(math.sqrt(height * width / max_pixels)))
+    while -(-height // stride) * -(-width // stride) > max_pixels:
+        stride += 1
+    return stride
+
+
+def view_pixels(start: int, height: int, width: int, stride: int) -> torch.Tensor:
+    """Ray indices of a view's pixels on every ``stride``-th row and column (row-major)."""
+    rows = torch.arange(0, height, stride)
+    cols = torch.arange(0, width, stride)
+    return (start + rows[:, None] * width + cols[None, :]).reshape(-1)
+
+
 @torch.no_grad()
-def render_views(model, views: Views, background, chunk: int = 8192, want_depth=False):
-    """Render every view of ``views`` in chunks; returns a list of dicts of (H,W,...) CPU tensors."""
+def _render_pixels(model, views: Views, idx: torch.Tensor, background, chunk: int, height: int, width: int,
+                   want_depth=False) -> dict:
+    """The rays ``idx`` of ``views`` rendered ``chunk`` at a time, as (height, width, ...) CPU tensors."""
+    parts = []
+    for s in range(0, len(idx), chunk):
+        i = idx[s:s + chunk]
+        r = render_rays(model, views.origins[i], views.directions[i], views.near_far[i, 0], views.near_far[i, 1],
+                        background, want_depth=want_depth)
+        parts.append({k: r[k].cpu() for k in PER_RAY if k in r})
+    return {k: torch.cat([p[k] for p in parts]).reshape(height, width, *parts[0][k].shape[1:]) for k in parts[0]}
+
+
+@torch.no_grad()
+def render_views(model, views: Views, background, chunk: int = 8192, want_depth=False, stride: int = 1):
+    """Render every view of ``views`` in chunks; returns a list of dicts of (H,W,...) CPU tensors
+    (with ``stride`` > 1: every stride-th row and column, (ceil(H/s), ceil(W/s), ...))."""
     was = model.training
     model.eval()
-    outs = []
-    start = 0
+    outs, start = [], 0
     for H, W in views.sizes:
-        parts = []
-        for s in range(start, start + H * W, chunk):
-            e = min(s + chunk, start + H * W)
-            r = render_rays(model, views.origins[s:e], views.directions[s:e], views.near_far[s:e, 0],
-                            views.near_far[s:e, 1], background, want_depth=want_depth)
-            parts.append({k: r[k].cpu() for k in PER_RAY if k in r})
-        outs.append({k: torch.cat([p[k] for p in parts]).reshape(H, W, *parts[0][k].shape[1:]) for k in parts[0]})
+        idx = view_pixels(start, H, W, stride)
+        outs.append(_render_pixels(model, views, idx, background, chunk, len(range(0, H, stride)),
+                                   len(range(0, W, stride)), want_depth))
         start += H * W
     model.train(was)
     return outs
@@ -821,20 +848,30 @@ def to_photo_exposure(rgb, opacity, background, gain: float, has_masks: bool):
 
 
 def evaluate_views(model, views: Views, background, out_dir: Path | None = None, chunk: int = 8192,
-                   gain: float = 1.0, has_masks: bool = True):
+                   gain: float = 1.0, has_masks: bool = True, max_pixels: int = 0):
     """Full-image PSNR and SSIM on ``views`` (photos at their own exposure: a field trained at ``gain``
-    is rendered back to it); writes rendered | real side by side when out_dir is set."""
+    is rendered back to it); writes rendered | real side by side when out_dir is set. With
+    ``max_pixels``, a larger view is scored on every s-th row and column (``stride`` s in its row): for
+    figures that only show a trend, such as the training views' PSNR beside the held-out one."""
     import cv2
 
-    rendered = render_views(model, views, background, chunk=chunk)
     rows, start = [], 0
-    for name, (H, W), r in zip(views.names, views.sizes, rendered):
-        real = views.rgb[start:start + H * W].cpu().reshape(H, W, 3)
+    for name, (H, W) in zip(views.names, views.sizes):
+        stride = probe_stride(H, W, max_pixels)
+        idx = view_pixels(start, H, W, stride)
+        h, w = len(range(0, H, stride)), len(range(0, W, stride))
+        was = model.training
+        model.eval()
+        r = _render_pixels(model, views, idx, background, chunk, h, w)
+        model.train(was)
+        real = views.rgb[idx].cpu().reshape(h, w, 3)
         pred = to_photo_exposure(r["rgb"], r["opacity"], background, gain, has_masks).clamp(0, 1)
         row = {"name": name}
+        if stride > 1:
+            row["stride"] = stride
         if views.valid is not None:
             # padding pixels have no real colour: out of PSNR, and shown as the real image to SSIM
-            ok = views.valid[start:start + H * W].cpu().reshape(H, W)
+            ok = views.valid[idx.to(views.valid.device)].cpu().reshape(h, w)
             row["valid_fraction"] = round(float(ok.float().mean()), 6)
             scored = torch.where(ok[..., None], pred, real)
             row["psnr_db"] = psnr(pred[ok], real[ok]) if bool(ok.any()) else math.nan
