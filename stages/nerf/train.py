@@ -7,6 +7,7 @@ says so (``stopped_by`` 'time budget', ``converged`` false) and is the one resul
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -118,6 +119,12 @@ class CameraRays(_Column):
         self.c2w = torch.tensor(np.array([c["c2w"] for c in cams], np.float64), device=self.device)
         self.near_far = torch.tensor(np.array([c["near_far"] for c in cams], np.float32), device=self.device)
 
+    def column(self, what: str) -> "CameraRays":
+        """The same cameras' ``what`` column (their tensors shared, not copied)."""
+        other = copy.copy(self)
+        other.what, other.shape = what, (self.shape[0], 2 if what == "near_far" else 3)
+        return other
+
     def _rows(self, idx):
         view = torch.searchsorted(self.starts, idx, right=True) - 1
         if self.what == "near_far":
@@ -178,10 +185,11 @@ def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool,
     rgb_u8, mask_u8 = cat["c"].reshape(-1, 3).to(device), cat["m"].to(device)
     valid = cat["v"] > 0
     everywhere = bool(valid.all())
-    return Views(list(names), CameraRays(chosen, "origins", device), CameraRays(chosen, "directions", device),
+    origins = CameraRays(chosen, "origins", device)
+    return Views(list(names), origins, origins.column("directions"),
                  PixelColours(rgb_u8, mask_u8, has_masks, background, gain, "rgb"),
                  PixelColours(rgb_u8, mask_u8, has_masks, background, gain, "mask"),
-                 CameraRays(chosen, "near_far", device), [(cam["height"], cam["width"]) for cam in chosen],
+                 origins.column("near_far"), [(cam["height"], cam["width"]) for cam in chosen],
                  None if everywhere else valid.to(device))
 
 
@@ -350,11 +358,12 @@ def probe_stride(height: int, width: int, max_pixels: int) -> int:
     return stride
 
 
-def view_pixels(start: int, height: int, width: int, stride: int) -> torch.Tensor:
-    """Ray indices of a view's pixels on every ``stride``-th row and column (row-major)."""
+def view_pixels(start: int, height: int, width: int, stride: int) -> tuple[torch.Tensor, int, int]:
+    """Ray indices of a view's pixels on every ``stride``-th row and column (row-major), and that
+    grid's height and width."""
     rows = torch.arange(0, height, stride)
     cols = torch.arange(0, width, stride)
-    return (start + rows[:, None] * width + cols[None, :]).reshape(-1)
+    return (start + rows[:, None] * width + cols[None, :]).reshape(-1), len(rows), len(cols)
 
 
 @torch.no_grad()
@@ -378,9 +387,8 @@ def render_views(model, views: Views, background, chunk: int = 8192, want_depth=
     model.eval()
     outs, start = [], 0
     for H, W in views.sizes:
-        idx = view_pixels(start, H, W, stride)
-        outs.append(_render_pixels(model, views, idx, background, chunk, len(range(0, H, stride)),
-                                   len(range(0, W, stride)), want_depth))
+        idx, h, w = view_pixels(start, H, W, stride)
+        outs.append(_render_pixels(model, views, idx, background, chunk, h, w, want_depth))
         start += H * W
     model.train(was)
     return outs
@@ -855,15 +863,13 @@ def evaluate_views(model, views: Views, background, out_dir: Path | None = None,
     figures that only show a trend, such as the training views' PSNR beside the held-out one."""
     import cv2
 
+    was = model.training
+    model.eval()
     rows, start = [], 0
     for name, (H, W) in zip(views.names, views.sizes):
         stride = probe_stride(H, W, max_pixels)
-        idx = view_pixels(start, H, W, stride)
-        h, w = len(range(0, H, stride)), len(range(0, W, stride))
-        was = model.training
-        model.eval()
+        idx, h, w = view_pixels(start, H, W, stride)
         r = _render_pixels(model, views, idx, background, chunk, h, w)
-        model.train(was)
         real = views.rgb[idx].cpu().reshape(h, w, 3)
         pred = to_photo_exposure(r["rgb"], r["opacity"], background, gain, has_masks).clamp(0, 1)
         row = {"name": name}
@@ -884,4 +890,5 @@ def evaluate_views(model, views: Views, background, out_dir: Path | None = None,
             out_dir.mkdir(parents=True, exist_ok=True)
             pair = torch.cat([pred, real], 1).numpy()
             cv2.imwrite(str(out_dir / (Path(name).stem + ".png")), (pair[..., ::-1] * 255 + 0.5).astype(np.uint8))
+    model.train(was)
     return rows
