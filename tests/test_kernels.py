@@ -197,21 +197,49 @@ def test_training_steps_through_the_gradient_buffers_match_the_reference(tv):
     _close(col, col_r, 1e-4)
 
 
+def _sparse_occupancy(cells, seed=2):
+    """Per 8^3 block of cells (the march's jump unit): empty, full, or a random third of its cells."""
+    g = torch.Generator().manual_seed(seed)
+    occ = torch.zeros(cells, dtype=torch.bool)
+    for bx in range(0, cells[0], 8):
+        for by in range(0, cells[1], 8):
+            for bz in range(0, cells[2], 8):
+                kind = int(torch.randint(0, 3, (1,), generator=g))
+                view = occ[bx:bx + 8, by:by + 8, bz:bz + 8]
+                view[...] = True if kind == 1 else (torch.rand(view.shape, generator=g) < 0.3 if kind == 2 else False)
+    return occ
+
+
+def _rays_everywhere(n, seed=3):
+    """Rays from inside and outside the box in every direction, a quarter of them along an axis or in
+    an axis plane (a direction component exactly zero)."""
+    g = torch.Generator().manual_seed(seed)
+    o = (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor([3.0, 2.4, 1.8])
+    d = torch.randn(n, 3, generator=g)
+    q = n // 4
+    d[:q // 2] = torch.eye(3).repeat(q, 1)[:q // 2] * torch.sign(torch.randn(q // 2, 1, generator=g))
+    d[q // 2:q, torch.randint(0, 3, (1,), generator=g)] = 0.0
+    d = d / d.norm(dim=-1, keepdim=True)
+    return o, d, torch.zeros(n), torch.full((n,), 10.0)
+
+
 def _render_case(case):
     offset = 1e4 if case == "far-from-origin" else 0.0
-    field = _field(offset=offset)
+    field = _field(res=(42, 35, 27) if case == "sparse" else (24, 20, 16), offset=offset)
     with torch.no_grad():
         if case == "huge":
             field.density.fill_(60.0)
         elif case == "zero":
             field.density.fill_(-60.0)
-    o, d, near, far = _rays(512, offset=offset)
+        elif case == "sparse":
+            field.occupancy.copy_(_sparse_occupancy(tuple(field.occupancy.shape)))
+    o, d, near, far = _rays_everywhere(2048) if case == "sparse" else _rays(512, offset=offset)
     if case == "miss":
         d = -d
     return field, (o, d, near, far, torch.tensor([0.2, 0.4, 0.6]))
 
 
-@pytest.mark.parametrize("case", ["random", "huge", "zero", "miss", "far-from-origin"])
+@pytest.mark.parametrize("case", ["random", "huge", "zero", "miss", "far-from-origin", "sparse"])
 def test_the_fused_march_and_composite_matches_the_reference(case):
     """The whole render in one kernel (render_ops.cpp) against render_grid's torch code: colour, opacity
     and both depths, and the gradients of a loss on colour and opacity into both grids."""
@@ -221,7 +249,7 @@ def test_the_fused_march_and_composite_matches_the_reference(case):
     assert fused_render_applies(field0, rays[0])
 
     def fused():
-        f = _field()  # the state below carries the box too
+        f = _field(res=field0.res)  # the state below carries the box and the occupancy too
         f.load_state_dict(field0.state_dict())
         out = render_grid_fused(f, *rays, terminate=False)
         ((out["rgb"] ** 2).sum() + out["opacity"].sum()).backward()
@@ -230,7 +258,7 @@ def test_the_fused_march_and_composite_matches_the_reference(case):
         return out, depth, [p.grad if p.grad is not None else torch.zeros_like(p) for p in (f.density, f.colour)]
 
     def reference():
-        f = _field()  # the state below carries the box too
+        f = _field(res=field0.res)  # the state below carries the box and the occupancy too
         f.load_state_dict(field0.state_dict())
         with kernels.pure_torch():
             out = render_grid(f, *rays, want_depth=True)

@@ -1,5 +1,6 @@
 // The grid field's whole render in one pass per ray, and its backward: march at a fixed step through
-// the box, skip unoccupied cells, read the density, composite front to back, read and shade the colour
+// the box, skip unoccupied cells (jumping whole 8^3 blocks of them, and reading no cell flag inside a
+// block that is all occupied), read the density, composite front to back, read and shade the colour
 // only where the weight is worth it, and stop once nothing behind can be seen. The torch path
 // (stages/nerf/field.py, render_grid) does the same in ~60 tensor ops that each materialise an
 // (R, K) or (M, ...) intermediate; it stays the reference (tests/test_kernels.py).
@@ -30,7 +31,8 @@ using grid_common::locate;
 
 namespace {
 
-constexpr float PF_DIST = 1.f;
+constexpr float PF_DIST = 3.f;
+constexpr int64_t BW_PF = 8;
 constexpr float SH_C0 = 0.28209479177387814f;
 constexpr float SH_C1 = 0.4886025119029199f;
 constexpr float SH_C2[5] = {1.0925484305920792f, -1.0925484305920792f, 0.31539156525252005f,
@@ -71,7 +73,12 @@ struct Setup {
   int64_t max_samples;
   int degree, K;
   const bool* occ;
+  const uint8_t* blocks;  // per BLOCK^3 cells: none (0), some (1) or all (2) of them occupied
+  int64_t nblocks[3];
 };
+
+// cells per block edge of the coarse occupancy the march jumps across
+constexpr int64_t BLOCK = 8;
 
 // entry and exit of one ray through the box, as render.ray_aabb then clipped to [near, far]
 inline bool ray_box(const Setup& s, const float* o, const float* d, float near, float far, float& t0, float& t1) {
@@ -98,15 +105,61 @@ inline bool ray_box(const Setup& s, const float* o, const float* d, float near, 
   return t1 > t0;
 }
 
-inline bool occupied(const Setup& s, const float* p) {
-  int64_t c[3];
+inline void cell_of(const Setup& s, const float* p, int64_t* c) {
   for (int a = 0; a < 3; ++a) {
     const float v = std::floor((p[a] - s.lo[a]) * s.to_cell[a]);
     int64_t i = std::isfinite(v) ? static_cast<int64_t>(v) : 0;
     i = std::max<int64_t>(i, 0);
     c[a] = std::min<int64_t>(i, s.cells[a] - 1);
   }
-  return s.occ[(c[0] * s.cells[1] + c[1]) * s.cells[2] + c[2]];
+}
+
+inline float sample_t(const Setup& s, float t0, float u, int64_t k) {
+  return t0 + (static_cast<float>(k) + u) * s.step;
+}
+
+inline int64_t block_index(const Setup& s, const int64_t* c) {
+  return ((c[0] / BLOCK) * s.nblocks[1] + c[1] / BLOCK) * s.nblocks[2] + c[2] / BLOCK;
+}
+
+// Whether sample k (at p) lies in an occupied cell. When its whole block is empty, k also moves on to
+// the last sample still inside that block, so that the march's ++k lands on the first one past it.
+// The jump is exact, not a bound: each axis's cell index is a monotone function of k (every float
+// operation on the way is), so when sample j is in the same block as k, all samples between are too;
+// j is checked with the same arithmetic before it is taken.
+inline bool occupied_or_jump(const Setup& s, const float* o, const float* d, float t0, float u, int64_t& k,
+                             const float* p) {
+  int64_t c[3];
+  cell_of(s, p, c);
+  const int64_t b = block_index(s, c);
+  const uint8_t state = s.blocks[b];
+  if (state == 2) return true;
+  if (state == 1) return s.occ[(c[0] * s.cells[1] + c[1]) * s.cells[2] + c[2]];
+  // where the ray leaves the block: beyond an outer block's far side every position clamps into it
+  double t_exit = std::numeric_limits<double>::infinity();
+  for (int a = 0; a < 3; ++a) {
+    const int64_t ba = c[a] / BLOCK;
+    double bound;
+    if (d[a] > 0.f && (ba + 1) * BLOCK < s.cells[a]) bound = static_cast<double>((ba + 1) * BLOCK);
+    else if (d[a] < 0.f && ba > 0) bound = static_cast<double>(ba * BLOCK);
+    else continue;
+    const double x = static_cast<double>(s.lo[a]) + bound / static_cast<double>(s.to_cell[a]);
+    t_exit = std::min(t_exit, (x - static_cast<double>(o[a])) / static_cast<double>(d[a]));
+  }
+  double kk = std::ceil((t_exit - static_cast<double>(t0)) / static_cast<double>(s.step) - u) - 1.0;
+  kk = std::min(kk, static_cast<double>(s.max_samples - 1));  // no further than the march may go
+  for (int tries = 0; tries < 2 && kk > static_cast<double>(k); ++tries, kk -= 1.0) {
+    const int64_t j = static_cast<int64_t>(kk);
+    const float tj = sample_t(s, t0, u, j);
+    const float pj[3] = {o[0] + tj * d[0], o[1] + tj * d[1], o[2] + tj * d[2]};
+    int64_t cj[3];
+    cell_of(s, pj, cj);
+    if (block_index(s, cj) == b) {
+      k = j;
+      return false;
+    }
+  }
+  return false;
 }
 
 inline void grid_coords(const Setup& s, const float* p, float* g) {
@@ -152,16 +205,48 @@ Setup make_setup(const torch::Tensor& density, const torch::Tensor& colour, cons
   return s;
 }
 
+// The coarse occupancy, per BLOCK^3 cells: 0 where none of them is occupied, 2 where all are (the march
+// then needs no cell lookup: the cells' flags are a grid several times larger than a core's cache), 1 else.
+void build_blocks(Setup& s, std::vector<uint8_t>& blocks) {
+  for (int a = 0; a < 3; ++a) s.nblocks[a] = (s.cells[a] + BLOCK - 1) / BLOCK;
+  const int64_t nb1 = s.nblocks[1], nb2 = s.nblocks[2];
+  blocks.assign(s.nblocks[0] * nb1 * nb2, 0);
+  uint8_t* bl = blocks.data();
+  const int64_t c0 = s.cells[0], c1 = s.cells[1], c2 = s.cells[2];
+  // one block slab per task: no two tasks write the same flag
+  at::parallel_for(0, s.nblocks[0], 1, [&](int64_t b, int64_t e) {
+    std::vector<int32_t> count(nb1 * nb2);
+    for (int64_t bx = b; bx < e; ++bx) {
+      std::fill(count.begin(), count.end(), 0);
+      const int64_t i1 = std::min((bx + 1) * BLOCK, c0);
+      for (int64_t i = bx * BLOCK; i < i1; ++i)
+        for (int64_t j = 0; j < c1; ++j) {
+          const bool* row = s.occ + (i * c1 + j) * c2;
+          int32_t* crow = count.data() + (j / BLOCK) * nb2;
+          for (int64_t l = 0; l < c2; ++l) crow[l / BLOCK] += row[l];
+        }
+      for (int64_t by = 0; by < nb1; ++by)
+        for (int64_t bz = 0; bz < nb2; ++bz) {
+          const int64_t cells = (i1 - bx * BLOCK) * (std::min((by + 1) * BLOCK, c1) - by * BLOCK) *
+                                (std::min((bz + 1) * BLOCK, c2) - bz * BLOCK);
+          const int32_t n = count[by * nb2 + bz];
+          bl[(bx * nb1 + by) * nb2 + bz] = n == 0 ? 0 : (n == cells ? 2 : 1);
+        }
+    }
+  });
+  s.blocks = bl;
+}
+
 // The samples one ray marches through in occupied cells (an upper bound on what it evaluates).
 int64_t count_samples(const Setup& s, const float* o, const float* d, float near, float far, float u) {
   float t0, t1;
   if (!ray_box(s, o, d, near, far, t0, t1)) return 0;
   int64_t n = 0;
   for (int64_t k = 0; k < s.max_samples; ++k) {
-    const float t = t0 + (static_cast<float>(k) + u) * s.step;
+    const float t = sample_t(s, t0, u, k);
     if (!(t < t1)) break;
     const float p[3] = {o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]};
-    n += occupied(s, p);
+    n += occupied_or_jump(s, o, d, t0, u, k, p);
   }
   return n;
 }
@@ -184,8 +269,10 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   rays_d = rays_d.contiguous();
   near = near.contiguous();
   far = far.contiguous();
-  const Setup s = make_setup(density, colour, occupancy, aabb, res, shift, voxel, step, degree, colour_thr,
-                             t_term, terminate, max_samples);
+  Setup s = make_setup(density, colour, occupancy, aabb, res, shift, voxel, step, degree, colour_thr, t_term,
+                       terminate, max_samples);
+  std::vector<uint8_t> blocks;
+  build_blocks(s, blocks);
   const int64_t R = rays_o.size(0);
   TORCH_CHECK(rays_o.dim() == 2 && rays_o.size(1) == 3 && rays_d.sizes() == rays_o.sizes() && near.numel() == R &&
                   far.numel() == R, "render_ops: rays_o, rays_d (R,3) and near, far (R,)");
@@ -261,10 +348,10 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
       bool crossed = false;
       int64_t slot = save ? fs[r] : 0, n = 0, nc = 0;
       for (int64_t k = 0; k < s.max_samples; ++k) {
-        const float t = t0 + (static_cast<float>(k) + u) * s.step;
+        const float t = sample_t(s, t0, u, k);
         if (!(t < t1)) break;
         const float p[3] = {o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]};
-        if (!occupied(s, p)) continue;
+        if (!occupied_or_jump(s, o, d, t0, u, k, p)) continue;
         // count_samples walked the same samples; this keeps a disagreement from writing past the ray's
         // slots (the neighbour's, or past the buffer for the last ray)
         if (save && slot >= fs[r + 1]) break;
@@ -446,6 +533,16 @@ std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opa
       bool bad_d = false, bad_c = false;
       const int64_t lo = N * part / parts, hi = N * (part + 1) / parts;
       for (int64_t i = 0; i < M; ++i) {
+        if (i + BW_PF < M) {
+          // the gradient rows are read-modify-written at random: ask for a later sample's rows now
+          const int64_t bp = pb[i + BW_PF];
+          if (bp >= 0 && bp + span >= lo && bp < hi) {
+            for (int c = 0; c < 8; c += 2) {
+              __builtin_prefetch(gd + bp + off[c], 1);
+              if (pl[i + BW_PF]) __builtin_prefetch(gcol + (bp + off[c]) * C3, 1);
+            }
+          }
+        }
         const int64_t b0 = pb[i];
         if (b0 < 0 || b0 + span < lo || b0 >= hi) continue;
         Cell cell;
