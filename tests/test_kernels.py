@@ -78,10 +78,10 @@ def test_trilinear_gradcheck_through_the_kernels():
             assert float(grid.grad[row, c]) == pytest.approx(float(numeric), abs=2e-3)
 
 
-def _field(res=(24, 20, 16), offset=0.0, scale=1.0, seed=0):
+def _field(res=(24, 20, 16), offset=0.0, scale=1.0, seed=0, step_voxels=0.5):
     g = torch.Generator().manual_seed(seed)
     aabb = torch.tensor([[-1.0, -0.8, -0.6], [1.0, 0.8, 0.6]]) * scale + offset
-    f = GridField(aabb, res, sh_degree=1)
+    f = GridField(aabb, res, sh_degree=1, step_voxels=step_voxels)
     with torch.no_grad():
         f.density.copy_(torch.randn(f.density.shape, generator=g) * 3)
         f.colour.copy_(torch.randn(f.colour.shape, generator=g))
@@ -159,6 +159,36 @@ def test_row_adam_matches_the_reference_and_refuses_a_non_finite_row():
     assert torch.equal(pa, four[0]) and torch.equal(pb, four[1])
 
 
+@pytest.mark.parametrize("channels", [1, 3])
+def test_row_adam_moves_the_marked_rows_only(channels):
+    """The compiled Adam on a grid where a step marks few rows (whole 64-row tiles unmarked, marked runs
+    of one row and of many): marked rows as Adam's formula gives them, their gradient cleared; every
+    other row, its moments and its gradient, bit for bit as it was."""
+    k = kernels.load()
+    g = torch.Generator().manual_seed(5)
+    n = 1000
+    p, grad = torch.randn(n, channels, generator=g), torch.randn(n, channels, generator=g)
+    m, v = torch.randn(n, channels, generator=g) * 0.1, torch.rand(n, channels, generator=g)
+    mark = torch.zeros(n, dtype=torch.bool)
+    mark[torch.randint(0, 300, (20,), generator=g)] = True  # scattered single rows
+    mark[640:700] = True  # one long run across a tile boundary; rows 300-639 and 700+ stay unmarked
+    before = [t.clone() for t in (p, grad, m, v)]
+    lr, b1, b2, c1, c2, eps = 0.05, 0.9, 0.99, 0.3, 0.2, 1e-8
+    k.row_adam_update(p, grad, m, v, mark, lr, b1, b2, c1, c2, eps, True)
+    p0, g0, m0, v0 = before
+    m_ref = m0 * b1 + (1 - b1) * g0
+    v_ref = v0 * b2 + (1 - b2) * g0 * g0
+    p_ref = p0 - lr * (m_ref / c1) / ((v_ref / c2).sqrt() + eps)
+    on = mark
+    _close(m[on], m_ref[on], 1e-6)
+    _close(v[on], v_ref[on], 1e-6)
+    _close(p[on], p_ref[on], 1e-6)
+    assert torch.equal(grad[on], torch.zeros_like(grad[on]))
+    off = ~mark
+    for now, was in ((p, p0), (grad, g0), (m, m0), (v, v0)):
+        assert torch.equal(now[off], was[off])
+
+
 @pytest.mark.parametrize("tv", [0.0, 0.1])
 def test_training_steps_through_the_gradient_buffers_match_the_reference(tv):
     """Three optimiser steps on a render loss (and a total-variation term, whose gradient arrives
@@ -225,7 +255,9 @@ def _rays_everywhere(n, seed=3):
 
 def _render_case(case):
     offset = 1e4 if case == "far-from-origin" else 0.0
-    field = _field(res=(42, 35, 27) if case == "sparse" else (24, 20, 16), offset=offset)
+    # "step-0.7": a marching step that is not half a voxel (the kernel's general opacity path)
+    field = _field(res=(42, 35, 27) if case == "sparse" else (24, 20, 16), offset=offset,
+                   step_voxels=0.7 if case == "step-0.7" else 0.5)
     with torch.no_grad():
         if case == "huge":
             field.density.fill_(60.0)
@@ -239,7 +271,7 @@ def _render_case(case):
     return field, (o, d, near, far, torch.tensor([0.2, 0.4, 0.6]))
 
 
-@pytest.mark.parametrize("case", ["random", "huge", "zero", "miss", "far-from-origin", "sparse"])
+@pytest.mark.parametrize("case", ["random", "huge", "zero", "miss", "far-from-origin", "sparse", "step-0.7"])
 def test_the_fused_march_and_composite_matches_the_reference(case):
     """The whole render in one kernel (render_ops.cpp) against render_grid's torch code: colour, opacity
     and both depths, and the gradients of a loss on colour and opacity into both grids."""
@@ -249,7 +281,7 @@ def test_the_fused_march_and_composite_matches_the_reference(case):
     assert fused_render_applies(field0, rays[0])
 
     def fused():
-        f = _field(res=field0.res)  # the state below carries the box and the occupancy too
+        f = _field(res=field0.res, step_voxels=field0.step_voxels)  # the state carries the box and occupancy
         f.load_state_dict(field0.state_dict())
         out = render_grid_fused(f, *rays, terminate=False)
         ((out["rgb"] ** 2).sum() + out["opacity"].sum()).backward()
@@ -258,7 +290,7 @@ def test_the_fused_march_and_composite_matches_the_reference(case):
         return out, depth, [p.grad if p.grad is not None else torch.zeros_like(p) for p in (f.density, f.colour)]
 
     def reference():
-        f = _field(res=field0.res)  # the state below carries the box and the occupancy too
+        f = _field(res=field0.res, step_voxels=field0.step_voxels)  # the state carries the box and occupancy
         f.load_state_dict(field0.state_dict())
         with kernels.pure_torch():
             out = render_grid(f, *rays, want_depth=True)

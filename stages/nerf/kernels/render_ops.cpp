@@ -6,7 +6,8 @@
 // (R, K) or (M, ...) intermediate; it stays the reference (tests/test_kernels.py).
 //
 // Quadrature as in stages/nerf/render.py: tau_i = sigma_i * step, alpha_i = 1 - exp(-tau_i),
-// T_i = exp(-sum_{j<i} tau_j), w_i = T_i alpha_i, C = sum_live w_i c_i, O = sum_i w_i. The backward
+// T_i = prod_{j<i} (1 - alpha_j) = exp(-sum_{j<i} tau_j), w_i = T_i alpha_i, C = sum_live w_i c_i,
+// O = sum_i w_i. The backward
 // uses the closed forms
 //     dC/dtau_i = T_{i+1} c_i [i live] - (C - C_{<=i}),   dO/dtau_i = T_{i+1} - (O - O_{<=i})
 // with the partial sums in double, so no (R, K) cumsum is ever built.
@@ -73,6 +74,7 @@ struct Setup {
   int64_t max_samples;
   int degree, K;
   const bool* occ;
+  bool half_voxel_step;  // step = voxel / 2 (the default): opacity_of's fast path
   const uint8_t* blocks;  // per BLOCK^3 cells: none (0), some (1) or all (2) of them occupied
   int64_t nblocks[3];
 };
@@ -192,6 +194,7 @@ Setup make_setup(const torch::Tensor& density, const torch::Tensor& colour, cons
   s.shift = static_cast<float>(shift);
   s.voxel = static_cast<float>(voxel);
   s.step = static_cast<float>(step);
+  s.half_voxel_step = s.step == 0.5f * s.voxel;
   s.colour_thr = static_cast<float>(colour_thr);
   s.t_term = static_cast<float>(t_term);
   s.terminate = terminate;
@@ -203,6 +206,38 @@ Setup make_setup(const torch::Tensor& density, const torch::Tensor& colour, cons
   TORCH_CHECK(colour.size(1) == 3 * s.K, "render_ops: colour grid has 3 (degree + 1)^2 channels");
   s.occ = occupancy.data_ptr<bool>();
   return s;
+}
+
+// One step's opacity from the shifted raw density x (sigma = softplus(x) / voxel, tau = sigma step):
+// alpha = 1 - exp(-tau), keep = exp(-tau), dsigma = d softplus / dx (0 where tau was clamped).
+struct Opacity {
+  float alpha, keep, dsigma;
+};
+
+inline float step_tau(const Setup& s, float x) {
+  float tau = softplus(x) / s.voxel * s.step;
+  if (std::isnan(tau)) tau = 0.f;
+  if (std::isinf(tau)) tau = 1e10f;
+  return tau;
+}
+
+inline Opacity opacity_of(const Setup& s, float x) {
+  Opacity op;
+  if (s.half_voxel_step && x <= 20.f) {  // (false for a NaN x)
+    // at half a voxel, exp(-tau) = (1 + e^x)^(-1/2): one exponential and a square root instead of
+    // log1p, expm1 and exp; alpha = z / (r (r + 1)) loses nothing to cancellation where z is small
+    const float z = std::exp(x);
+    const float r = std::sqrt(1.f + z);
+    op.alpha = z / (r * (r + 1.f));
+    op.keep = 1.f / r;
+    op.dsigma = z / (z + 1.f);
+    return op;
+  }
+  const float tau = step_tau(s, x);
+  op.alpha = -std::expm1(-tau);
+  op.keep = std::exp(-tau);
+  op.dsigma = tau >= 1e10f ? 0.f : softplus_grad(x);  // no gradient through the clamp
+  return op;
 }
 
 // The coarse occupancy, per BLOCK^3 cells: 0 where none of them is occupied, 2 where all are (the march
@@ -256,7 +291,7 @@ int64_t count_samples(const Setup& s, const float* o, const float* d, float near
 // rgb (R,3) without background, opacity (R,), stats [samples, colour samples], the expected and median
 // depth (R,) (0 where the ray gathered no weight / never reached half), and, with save, what the
 // backward needs: per ray its first sample slot (R+1) and sample count (R); per slot the cell, the
-// shifted raw density, tau, T, the colour (where live) and the ray.
+// softplus slope at its raw density, T, the colour (where live) and the ray.
 std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor colour, torch::Tensor occupancy,
                                           torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor near,
                                           torch::Tensor far, torch::Tensor jitter, std::vector<double> aabb,
@@ -306,8 +341,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   const int64_t M = save ? fs[R] : 0;
   auto base = torch::full({M}, -1, i64);  // -1: a slot a terminated ray left unused (the scatter skips it)
   auto frac = torch::empty({M, 3}, f32);
-  auto xs = torch::empty({M}, f32);
-  auto taus = torch::empty({M}, f32);
+  auto dsigmas = torch::empty({M}, f32);
   auto Ts = torch::empty({M}, f32);
   auto ws = torch::empty({M}, f32);
   auto crgb = torch::empty({M, 3}, f32);
@@ -315,8 +349,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   auto ray = torch::empty({M}, i64);
   int64_t* pb = base.data_ptr<int64_t>();
   float* pf = frac.data_ptr<float>();
-  float* px = xs.data_ptr<float>();
-  float* pt = taus.data_ptr<float>();
+  float* pds = dsigmas.data_ptr<float>();
   float* pT = Ts.data_ptr<float>();
   float* pw = ws.data_ptr<float>();
   float* pc = crgb.data_ptr<float>();
@@ -342,7 +375,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
       if (!ray_box(s, o, d, NR[r], FR[r], t0, t1)) continue;
       const float u = has_jitter ? J[r] : 0.5f;
       sh_basis(d, s.degree, basis);
-      double acc_tau = 0.0;  // the inclusive optical depth, summed in double as torch's cumsum does
+      double T_run = 1.0;  // the product of (1 - alpha) so far, in double: many steps lose no precision
       float T = 1.f;
       float acc_rgb[3] = {0.f, 0.f, 0.f}, acc_w = 0.f, acc_wt = 0.f, t_median = 0.f;
       bool crossed = false;
@@ -375,20 +408,14 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
         float raw = 0.f;
         for (int c = 0; c < 8; ++c) raw += w8[c] * dens[cell.base + off[c]];
         const float x = raw + s.shift;
-        const float sigma = softplus(x) / s.voxel;
-        float tau = sigma * s.step;
-        if (std::isnan(tau)) tau = 0.f;
-        if (std::isinf(tau)) tau = 1e10f;
-        const float alpha = -std::expm1(-tau);
-        acc_tau += tau;
-        const float T_next = std::exp(-static_cast<float>(acc_tau));
-        const float w = T * alpha;
+        const Opacity op = opacity_of(s, x);
+        const float w = T * op.alpha;
         acc_w += w;
         acc_wt += w * t;
         if (!crossed && acc_w >= 0.5f) {
           // render.median_depth: inside this interval the weight so far is 1 - T exp(-sigma s)
           crossed = true;
-          const float frac = std::log(std::max(T / 0.5f, 1.f)) / std::max(tau, 1e-12f);
+          const float frac = std::log(std::max(T / 0.5f, 1.f)) / std::max(step_tau(s, x), 1e-12f);
           t_median = (t - 0.5f * s.step) + s.step * std::min(std::max(frac, 0.f), 1.f);
         }
         const bool is_live = w > s.colour_thr && T > s.t_term;
@@ -410,8 +437,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
         if (save) {
           pb[slot] = cell.base;
           for (int a = 0; a < 3; ++a) pf[3 * slot + a] = cell.f[a];
-          px[slot] = x;
-          pt[slot] = tau;
+          pds[slot] = op.dsigma;
           pT[slot] = T;
           pw[slot] = w;
           for (int ch = 0; ch < 3; ++ch) pc[3 * slot + ch] = c3[ch];
@@ -421,7 +447,8 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
         }
         ++n;
         // behind this, T < t_term: no sample could be live, and the opacity they add is below t_term
-        T = T_next;
+        T_run *= op.keep;
+        T = static_cast<float>(T_run);
         if (s.terminate && T < s.t_term) break;
       }
       for (int ch = 0; ch < 3; ++ch) out_rgb[3 * r + ch] = acc_rgb[ch];
@@ -439,7 +466,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
     total_c += n_colour[i];
   }
   auto stats = torch::tensor({total, total_c}, i64);
-  return {rgb, opacity, stats, depth_expected, depth_median, first, count, base, frac, xs, taus, Ts, ws, crgb, live,
+  return {rgb, opacity, stats, depth_expected, depth_median, first, count, base, frac, dsigmas, Ts, ws, crgb, live,
           ray};
 }
 
@@ -449,7 +476,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
 // optimiser need not scan the rows again.
 std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opacity, torch::Tensor rays_d,
                      torch::Tensor first, torch::Tensor count,
-                     torch::Tensor base, torch::Tensor frac, torch::Tensor xs, torch::Tensor taus, torch::Tensor Ts,
+                     torch::Tensor base, torch::Tensor frac, torch::Tensor dsigmas, torch::Tensor Ts,
                      torch::Tensor ws, torch::Tensor crgb, torch::Tensor live, torch::Tensor ray, std::vector<int64_t> res,
                      double voxel, double step, int64_t degree, torch::Tensor grad_density, torch::Tensor grad_colour,
                      torch::Tensor mark_density, torch::Tensor mark_colour) {
@@ -471,8 +498,7 @@ std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opa
   const int64_t* cnt = count.data_ptr<int64_t>();
   const int64_t* pb = base.data_ptr<int64_t>();
   const float* pf = frac.data_ptr<float>();
-  const float* px = xs.data_ptr<float>();
-  const float* pt = taus.data_ptr<float>();
+  const float* pds = dsigmas.data_ptr<float>();
   const float* pT = Ts.data_ptr<float>();
   const float* pw = ws.data_ptr<float>();
   const float* pc = crgb.data_ptr<float>();
@@ -497,7 +523,6 @@ std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opa
       const float go = gO[r];
       double Cle[3] = {0, 0, 0}, Ole = 0;
       for (int64_t i = s0; i < s0 + n; ++i) {
-        const float tau = pt[i];
         const float w = pw[i];
         const double T_next = std::max(0.0, static_cast<double>(pT[i]) - w);  // T_i (1 - alpha_i)
         Ole += w;
@@ -512,8 +537,7 @@ std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opa
         } else {
           for (int ch = 0; ch < 3; ++ch) g_tau -= gc[ch] * (C[ch] - Cle[ch]);
         }
-        // tau was kept finite at 1e10: no gradient through the clamp
-        g_raw[i] = tau >= 1e10f ? 0.f : static_cast<float>(g_tau) * fstep * softplus_grad(px[i]) / fvoxel;
+        g_raw[i] = static_cast<float>(g_tau) * fstep * pds[i] / fvoxel;
       }
     }
   });
