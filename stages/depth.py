@@ -191,7 +191,8 @@ def render_view(model, origins, directions, near_far, background, chunk: int, no
             n = torch.zeros(len(o), 3)
             if bool(hit.any()):
                 pts = o[hit] + t_surface[hit, None] * d[hit]
-                n[hit.cpu()] = render.density_normals(model.sigma, pts).detach().float().cpu()
+                n[hit.cpu()] = render.density_normals(lambda x: model.sigma(x, grid_grad=False),
+                                                      pts).detach().float().cpu()
             parts["normals"].append(n)
     return {k: torch.cat(v).numpy() for k, v in parts.items() if v}
 

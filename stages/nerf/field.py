@@ -140,8 +140,11 @@ class GridField(torch.nn.Module):
         return self.density.numel() + self.colour.numel() + extra
 
     # ------------------------------------------------------------------ evaluation
-    def sigma(self, x: torch.Tensor) -> torch.Tensor:
-        raw = trilinear(self.density, self.res, self.to_grid(x), self.touched[0] if self.touched else None)[:, 0]
+    def sigma(self, x: torch.Tensor, grid_grad: bool = True) -> torch.Tensor:
+        """Density at (M,3) points; ``grid_grad=False`` reads a detached grid, so that a gradient taken
+        through it (the depth stage's normals) reaches the points only, not a grid-sized buffer."""
+        grid = self.density if grid_grad else self.density.detach()
+        raw = trilinear(grid, self.res, self.to_grid(x), self.touched[0] if self.touched else None)[:, 0]
         return F.softplus(raw + self.shift) / self.voxel_size
 
     def rgb(self, x: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
