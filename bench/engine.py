@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 WORK = ROOT / "bench" / "runs" / "engine"
 OUT = ROOT / "bench" / "engine.json"
@@ -96,34 +98,45 @@ def _busy():
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="every case this many times, the order reversed each round; each figure is the median")
     ap.add_argument("--measure", nargs=2, help=argparse.SUPPRESS)  # internal: WS THREADS
     args = ap.parse_args(argv)
     if args.measure:
         print(json.dumps(measure(Path(args.measure[0]), args.steps, int(args.measure[1]))))
         return 0
     ws = prepare()
-    rows = []
     # before (the torch path, spinning threads), each change alone, and after; quiet and beside a busy process
     cases = [(kern, wait, threads, load)
              for kern, wait, threads in (("torch", "ACTIVE", 2), ("torch", "PASSIVE", 2), ("fused", "ACTIVE", 2),
                                          ("fused", "PASSIVE", 2), ("fused", "PASSIVE", 1))
              for load in (0, 1)]
-    for kern, wait, threads, load in cases:
-        env = dict(os.environ, OMP_WAIT_POLICY=wait, PIPELINE_KERNELS=kern)
-        busy = _busy() if load else None
-        try:
-            out = subprocess.run([sys.executable, "-m", "bench.engine", "--steps", str(args.steps),
-                                  "--measure", str(ws), str(threads)], env=env, cwd=ROOT, capture_output=True,
-                                 text=True, check=True)
-        finally:
-            if busy is not None:
-                busy.kill()
-        row = dict(json.loads(out.stdout.strip().splitlines()[-1]), kernels=kern, omp_wait_policy=wait,
-                   threads=threads, busy_neighbours=load)
-        print(json.dumps(row), flush=True)
-        rows.append(row)
+    runs = {c: [] for c in cases}
+    for rnd in range(args.rounds):
+        # the machine's speed drifts within minutes: rounds in alternating order, medians over rounds
+        for kern, wait, threads, load in (cases if rnd % 2 == 0 else cases[::-1]):
+            env = dict(os.environ, OMP_WAIT_POLICY=wait, PIPELINE_KERNELS=kern)
+            busy = _busy() if load else None
+            try:
+                out = subprocess.run([sys.executable, "-m", "bench.engine", "--steps", str(args.steps),
+                                      "--measure", str(ws), str(threads)], env=env, cwd=ROOT, capture_output=True,
+                                     text=True, check=True)
+            finally:
+                if busy is not None:
+                    busy.kill()
+            row = json.loads(out.stdout.strip().splitlines()[-1])
+            print(json.dumps(dict(row, kernels=kern, omp_wait_policy=wait, threads=threads, busy_neighbours=load,
+                                  round=rnd)), flush=True)
+            runs[(kern, wait, threads, load)].append(row)
+    rows = []
+    for (kern, wait, threads, load), got in runs.items():
+        figures = {k: float(np.median([g[k] for g in got])) for k in got[0] if k.endswith("_per_s")}
+        rows.append(dict(got[-1], **figures, kernels=kern, omp_wait_policy=wait, threads=threads,
+                         busy_neighbours=load, rounds=len(got),
+                         train_samples_per_s_range=[min(g["train_samples_per_s"] for g in got),
+                                                    max(g["train_samples_per_s"] for g in got)]))
     OUT.write_text(json.dumps({"measured": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(),
-                               "steps": args.steps, "rows": rows}, indent=1))
+                               "steps": args.steps, "rounds": args.rounds, "rows": rows}, indent=1))
     return 0
 
 

@@ -259,8 +259,10 @@ def engine_table(path: Path | None = None) -> list[str]:
     L = ["## NeRF engine throughput", "",
          f"`python -m bench.engine` ({e.get('measured')}, {e.get('cpus')} CPUs): the sample's rays (24 views 400x300, "
          f"masks), the balanced grid at its finest level, {e.get('steps')} training steps after 20 of warm-up, then one "
-         "held-out view rendered; every row in its own process, in one run of the script (this machine's speed drifts "
-         "by up to 1.7x within an hour: compare rows, not runs). `kernels`: torch = the pure-torch reference, fused "
+         "held-out view rendered; every row in its own process, in one run of the script"
+         + (f", each case {e['rounds']} times in alternating order and every figure the median of its "
+            f"{e['rounds']}" if e.get("rounds", 1) > 1 else "")
+         + " (this machine's speed drifts by up to 1.7x within an hour: compare rows, not runs). `kernels`: torch = the pure-torch reference, fused "
          "= the compiled C++ kernels (the whole march-and-composite render and its backward, trilinear reads, "
          "row-sparse Adam). `busy` = one busy-loop process beside it. Depth-stage rays/s: the depth stage's own "
          "render (colour, both depths, the surface normal).", "",
@@ -276,9 +278,13 @@ def engine_table(path: Path | None = None) -> list[str]:
                  and r["threads"] == 2 and not r["busy_neighbours"]), None)
     best = next((r for r in rows if r.get("kernels") == "fused" and r["omp_wait_policy"] == "PASSIVE"
                  and r["threads"] == 2 and not r["busy_neighbours"]), None)
+    spin = next((r for r in rows if r.get("kernels") == "torch" and r["omp_wait_policy"] == "ACTIVE"
+                 and r["threads"] == 2 and not r["busy_neighbours"]), None)
     if base and best:
         L += ["", f"Fused against torch (sleeping threads, 2 threads, quiet): training samples/s "
-                  f"{best['train_samples_per_s'] / base['train_samples_per_s']:.1f}x."]
+                  f"{best['train_samples_per_s'] / base['train_samples_per_s']:.1f}x"
+                  + (f"; against the torch path as it ran before (spinning threads): "
+                     f"{best['train_samples_per_s'] / spin['train_samples_per_s']:.1f}x" if spin else "") + "."]
     return L + [""]
 
 
