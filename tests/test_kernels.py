@@ -442,3 +442,20 @@ def test_mismatched_buffers_are_refused_not_read_past():
         k.render_forward(*args, o, d, near[:-1], far, o.new_zeros(0), *rest, field.sh_degree, *tail)
     with pytest.raises(RuntimeError):
         k.render_forward(*args, o, d, near, far, o.new_zeros(0), *rest, 3, *tail)
+
+
+def test_a_build_lock_left_by_an_interrupted_build_is_cleared_and_a_live_one_kept(tmp_path):
+    """torch's extension builder waits for ever while its lock file exists: one that a killed build
+    left (older than any build takes) must go, one that a running build holds must stay."""
+    import os
+    import time
+
+    lock = tmp_path / "lock"
+    lock.touch()
+    kernels._clear_stale_lock(tmp_path)
+    assert lock.exists()  # a build may be running now
+    old = time.time() - kernels.STALE_LOCK_S - 60
+    os.utime(lock, (old, old))
+    kernels._clear_stale_lock(tmp_path)
+    assert not lock.exists()
+    kernels._clear_stale_lock(tmp_path)  # nothing there: nothing to do

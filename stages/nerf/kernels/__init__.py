@@ -22,6 +22,24 @@ def build_dir() -> Path:
     return Path(sys.prefix) / "pipeline-kernels"
 
 
+STALE_LOCK_S = 600.0
+"""A build lock older than this (a build takes about a minute) was left by a build that was killed."""
+
+
+def _clear_stale_lock(out: Path) -> None:
+    """torch's extension builder waits, without a word and for ever, while its ``lock`` file exists; a
+    build interrupted by Ctrl-C or a timeout leaves it behind, and every later run would hang at import."""
+    import time
+
+    lock = out / "lock"
+    try:
+        if time.time() - lock.stat().st_mtime > STALE_LOCK_S:
+            lock.unlink()
+            print(f"grid kernels: removed a stale build lock ({lock}) left by an interrupted build", file=sys.stderr)
+    except FileNotFoundError:
+        pass
+
+
 def load(verbose: bool = False):
     """The compiled module, or None (with the reason in ``status()``)."""
     if "module" in _state:
@@ -35,6 +53,7 @@ def load(verbose: bool = False):
 
         out = build_dir()
         out.mkdir(parents=True, exist_ok=True)
+        _clear_stale_lock(out)
         _state["module"] = cpp_extension.load(
             name="pipeline_grid_ops", sources=[str(p) for p in SOURCES],
             extra_include_paths=[str(SOURCES[0].parent)], build_directory=str(out),
