@@ -230,7 +230,6 @@ void adam_masked(float* __restrict__ p, float* __restrict__ g, float* __restrict
   }
 }
 
-
 constexpr int64_t ADAM_TILE = 64;  // rows per tile: one cache line of the row mask
 }  // namespace
 

@@ -392,8 +392,8 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
         grid_coords(s, p, g);
         const Cell cell = locate(g, s.res[0], s.res[1], s.res[2]);
         {
-          // the reads are memory-bound (the grids are far larger than the caches): ask for the next
-          // step's corners now, so that they arrive while this sample's exponentials are computed
+          // the reads are memory-bound (the grids are far larger than the caches): ask for the corners
+          // PF_DIST steps ahead now, so that they arrive while this sample's exponentials are computed
           const float tn = t + PF_DIST * s.step;
           const float pn[3] = {o[0] + tn * d[0], o[1] + tn * d[1], o[2] + tn * d[2]};
           float gn[3];
