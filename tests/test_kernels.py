@@ -136,7 +136,7 @@ def test_row_adam_matches_the_reference_and_refuses_a_non_finite_row():
     def run(steps=5, poison=False):
         a = torch.nn.Parameter(torch.randn(500, 1, generator=torch.Generator().manual_seed(0)))
         b = torch.nn.Parameter(torch.randn(500, 9, generator=torch.Generator().manual_seed(1)))
-        opt = RowAdam([a, b], [0.1, 0.05])
+        opt = RowAdam([a, b], [0.1, 0.05], bounds=[(-0.5, 0.5), None])
         ok = True
         for step in range(steps):
             rows = torch.randint(0, 500, (64, 8), generator=torch.Generator().manual_seed(step))
@@ -162,8 +162,9 @@ def test_row_adam_matches_the_reference_and_refuses_a_non_finite_row():
 @pytest.mark.parametrize("channels", [1, 3])
 def test_row_adam_moves_the_marked_rows_only(channels):
     """The compiled Adam on a grid where a step marks few rows (whole 64-row tiles unmarked, marked runs
-    of one row and of many): marked rows as Adam's formula gives them, their gradient cleared; every
-    other row, its moments and its gradient, bit for bit as it was."""
+    of one row and of many): marked rows as Adam's formula gives them, clamped to the bounds, their
+    gradient cleared; every other row, its moments and its gradient, bit for bit as it was (values
+    outside the bounds included: a row no step moved is not clamped)."""
     k = kernels.load()
     g = torch.Generator().manual_seed(5)
     n = 1000
@@ -174,11 +175,13 @@ def test_row_adam_moves_the_marked_rows_only(channels):
     mark[640:700] = True  # one long run across a tile boundary; rows 300-639 and 700+ stay unmarked
     before = [t.clone() for t in (p, grad, m, v)]
     lr, b1, b2, c1, c2, eps = 0.05, 0.9, 0.99, 0.3, 0.2, 1e-8
-    k.row_adam_update(p, grad, m, v, mark, lr, b1, b2, c1, c2, eps, True)
+    lo, hi = -1.0, 1.5  # about a quarter of the values fall outside
+    k.row_adam_update(p, grad, m, v, mark, lr, b1, b2, c1, c2, eps, True, lo, hi)
     p0, g0, m0, v0 = before
     m_ref = m0 * b1 + (1 - b1) * g0
     v_ref = v0 * b2 + (1 - b2) * g0 * g0
-    p_ref = p0 - lr * (m_ref / c1) / ((v_ref / c2).sqrt() + eps)
+    p_ref = (p0 - lr * (m_ref / c1) / ((v_ref / c2).sqrt() + eps)).clamp(lo, hi)
+    assert float(((p_ref[mark] == lo) | (p_ref[mark] == hi)).float().mean()) > 0.1
     on = mark
     _close(m[on], m_ref[on], 1e-6)
     _close(v[on], v_ref[on], 1e-6)
@@ -421,11 +424,11 @@ def test_mismatched_buffers_are_refused_not_read_past():
     k = kernels.load()
     p, g = torch.zeros(64, 4), torch.zeros(64, 4)
     good = dict(m=torch.zeros(64, 4), v=torch.zeros(64, 4), mark=torch.ones(64, dtype=torch.bool))
-    k.row_adam_update(p, g, good["m"], good["v"], good["mark"], 0.1, 0.9, 0.99, 1.0, 1.0, 1e-8, True)
+    k.row_adam_update(p, g, good["m"], good["v"], good["mark"], 0.1, 0.9, 0.99, 1.0, 1.0, 1e-8, True, -math.inf, math.inf)
     for bad in (dict(good, m=torch.zeros(32, 4)), dict(good, v=torch.zeros(64, 3)),
                 dict(good, mark=torch.ones(10, dtype=torch.bool))):
         with pytest.raises(RuntimeError):
-            k.row_adam_update(p, g, bad["m"], bad["v"], bad["mark"], 0.1, 0.9, 0.99, 1.0, 1.0, 1e-8, True)
+            k.row_adam_update(p, g, bad["m"], bad["v"], bad["mark"], 0.1, 0.9, 0.99, 1.0, 1.0, 1e-8, True, -math.inf, math.inf)
     with pytest.raises(RuntimeError):
         k.trilinear_forward(torch.zeros(4, 1), torch.zeros(3, 3), 1, 2, 2)
     with pytest.raises(RuntimeError):

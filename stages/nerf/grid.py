@@ -8,6 +8,8 @@ channels of a corner at once.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -116,8 +118,12 @@ class RowAdam:
     single cost of a small batch). Other losses on the grid (total variation) still arrive in p.grad.
     """
 
-    def __init__(self, params: list, lrs: list, betas=(0.9, 0.99), eps=1e-15):
+    def __init__(self, params: list, lrs: list, betas=(0.9, 0.99), eps=1e-15, bounds: list | None = None):
+        """``bounds``: per parameter, None or (lo, hi): every value a step moves is clamped to it, so that a
+        finite but exploding value cannot become inf in the next step (rows the step did not move were
+        clamped when they last moved)."""
         self.params, self.lrs, self.base_lrs = list(params), list(lrs), list(lrs)
+        self.bounds = [b if b is not None else (-math.inf, math.inf) for b in (bounds or [None] * len(self.params))]
         self.betas, self.eps = betas, eps
         self.t = 0
         self.m = [torch.zeros_like(p) for p in self.params]
@@ -160,7 +166,8 @@ class RowAdam:
             v = self.v[i][rows].mul_(b2).addcmul_(g, g, value=1 - b2)
             self.m[i][rows] = m
             self.v[i][rows] = v
-            p[rows] -= self.lrs[i] * (m / c1) / ((v / c2).sqrt_() + self.eps)
+            lo, hi = self.bounds[i]
+            p[rows] = (p[rows] - self.lrs[i] * (m / c1) / ((v / c2).sqrt_() + self.eps)).clamp_(lo, hi)
         return True
 
     def _step_fused(self, k, touched: list[list]) -> bool:
@@ -183,7 +190,7 @@ class RowAdam:
         for i, (p, mark) in enumerate(zip(self.params, marks)):
             if mark is not None:
                 k.row_adam_update(p.data, p.row_grad, self.m[i], self.v[i], mark[0], self.lrs[i], b1, b2, c1, c2,
-                                  self.eps, True)
+                                  self.eps, True, *self.bounds[i])
             if dense[i] or mark is None:
                 p.row_grad.zero_()  # a dense gradient may have rows no read touched: none may carry over
         return True

@@ -345,6 +345,9 @@ def render_rays(model, rays_o, rays_d, near, far, background, generator=None, ji
 
 
 PER_RAY = ("rgb", "opacity", "depth_expected", "depth_median")
+DENSITY_RAW_BOUNDS = (-60.0, 60.0)
+"""The grid's raw density stays in this range: softplus(60) / voxel is opaque at any step, softplus(-60)
+is zero, and beyond it a gradient step could overflow."""
 
 
 def probe_stride(height: int, width: int, max_pixels: int) -> int:
@@ -604,7 +607,9 @@ class Trainer:
         if isinstance(self.model, GridField):
             from .grid import RowAdam
 
-            self.opt = RowAdam([self.model.density, self.model.colour], [cfg.lr_density, cfg.lr_colour])
+            # a finite but exploding density must not become inf in the next step: clamped where it moves
+            self.opt = RowAdam([self.model.density, self.model.colour], [cfg.lr_density, cfg.lr_colour],
+                               bounds=[DENSITY_RAW_BOUNDS, None])
             aux = [{"params": [self.bg_raw], "lr": 1e-2}] if self.bg_raw.requires_grad else []
             if self.model.env is not None:
                 aux.append({"params": [self.model.env], "lr": cfg.env_lr})
@@ -689,9 +694,6 @@ class Trainer:
                 raise TrainingError(f"training diverged: {self.events['nonfinite_steps']} non-finite steps; "
                                     "lower nerf.lr_density / nerf.lr_colour (or nerf.vanilla_lr)")
             return None
-        if grid:
-            with torch.no_grad():  # a finite but exploding value must not become inf in the next step
-                self.model.density.clamp_(-60.0, 60.0)
         return float(mse.detach()), out["samples"] / batch
 
     @torch.no_grad()

@@ -199,30 +199,34 @@ inline float float_of(uint32_t u) {
 
 // n contiguous elements; everything by value and restrict, so that the loop vectorises
 void adam_run(float* __restrict__ p, const float* __restrict__ g, float* __restrict__ m, float* __restrict__ v,
-              int64_t n, float b1, float b2, float a1, float a2, float c1, float c2, float lr, float eps) {
+              int64_t n, float b1, float b2, float a1, float a2, float c1, float c2, float lr, float eps, float lo,
+              float hi) {
   for (int64_t i = 0; i < n; ++i) {
     const float gi = g[i];
     const float mi = m[i] * b1 + a1 * gi;
     const float vi = v[i] * b2 + a2 * gi * gi;
     m[i] = mi;
     v[i] = vi;
-    p[i] -= lr * (mi / c1) / (std::sqrt(vi / c2) + eps);
+    p[i] = std::min(std::max(p[i] - lr * (mi / c1) / (std::sqrt(vi / c2) + eps), lo), hi);
   }
 }
 
-// n contiguous elements, each updated where its mark (0 or 1) is set and left as it was where not: a
-// select by bits, not a branch, so that the loop vectorises (IEEE sqrt and division: the same bits as
-// adam_run's)
-template <bool ZERO_GRAD>
+// n contiguous elements, each updated where its mark is set and left as it was where not: a select by
+// bits, not a branch, so that the loop vectorises (IEEE sqrt and division: the same bits as adam_run's).
+// A mark is a byte (0 or 1) or a word (0 or all ones).
+inline uint32_t select_word(uint8_t on) { return 0u - static_cast<uint32_t>(on); }
+inline uint32_t select_word(uint32_t on) { return on; }
+
+template <bool ZERO_GRAD, typename Mark>
 void adam_masked(float* __restrict__ p, float* __restrict__ g, float* __restrict__ m, float* __restrict__ v,
-                 const uint8_t* __restrict__ on, int64_t n, float b1, float b2, float a1, float a2, float c1,
-                 float c2, float lr, float eps) {
+                 const Mark* __restrict__ on, int64_t n, float b1, float b2, float a1, float a2, float c1,
+                 float c2, float lr, float eps, float lo, float hi) {
   for (int64_t i = 0; i < n; ++i) {
-    const uint32_t k = 0u - static_cast<uint32_t>(on[i]);
+    const uint32_t k = select_word(on[i]);
     const float gi = g[i];
     const float mi = m[i] * b1 + a1 * gi;
     const float vi = v[i] * b2 + a2 * gi * gi;
-    const float pi = p[i] - lr * (mi / c1) / (std::sqrt(vi / c2) + eps);
+    const float pi = std::min(std::max(p[i] - lr * (mi / c1) / (std::sqrt(vi / c2) + eps), lo), hi);
     m[i] = float_of((bits_of(mi) & k) | (bits_of(m[i]) & ~k));
     v[i] = float_of((bits_of(vi) & k) | (bits_of(v[i]) & ~k));
     p[i] = float_of((bits_of(pi) & k) | (bits_of(p[i]) & ~k));
@@ -233,11 +237,12 @@ void adam_masked(float* __restrict__ p, float* __restrict__ g, float* __restrict
 constexpr int64_t ADAM_TILE = 64;  // rows per tile: one cache line of the row mask
 }  // namespace
 
-// Adam on the marked rows, in place; the same arithmetic, in the same order, as grid.RowAdam.
-// With zero_grad_rows the gradient is a persistent buffer (see grid.RowAdam): its rows are cleared
+// Adam on the marked rows, in place; the same arithmetic, in the same order, as grid.RowAdam, each
+// updated value then clamped to [lo, hi] (the rows a step did not move need no clamp). With zero_grad_rows the gradient is a persistent buffer (see grid.RowAdam): its rows are cleared
 // once used, so that the next step's backward accumulates into zeros without touching all N rows.
 void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, torch::Tensor v, torch::Tensor mark,
-                     double lr, double beta1, double beta2, double c1, double c2, double eps, bool zero_grad_rows) {
+                     double lr, double beta1, double beta2, double c1, double c2, double eps, bool zero_grad_rows,
+                     double lo, double hi) {
   TORCH_CHECK(param.is_contiguous() && m.is_contiguous() && v.is_contiguous() && grad.is_contiguous(),
               "grid_ops: contiguous state");
   TORCH_CHECK(param.dim() == 2 && grad.sizes() == param.sizes() && m.sizes() == param.sizes() &&
@@ -253,17 +258,29 @@ void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, t
   const float a1 = static_cast<float>(1.0 - beta1), a2 = static_cast<float>(1.0 - beta2);
   const float fc1 = static_cast<float>(c1), fc2 = static_cast<float>(c2);
   const float flr = static_cast<float>(lr), feps = static_cast<float>(eps);
+  const float flo = static_cast<float>(lo), fhi = static_cast<float>(hi);
   const uint8_t* marks = reinterpret_cast<const uint8_t*>(mk);
   at::parallel_for(0, N, 4096, [&](int64_t begin, int64_t end) {
-    if (C == 1) {
-      // one channel (the density): a run is a row or two, too short for a vector loop, so the marked
-      // tiles are updated whole, the unmarked elements masked out (1.7x faster at a fifth of the rows)
-      auto update = zero_grad_rows ? adam_masked<true> : adam_masked<false>;
+    if (C == 1 || C == 3) {
+      // one channel (the density) or three (colour without view dependence): a run is a row or two, too
+      // short for a vector loop, so the marked tiles are updated whole, the unmarked elements masked out
+      // (one channel: 5.7 -> 3.1 ms at a fifth of 1.97 M rows; three: 12.3 -> ~9 ms). Three channels
+      // spread each row's mark over its elements as a word, which the loop reads without a conversion.
+      alignas(64) uint32_t words[ADAM_TILE * 3];
       for (int64_t r0 = begin; r0 < end; r0 += ADAM_TILE) {
-        const int64_t r1 = std::min(r0 + ADAM_TILE, end);
+        const int64_t r1 = std::min(r0 + ADAM_TILE, end), n = r1 - r0;
         uint8_t any = 0;
         for (int64_t r = r0; r < r1; ++r) any |= marks[r];
-        if (any) update(p + r0, g + r0, mm + r0, vv + r0, marks + r0, r1 - r0, b1, b2, a1, a2, fc1, fc2, flr, feps);
+        if (!any) continue;
+        float *pt = p + r0 * C, *gt = g + r0 * C, *mt = mm + r0 * C, *vt = vv + r0 * C;
+        if (C == 1) {
+          (zero_grad_rows ? adam_masked<true, uint8_t> : adam_masked<false, uint8_t>)(
+              pt, gt, mt, vt, marks + r0, n, b1, b2, a1, a2, fc1, fc2, flr, feps, flo, fhi);
+          continue;
+        }
+        for (int64_t r = 0; r < n; ++r) words[3 * r] = words[3 * r + 1] = words[3 * r + 2] = select_word(marks[r0 + r]);
+        (zero_grad_rows ? adam_masked<true, uint32_t> : adam_masked<false, uint32_t>)(
+            pt, gt, mt, vt, words, 3 * n, b1, b2, a1, a2, fc1, fc2, flr, feps, flo, fhi);
       }
       return;
     }
@@ -277,7 +294,7 @@ void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, t
       // compiler vectorises (IEEE sqrt and division: the same bits as one element at a time)
       int64_t r1 = r + 1;
       while (r1 < end && mk[r1]) ++r1;
-      adam_run(p + r * C, g + r * C, mm + r * C, vv + r * C, (r1 - r) * C, b1, b2, a1, a2, fc1, fc2, flr, feps);
+      adam_run(p + r * C, g + r * C, mm + r * C, vv + r * C, (r1 - r) * C, b1, b2, a1, a2, fc1, fc2, flr, feps, flo, fhi);
       if (zero_grad_rows) std::fill(g + r * C, g + r1 * C, 0.f);
       r = r1;
     }
