@@ -462,3 +462,48 @@ def test_a_build_lock_left_by_an_interrupted_build_is_cleared_and_a_live_one_kep
     kernels._clear_stale_lock(tmp_path)
     assert not lock.exists()
     kernels._clear_stale_lock(tmp_path)  # nothing there: nothing to do
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not kernels.isa_flags(), reason="this CPU gets the baseline build only (no AVX2)")
+def test_the_avx2_build_trains_the_same_bits_as_the_baseline_build(tmp_path):
+    """Three training steps (render, backward, Adam with a clamp, on a sparse occupancy and with SH
+    degree 1 and degree 0 colour) through the AVX2 build and through a build without it: bit for bit the
+    same grids, so the instruction set a user's CPU has cannot change their mesh."""
+    from torch.utils import cpp_extension
+
+    baseline = cpp_extension.load(
+        name="pipeline_grid_ops_baseline_test", sources=[str(p) for p in kernels.SOURCES],
+        extra_include_paths=[str(kernels.SOURCES[0].parent)], build_directory=str(tmp_path),
+        extra_cflags=["-O3", "-fno-math-errno", "-fopenmp"], extra_ldflags=["-fopenmp"])
+    o, d, near, far = _rays_everywhere(2048)
+    target = torch.rand(2048, 3, generator=torch.Generator().manual_seed(6))
+
+    def run(degree):
+        f = _field(res=(42, 35, 27), seed=4)
+        if degree == 0:
+            f = GridField(f.aabb, f.res, sh_degree=0)
+            with torch.no_grad():
+                f.density.copy_(torch.randn(f.density.shape, generator=torch.Generator().manual_seed(4)) * 3)
+        f.occupancy.copy_(_sparse_occupancy(f.occupancy.shape))
+        opt = RowAdam([f.density, f.colour], [0.1, 0.1], bounds=[(-2.0, 2.0), None])
+        for _ in range(3):
+            touched = ([], [])
+            f.touched = touched
+            out = render_grid(f, o, d, near, far, torch.ones(3))
+            loss = ((out["rgb"] - target) ** 2).mean() + 0.1 * out["opacity"].mean()
+            opt.zero_grad()
+            loss.backward()
+            f.touched = None
+            assert opt.step(list(touched))
+        return f.density.detach().clone(), f.colour.detach().clone()
+
+    avx2 = kernels.load()
+    for degree in (1, 0):
+        ours = run(degree)
+        kernels._state["module"] = baseline
+        try:
+            base = run(degree)
+        finally:
+            kernels._state["module"] = avx2
+        assert torch.equal(ours[0], base[0]) and torch.equal(ours[1], base[1])

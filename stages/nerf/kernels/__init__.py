@@ -6,6 +6,11 @@ environment, and loaded from there.
 The pure-torch code in ``stages/nerf/grid.py`` stays the reference: tests/test_kernels.py checks these
 against it, CUDA tensors always take it, and so does any machine where the build fails (the reason is
 in the nerf stage's log and its report, ``kernels``). ``PIPELINE_KERNELS=torch`` forces it.
+
+On an x86-64 CPU with AVX2 (as torch detects it) the build uses AVX2: the same bits as the baseline
+build (no fused multiply-add is allowed, so every operation rounds as before), 1.16x the training step
+(bench/NOTES.md). The flags are part of torch's build hash, so a virtual environment moved to a CPU
+without AVX2 rebuilds for it instead of crashing on an illegal instruction.
 """
 from __future__ import annotations
 
@@ -20,6 +25,22 @@ _state: dict = {}
 
 def build_dir() -> Path:
     return Path(sys.prefix) / "pipeline-kernels"
+
+
+def isa_flags() -> list[str]:
+    """Compiler flags for the instruction set this CPU runs, beyond x86-64's SSE2 baseline."""
+    import platform
+
+    import torch
+
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return []
+    if os.environ.get("PIPELINE_KERNELS_ISA", "").lower() == "baseline":
+        return []
+    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
+        # -mavx2 without -mfma, and no contraction: a * b + c stays two roundings, as in the torch path
+        return ["-mavx2", "-ffp-contract=off"]
+    return []
 
 
 STALE_LOCK_S = 600.0
@@ -54,11 +75,12 @@ def load(verbose: bool = False):
         out = build_dir()
         out.mkdir(parents=True, exist_ok=True)
         _clear_stale_lock(out)
+        isa = isa_flags()
         _state["module"] = cpp_extension.load(
             name="pipeline_grid_ops", sources=[str(p) for p in SOURCES],
             extra_include_paths=[str(SOURCES[0].parent)], build_directory=str(out),
-            extra_cflags=["-O3", "-fno-math-errno", "-fopenmp"], extra_ldflags=["-fopenmp"], verbose=verbose)
-        _state["why"] = f"compiled ({out})"
+            extra_cflags=["-O3", "-fno-math-errno", "-fopenmp"] + isa, extra_ldflags=["-fopenmp"], verbose=verbose)
+        _state["why"] = f"compiled{' for AVX2' if isa else ''} ({out})"
     except Exception as e:  # no compiler, no headers, read-only prefix: the torch path still works
         last = str(e).strip().splitlines()[-1][:200] if str(e).strip() else ""
         _state["why"] = f"not available ({type(e).__name__}: {last})"
