@@ -286,6 +286,146 @@ int64_t count_samples(const Setup& s, const float* o, const float* d, float near
   return n;
 }
 
+// What the march reads, and where it writes (per ray; per sample slot with SAVE).
+struct MarchIn {
+  const float *O, *D, *NR, *FR, *J;  // J: per-ray jitter, or null for the pixel's centre
+  const float *dens, *col;
+  const int64_t* fs;  // first slot per ray (R + 1)
+};
+struct MarchOut {
+  int64_t* pb;
+  float *pf, *pds, *pT, *pw, *pc;
+  bool* pl;
+  int64_t* pr;
+  float *out_rgb, *out_op, *out_de, *out_dm;
+  int64_t* cnt;
+};
+
+// Rays [b, e) marched and composited. K (SH coefficients per channel) and SAVE are template arguments
+// so that the colour loops unroll and the unused stores go; the setup and the pointers are this
+// function's own copies, which the byte stores (which may alias anything) cannot make it reload.
+template <int K, bool SAVE>
+void march_rays(const Setup s, const MarchIn in, const MarchOut out, const int64_t* off8, int64_t b, int64_t e,
+                int64_t& n_samples, int64_t& n_colour) {
+  constexpr int C3 = 3 * K;
+  constexpr int DEGREE = K == 1 ? 0 : (K == 4 ? 1 : 2);
+  const float* __restrict__ O = in.O;
+  const float* __restrict__ D = in.D;
+  const float* __restrict__ NR = in.NR;
+  const float* __restrict__ FR = in.FR;
+  const float* __restrict__ J = in.J;
+  const float* __restrict__ dens = in.dens;
+  const float* __restrict__ col = in.col;
+  const int64_t* __restrict__ fs = in.fs;
+  int64_t* __restrict__ pb = out.pb;
+  float* __restrict__ pf = out.pf;
+  float* __restrict__ pds = out.pds;
+  float* __restrict__ pT = out.pT;
+  float* __restrict__ pw = out.pw;
+  float* __restrict__ pc = out.pc;
+  bool* __restrict__ pl = out.pl;
+  int64_t* __restrict__ pr = out.pr;
+  float* __restrict__ out_rgb = out.out_rgb;
+  float* __restrict__ out_op = out.out_op;
+  float* __restrict__ out_de = out.out_de;
+  float* __restrict__ out_dm = out.out_dm;
+  int64_t* __restrict__ cnt = out.cnt;
+  int64_t off[8];
+  for (int c = 0; c < 8; ++c) off[c] = off8[c];
+  float w8[8], basis[9], coef[27];
+  for (int64_t r = b; r < e; ++r) {
+    const float* o = O + 3 * r;
+    const float* d = D + 3 * r;
+    float t0, t1;
+    if (!ray_box(s, o, d, NR[r], FR[r], t0, t1)) continue;
+    const float u = J ? J[r] : 0.5f;
+    sh_basis(d, DEGREE, basis);
+    double T_run = 1.0;  // the product of (1 - alpha) so far, in double: many steps lose no precision
+    float T = 1.f;
+    float acc_rgb[3] = {0.f, 0.f, 0.f}, acc_w = 0.f, acc_wt = 0.f, t_median = 0.f;
+    bool crossed = false;
+    int64_t slot = SAVE ? fs[r] : 0, n = 0, ncol = 0;
+    for (int64_t k = 0; k < s.max_samples; ++k) {
+      const float t = sample_t(s, t0, u, k);
+      if (!(t < t1)) break;
+      const float p[3] = {o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]};
+      if (!occupied_or_jump(s, o, d, t0, u, k, p)) continue;
+      // count_samples walked the same samples; this keeps a disagreement from writing past the ray's
+      // slots (the neighbour's, or past the buffer for the last ray)
+      if (SAVE && slot >= fs[r + 1]) break;
+      float g[3];
+      grid_coords(s, p, g);
+      const Cell cell = locate(g, s.res[0], s.res[1], s.res[2]);
+      {
+        // the reads are memory-bound (the grids are far larger than the caches): ask for the corners
+        // PF_DIST steps ahead now, so that they arrive while this sample's exponentials are computed
+        const float tn = t + PF_DIST * s.step;
+        const float pn[3] = {o[0] + tn * d[0], o[1] + tn * d[1], o[2] + tn * d[2]};
+        float gn[3];
+        grid_coords(s, pn, gn);
+        const int64_t bn = locate(gn, s.res[0], s.res[1], s.res[2]).base;
+        for (int c = 0; c < 8; c += 2) {
+          __builtin_prefetch(dens + bn + off[c]);
+          __builtin_prefetch(col + (bn + off[c]) * C3);
+        }
+      }
+      corner_weights(cell, w8);
+      float raw = 0.f;
+      for (int c = 0; c < 8; ++c) raw += w8[c] * dens[cell.base + off[c]];
+      const float x = raw + s.shift;
+      const Opacity op = opacity_of(s, x);
+      const float w = T * op.alpha;
+      acc_w += w;
+      acc_wt += w * t;
+      if (!crossed && acc_w >= 0.5f) {
+        // render.median_depth: inside this interval the weight so far is 1 - T exp(-sigma s)
+        crossed = true;
+        const float frac = std::log(std::max(T / 0.5f, 1.f)) / std::max(step_tau(s, x), 1e-12f);
+        t_median = (t - 0.5f * s.step) + s.step * std::min(std::max(frac, 0.f), 1.f);
+      }
+      const bool is_live = w > s.colour_thr && T > s.t_term;
+      float c3[3] = {0.f, 0.f, 0.f};
+      if (is_live) {
+        for (int j = 0; j < C3; ++j) coef[j] = 0.f;
+        for (int c = 0; c < 8; ++c) {
+          const float* gr = col + (cell.base + off[c]) * C3;
+          for (int j = 0; j < C3; ++j) coef[j] += w8[c] * gr[j];
+        }
+        for (int ch = 0; ch < 3; ++ch) {
+          float logit = 0.f;
+          for (int j = 0; j < K; ++j) logit += coef[ch * K + j] * basis[j];
+          c3[ch] = 1.f / (1.f + std::exp(-logit));
+          acc_rgb[ch] += w * c3[ch];
+        }
+        ++ncol;
+      }
+      if (SAVE) {
+        pb[slot] = cell.base;
+        for (int a = 0; a < 3; ++a) pf[3 * slot + a] = cell.f[a];
+        pds[slot] = op.dsigma;
+        pT[slot] = T;
+        pw[slot] = w;
+        for (int ch = 0; ch < 3; ++ch) pc[3 * slot + ch] = c3[ch];
+        pl[slot] = is_live;
+        pr[slot] = r;
+        ++slot;
+      }
+      ++n;
+      // behind this, T < t_term: no sample could be live, and the opacity they add is below t_term
+      T_run *= op.keep;
+      T = static_cast<float>(T_run);
+      if (s.terminate && T < s.t_term) break;
+    }
+    for (int ch = 0; ch < 3; ++ch) out_rgb[3 * r + ch] = acc_rgb[ch];
+    out_op[r] = acc_w;
+    out_de[r] = acc_w > 1e-10f ? acc_wt / acc_w : 0.f;
+    out_dm[r] = t_median;
+    cnt[r] = n;
+    n_samples += n;
+    n_colour += ncol;
+  }
+}
+
 }  // namespace
 
 // rgb (R,3) without background, opacity (R,), stats [samples, colour samples], the expected and median
@@ -365,100 +505,16 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   corner_offsets(s.res[1], s.res[2], off);
   const int nthreads = at::get_num_threads();
   std::vector<int64_t> n_samples(nthreads + 1, 0), n_colour(nthreads + 1, 0);
+  const MarchIn in{O, D, NR, FR, J, dens, col, fs};
+  const MarchOut out{pb, pf, pds, pT, pw, pc, pl, pr, out_rgb, out_op, out_de, out_dm, cnt};
   at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
     const int tid = at::get_thread_num();
-    float w8[8], basis[9], coef[27];
-    for (int64_t r = b; r < e; ++r) {
-      const float* o = O + 3 * r;
-      const float* d = D + 3 * r;
-      float t0, t1;
-      if (!ray_box(s, o, d, NR[r], FR[r], t0, t1)) continue;
-      const float u = has_jitter ? J[r] : 0.5f;
-      sh_basis(d, s.degree, basis);
-      double T_run = 1.0;  // the product of (1 - alpha) so far, in double: many steps lose no precision
-      float T = 1.f;
-      float acc_rgb[3] = {0.f, 0.f, 0.f}, acc_w = 0.f, acc_wt = 0.f, t_median = 0.f;
-      bool crossed = false;
-      int64_t slot = save ? fs[r] : 0, n = 0, nc = 0;
-      for (int64_t k = 0; k < s.max_samples; ++k) {
-        const float t = sample_t(s, t0, u, k);
-        if (!(t < t1)) break;
-        const float p[3] = {o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]};
-        if (!occupied_or_jump(s, o, d, t0, u, k, p)) continue;
-        // count_samples walked the same samples; this keeps a disagreement from writing past the ray's
-        // slots (the neighbour's, or past the buffer for the last ray)
-        if (save && slot >= fs[r + 1]) break;
-        float g[3];
-        grid_coords(s, p, g);
-        const Cell cell = locate(g, s.res[0], s.res[1], s.res[2]);
-        {
-          // the reads are memory-bound (the grids are far larger than the caches): ask for the corners
-          // PF_DIST steps ahead now, so that they arrive while this sample's exponentials are computed
-          const float tn = t + PF_DIST * s.step;
-          const float pn[3] = {o[0] + tn * d[0], o[1] + tn * d[1], o[2] + tn * d[2]};
-          float gn[3];
-          grid_coords(s, pn, gn);
-          const int64_t bn = locate(gn, s.res[0], s.res[1], s.res[2]).base;
-          for (int c = 0; c < 8; c += 2) {
-            __builtin_prefetch(dens + bn + off[c]);
-            __builtin_prefetch(col + (bn + off[c]) * C3);
-          }
-        }
-        corner_weights(cell, w8);
-        float raw = 0.f;
-        for (int c = 0; c < 8; ++c) raw += w8[c] * dens[cell.base + off[c]];
-        const float x = raw + s.shift;
-        const Opacity op = opacity_of(s, x);
-        const float w = T * op.alpha;
-        acc_w += w;
-        acc_wt += w * t;
-        if (!crossed && acc_w >= 0.5f) {
-          // render.median_depth: inside this interval the weight so far is 1 - T exp(-sigma s)
-          crossed = true;
-          const float frac = std::log(std::max(T / 0.5f, 1.f)) / std::max(step_tau(s, x), 1e-12f);
-          t_median = (t - 0.5f * s.step) + s.step * std::min(std::max(frac, 0.f), 1.f);
-        }
-        const bool is_live = w > s.colour_thr && T > s.t_term;
-        float c3[3] = {0.f, 0.f, 0.f};
-        if (is_live) {
-          for (int64_t j = 0; j < C3; ++j) coef[j] = 0.f;
-          for (int c = 0; c < 8; ++c) {
-            const float* gr = col + (cell.base + off[c]) * C3;
-            for (int64_t j = 0; j < C3; ++j) coef[j] += w8[c] * gr[j];
-          }
-          for (int ch = 0; ch < 3; ++ch) {
-            float logit = 0.f;
-            for (int j = 0; j < s.K; ++j) logit += coef[ch * s.K + j] * basis[j];
-            c3[ch] = 1.f / (1.f + std::exp(-logit));
-            acc_rgb[ch] += w * c3[ch];
-          }
-          ++nc;
-        }
-        if (save) {
-          pb[slot] = cell.base;
-          for (int a = 0; a < 3; ++a) pf[3 * slot + a] = cell.f[a];
-          pds[slot] = op.dsigma;
-          pT[slot] = T;
-          pw[slot] = w;
-          for (int ch = 0; ch < 3; ++ch) pc[3 * slot + ch] = c3[ch];
-          pl[slot] = is_live;
-          pr[slot] = r;
-          ++slot;
-        }
-        ++n;
-        // behind this, T < t_term: no sample could be live, and the opacity they add is below t_term
-        T_run *= op.keep;
-        T = static_cast<float>(T_run);
-        if (s.terminate && T < s.t_term) break;
-      }
-      for (int ch = 0; ch < 3; ++ch) out_rgb[3 * r + ch] = acc_rgb[ch];
-      out_op[r] = acc_w;
-      out_de[r] = acc_w > 1e-10f ? acc_wt / acc_w : 0.f;
-      out_dm[r] = t_median;
-      cnt[r] = n;
-      n_samples[tid] += n;
-      n_colour[tid] += nc;
-    }
+    int64_t ns = 0, nc = 0;
+    if (s.degree == 0) (save ? march_rays<1, true> : march_rays<1, false>)(s, in, out, off, b, e, ns, nc);
+    else if (s.degree == 1) (save ? march_rays<4, true> : march_rays<4, false>)(s, in, out, off, b, e, ns, nc);
+    else (save ? march_rays<9, true> : march_rays<9, false>)(s, in, out, off, b, e, ns, nc);
+    n_samples[tid] += ns;
+    n_colour[tid] += nc;
   });
   int64_t total = 0, total_c = 0;
   for (int i = 0; i < nthreads; ++i) {
@@ -469,6 +525,97 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   return {rgb, opacity, stats, depth_expected, depth_median, first, count, base, frac, dsigmas, Ts, ws, crgb, live,
           ray};
 }
+
+namespace {
+
+// What the backward's scatter reads per sample, and the buffers it writes.
+struct ScatterIn {
+  const int64_t* base;
+  const float* frac;
+  const bool* live;
+  const int64_t* ray;
+  const float* dirs;
+  const float* g_raw;
+  const float* g_logit;
+  int64_t M;
+};
+struct ScatterOut {
+  float* grad_density;
+  float* grad_colour;
+  bool* mark_density;
+  bool* mark_colour;
+};
+
+// Every sample's gradient into the grid rows [lo, hi), in sample order. K (SH coefficients per channel)
+// is a template argument so that the per-corner loops unroll; the pointers are this function's own
+// values, which the mark stores (bytes, which may alias anything) cannot make the compiler reload.
+template <int K>
+void scatter_rows(const ScatterIn in, const ScatterOut out, const int64_t* off8, int64_t lo, int64_t hi, bool& bad_d_out,
+                  bool& bad_c_out) {
+  constexpr int64_t C3 = 3 * K;
+  const int64_t* __restrict__ pb = in.base;
+  const float* __restrict__ pf = in.frac;
+  const bool* __restrict__ pl = in.live;
+  const int64_t* __restrict__ pr = in.ray;
+  const float* __restrict__ g_raw = in.g_raw;
+  const float* __restrict__ g_logit = in.g_logit;
+  float* __restrict__ gd = out.grad_density;
+  float* __restrict__ gcol = out.grad_colour;
+  bool* __restrict__ md = out.mark_density;
+  bool* __restrict__ mc = out.mark_colour;
+  const int64_t M = in.M;
+  int64_t off[8];
+  for (int c = 0; c < 8; ++c) off[c] = off8[c];
+  const int64_t span = off[7];
+  bool bad_d = false, bad_c = false;
+  float w8[8], basis[9];
+  for (int64_t i = 0; i < M; ++i) {
+    if (i + BW_PF < M) {
+      // the gradient rows are read-modify-written at random: ask for a later sample's rows now
+      const int64_t bp = pb[i + BW_PF];
+      if (bp >= 0 && bp + span >= lo && bp < hi) {
+        const bool lv = pl[i + BW_PF];
+        for (int c = 0; c < 8; c += 2) {
+          __builtin_prefetch(gd + bp + off[c], 1);
+          if (lv) __builtin_prefetch(gcol + (bp + off[c]) * C3, 1);
+        }
+      }
+    }
+    const int64_t b0 = pb[i];
+    if (b0 < 0 || b0 + span < lo || b0 >= hi) continue;
+    Cell cell;
+    cell.base = b0;
+    for (int a = 0; a < 3; ++a) cell.f[a] = pf[3 * i + a];
+    corner_weights(cell, w8);
+    const bool is_live = pl[i];
+    if (is_live) sh_basis(in.dirs + 3 * pr[i], K == 1 ? 0 : (K == 4 ? 1 : 2), basis);
+    const float gr_i = g_raw[i];
+    const float gl3[3] = {g_logit[3 * i], g_logit[3 * i + 1], g_logit[3 * i + 2]};
+    for (int c = 0; c < 8; ++c) {
+      const int64_t row = b0 + off[c];
+      if (row < lo || row >= hi) continue;
+      const float v = gd[row] + w8[c] * gr_i;
+      gd[row] = v;
+      bad_d |= !std::isfinite(v);
+      md[row] = true;
+      if (!is_live) continue;
+      mc[row] = true;
+      float* gr = gcol + row * C3;
+      for (int ch = 0; ch < 3; ++ch) {
+        const float gl = w8[c] * gl3[ch];
+        for (int j = 0; j < K; ++j) {
+          const float u = gr[ch * K + j] + gl * basis[j];
+          gr[ch * K + j] = u;
+          bad_c |= !std::isfinite(u);
+        }
+      }
+    }
+  }
+  bad_d_out = bad_d;
+  bad_c_out = bad_c;
+}
+
+}  // namespace
 
 // Gradients of a loss on (rgb, opacity) into the density (N,1) and colour (N,3K) gradient buffers
 // (accumulated), and the rows the forward read set in the two (N,) masks. Returns whether every row it
@@ -548,51 +695,17 @@ std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opa
   bool* mc = mark_colour.data_ptr<bool>();
   int64_t off[8];
   corner_offsets(res[1], res[2], off);
-  const int64_t span = off[7];
   const int parts = std::max(1, at::get_num_threads());
   std::vector<char> bad_density(parts, 0), bad_colour(parts, 0);
+  const ScatterIn in{pb, pf, pl, pr, D, g_raw.data(), g_logit.data(), M};
+  const ScatterOut out{gd, gcol, md, mc};
   at::parallel_for(0, parts, 1, [&](int64_t b, int64_t e) {
-    float w8[8], basis[9];
     for (int64_t part = b; part < e; ++part) {
-      bool bad_d = false, bad_c = false;
       const int64_t lo = N * part / parts, hi = N * (part + 1) / parts;
-      for (int64_t i = 0; i < M; ++i) {
-        if (i + BW_PF < M) {
-          // the gradient rows are read-modify-written at random: ask for a later sample's rows now
-          const int64_t bp = pb[i + BW_PF];
-          if (bp >= 0 && bp + span >= lo && bp < hi) {
-            for (int c = 0; c < 8; c += 2) {
-              __builtin_prefetch(gd + bp + off[c], 1);
-              if (pl[i + BW_PF]) __builtin_prefetch(gcol + (bp + off[c]) * C3, 1);
-            }
-          }
-        }
-        const int64_t b0 = pb[i];
-        if (b0 < 0 || b0 + span < lo || b0 >= hi) continue;
-        Cell cell;
-        cell.base = b0;
-        for (int a = 0; a < 3; ++a) cell.f[a] = pf[3 * i + a];
-        corner_weights(cell, w8);
-        const bool is_live = pl[i];
-        if (is_live) sh_basis(D + 3 * pr[i], static_cast<int>(degree), basis);
-        for (int c = 0; c < 8; ++c) {
-          const int64_t row = b0 + off[c];
-          if (row < lo || row >= hi) continue;
-          gd[row] += w8[c] * g_raw[i];
-          bad_d |= !std::isfinite(gd[row]);
-          md[row] = true;
-          if (!is_live) continue;
-          mc[row] = true;
-          float* gr = gcol + row * C3;
-          for (int ch = 0; ch < 3; ++ch) {
-            const float gl = w8[c] * g_logit[3 * i + ch];
-            for (int j = 0; j < K; ++j) {
-              gr[ch * K + j] += gl * basis[j];
-              bad_c |= !std::isfinite(gr[ch * K + j]);
-            }
-          }
-        }
-      }
+      bool bad_d = false, bad_c = false;
+      if (degree == 0) scatter_rows<1>(in, out, off, lo, hi, bad_d, bad_c);
+      else if (degree == 1) scatter_rows<4>(in, out, off, lo, hi, bad_d, bad_c);
+      else scatter_rows<9>(in, out, off, lo, hi, bad_d, bad_c);
       bad_density[part] = bad_d;
       bad_colour[part] = bad_c;
     }
