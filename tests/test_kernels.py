@@ -435,7 +435,7 @@ def test_mismatched_buffers_are_refused_not_read_past():
         k.trilinear_backward_grid_into(torch.zeros(8, 1), torch.zeros(2, 1), torch.zeros(3, 3), 2, 2, 2)
 
     field, (o, d, near, far, _) = _render_case("random")
-    args = [field.density.detach(), field.colour.detach(), field.occupancy.contiguous()]
+    args = [field.density.detach(), field.colour.detach(), field.occupancy.contiguous(), torch.zeros(0, dtype=torch.uint8)]
     rest = [[float(v) for v in field.aabb.reshape(-1).tolist()], list(field.res), field.shift, field.voxel_size,
             field.step]
     tail = [1e-4, 1e-4, False, 4096, True]
@@ -445,6 +445,27 @@ def test_mismatched_buffers_are_refused_not_read_past():
         k.render_forward(*args, o, d, near[:-1], far, o.new_zeros(0), *rest, field.sh_degree, *tail)
     with pytest.raises(RuntimeError):
         k.render_forward(*args, o, d, near, far, o.new_zeros(0), *rest, 3, *tail)
+    with pytest.raises(RuntimeError):  # a coarse occupancy of another grid's shape
+        k.render_forward(*args[:3], torch.zeros(1, 1, 1, dtype=torch.uint8), o, d, near, far, o.new_zeros(0), *rest,
+                         field.sh_degree, *tail)
+
+
+def test_the_coarse_occupancy_is_rebuilt_when_the_occupancy_changes():
+    """The trainer's renders reuse one coarse occupancy per grid; a grid changed in place (or replaced)
+    must render as a field that never saw the old one."""
+    def fresh(occ):
+        f, rays = _render_case("random")
+        f.occupancy = occ.clone()
+        return f, rays
+
+    field, (o, d, near, far, bg) = _render_case("random")
+    render_grid(field, o, d, near, far, bg)  # builds and keeps the coarse occupancy of the full grid
+    sparse = _sparse_occupancy(field.occupancy.shape)
+    field.occupancy.copy_(sparse)  # in place: the same tensor object, a new version
+    ref_field, _ = fresh(sparse)
+    assert torch.equal(render_grid(field, o, d, near, far, bg)["rgb"], render_grid(ref_field, o, d, near, far, bg)["rgb"])
+    field.occupancy = torch.zeros_like(sparse)  # replaced, as update_occupancy does
+    assert float(render_grid(field, o, d, near, far, bg)["opacity"].detach().abs().max()) == 0.0
 
 
 def test_a_build_lock_left_by_an_interrupted_build_is_cleared_and_a_live_one_kept(tmp_path):

@@ -289,6 +289,19 @@ def march(field: GridField, rays_o: torch.Tensor, rays_d: torch.Tensor, near: to
     return ray_ids, ts, pos, K
 
 
+def _occupancy_blocks(field, k) -> torch.Tensor:
+    """The kernels' coarse occupancy (per 8^3 cells) for the field's occupancy grid, built once per grid:
+    the trainer replaces the grid when it updates it, so the tensor object and its in-place version
+    say when it changed."""
+    occ = field.occupancy
+    cached = getattr(field, "_blocks_cache", None)
+    if cached is not None and cached[0] is occ and cached[1] == occ._version:
+        return cached[2]
+    blocks = k.occupancy_blocks(occ.contiguous())
+    field._blocks_cache = (occ, occ._version, blocks)
+    return blocks
+
+
 class _FusedRender(torch.autograd.Function):
     """The compiled march-and-composite (kernels/render_ops.cpp): rgb before the background, opacity,
     and (without gradient) the expected and median depth."""
@@ -301,7 +314,8 @@ class _FusedRender(torch.autograd.Function):
         k = load()
         aabb = [float(v) for v in field.aabb.reshape(-1).tolist()]
         res = list(field.res)
-        out = k.render_forward(density.detach(), colour.detach(), field.occupancy.contiguous(), rays_o, rays_d,
+        out = k.render_forward(density.detach(), colour.detach(), field.occupancy.contiguous(),
+                               _occupancy_blocks(field, k), rays_o, rays_d,
                                near, far, jitter if jitter is not None else rays_o.new_zeros(0), aabb, res,
                                field.shift, field.voxel_size, field.step, field.sh_degree,
                                colour_weight_threshold, render.T_TERMINATE, terminate, 4096, save)

@@ -344,8 +344,9 @@ int64_t tv_add_rows(torch::Tensor grid, torch::Tensor grad, torch::Tensor mark, 
 }
 
 // render_ops.cpp
+torch::Tensor occupancy_blocks(torch::Tensor occupancy);
 std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor colour, torch::Tensor occupancy,
-                                          torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor near,
+                                          torch::Tensor blocks, torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor near,
                                           torch::Tensor far, torch::Tensor jitter, std::vector<double> aabb,
                                           std::vector<int64_t> res, double shift, double voxel, double step,
                                           int64_t degree, double colour_thr, double t_term, bool terminate,
@@ -365,6 +366,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
   mod.def("touched_rows", &touched_rows);
   mod.def("row_adam_update", &row_adam_update);
   mod.def("tv_add_rows", &tv_add_rows);
+  mod.def("occupancy_blocks", &occupancy_blocks);
   mod.def("render_forward", &render_forward);
   mod.def("render_backward", &render_backward);
 }

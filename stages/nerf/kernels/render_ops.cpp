@@ -242,34 +242,46 @@ inline Opacity opacity_of(const Setup& s, float x) {
 
 // The coarse occupancy, per BLOCK^3 cells: 0 where none of them is occupied, 2 where all are (the march
 // then needs no cell lookup: the cells' flags are a grid several times larger than a core's cache), 1 else.
-void build_blocks(Setup& s, std::vector<uint8_t>& blocks) {
-  for (int a = 0; a < 3; ++a) s.nblocks[a] = (s.cells[a] + BLOCK - 1) / BLOCK;
-  const int64_t nb1 = s.nblocks[1], nb2 = s.nblocks[2];
-  blocks.assign(s.nblocks[0] * nb1 * nb2, 0);
-  uint8_t* bl = blocks.data();
-  const int64_t c0 = s.cells[0], c1 = s.cells[1], c2 = s.cells[2];
+void fill_blocks(const bool* occ, const int64_t* cells, const int64_t* nblocks, uint8_t* bl) {
+  const int64_t nb1 = nblocks[1], nb2 = nblocks[2];
+  const int64_t c0 = cells[0], c1 = cells[1], c2 = cells[2];
   // one block slab per task: no two tasks write the same flag
-  at::parallel_for(0, s.nblocks[0], 1, [&](int64_t b, int64_t e) {
+  at::parallel_for(0, nblocks[0], 1, [&](int64_t b, int64_t e) {
     std::vector<int32_t> count(nb1 * nb2);
     for (int64_t bx = b; bx < e; ++bx) {
       std::fill(count.begin(), count.end(), 0);
       const int64_t i1 = std::min((bx + 1) * BLOCK, c0);
       for (int64_t i = bx * BLOCK; i < i1; ++i)
         for (int64_t j = 0; j < c1; ++j) {
-          const bool* row = s.occ + (i * c1 + j) * c2;
+          const bool* row = occ + (i * c1 + j) * c2;
           int32_t* crow = count.data() + (j / BLOCK) * nb2;
           for (int64_t l = 0; l < c2; ++l) crow[l / BLOCK] += row[l];
         }
       for (int64_t by = 0; by < nb1; ++by)
         for (int64_t bz = 0; bz < nb2; ++bz) {
-          const int64_t cells = (i1 - bx * BLOCK) * (std::min((by + 1) * BLOCK, c1) - by * BLOCK) *
-                                (std::min((bz + 1) * BLOCK, c2) - bz * BLOCK);
+          const int64_t n_cells = (i1 - bx * BLOCK) * (std::min((by + 1) * BLOCK, c1) - by * BLOCK) *
+                                  (std::min((bz + 1) * BLOCK, c2) - bz * BLOCK);
           const int32_t n = count[by * nb2 + bz];
-          bl[(bx * nb1 + by) * nb2 + bz] = n == 0 ? 0 : (n == cells ? 2 : 1);
+          bl[(bx * nb1 + by) * nb2 + bz] = n == 0 ? 0 : (n == n_cells ? 2 : 1);
         }
     }
   });
-  s.blocks = bl;
+}
+
+// s.blocks from a tensor the caller built with occupancy_blocks for this occupancy (it changes only when
+// the occupancy does, so the trainer builds it once per update, not once per step), or built here
+void use_blocks(Setup& s, const torch::Tensor& given, std::vector<uint8_t>& own) {
+  for (int a = 0; a < 3; ++a) s.nblocks[a] = (s.cells[a] + BLOCK - 1) / BLOCK;
+  if (given.numel() > 0) {
+    TORCH_CHECK(given.scalar_type() == torch::kUInt8 && given.is_contiguous() && given.dim() == 3 &&
+                    given.size(0) == s.nblocks[0] && given.size(1) == s.nblocks[1] && given.size(2) == s.nblocks[2],
+                "render_ops: the coarse occupancy does not match the occupancy grid (build it with occupancy_blocks)");
+    s.blocks = given.data_ptr<uint8_t>();
+    return;
+  }
+  own.assign(s.nblocks[0] * s.nblocks[1] * s.nblocks[2], 0);
+  fill_blocks(s.occ, s.cells, s.nblocks, own.data());
+  s.blocks = own.data();
 }
 
 // The samples one ray marches through in occupied cells (an upper bound on what it evaluates).
@@ -428,12 +440,27 @@ void march_rays(const Setup s, const MarchIn in, const MarchOut out, const int64
 
 }  // namespace
 
+// The coarse occupancy render_forward jumps across: (ceil(cx/8), ceil(cy/8), ceil(cz/8)) uint8, per 8^3
+// cells 0 (none occupied), 1 (some) or 2 (all).
+torch::Tensor occupancy_blocks(torch::Tensor occupancy) {
+  TORCH_CHECK(occupancy.scalar_type() == torch::kBool && occupancy.is_contiguous() && occupancy.dim() == 3,
+              "render_ops: a contiguous bool occupancy grid");
+  int64_t cells[3], nb[3];
+  for (int a = 0; a < 3; ++a) {
+    cells[a] = occupancy.size(a);
+    nb[a] = (cells[a] + BLOCK - 1) / BLOCK;
+  }
+  auto out = torch::zeros({nb[0], nb[1], nb[2]}, occupancy.options().dtype(torch::kUInt8));
+  fill_blocks(occupancy.data_ptr<bool>(), cells, nb, out.data_ptr<uint8_t>());
+  return out;
+}
+
 // rgb (R,3) without background, opacity (R,), stats [samples, colour samples], the expected and median
 // depth (R,) (0 where the ray gathered no weight / never reached half), and, with save, what the
 // backward needs: per ray its first sample slot (R+1) and sample count (R); per slot the cell, the
 // softplus slope at its raw density, T, the colour (where live) and the ray.
 std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor colour, torch::Tensor occupancy,
-                                          torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor near,
+                                          torch::Tensor blocks, torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor near,
                                           torch::Tensor far, torch::Tensor jitter, std::vector<double> aabb,
                                           std::vector<int64_t> res, double shift, double voxel, double step,
                                           int64_t degree, double colour_thr, double t_term, bool terminate,
@@ -446,8 +473,8 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   far = far.contiguous();
   Setup s = make_setup(density, colour, occupancy, aabb, res, shift, voxel, step, degree, colour_thr, t_term,
                        terminate, max_samples);
-  std::vector<uint8_t> blocks;
-  build_blocks(s, blocks);
+  std::vector<uint8_t> own_blocks;
+  use_blocks(s, blocks, own_blocks);
   const int64_t R = rays_o.size(0);
   TORCH_CHECK(rays_o.dim() == 2 && rays_o.size(1) == 3 && rays_d.sizes() == rays_o.sizes() && near.numel() == R &&
                   far.numel() == R, "render_ops: rays_o, rays_d (R,3) and near, far (R,)");
