@@ -377,16 +377,18 @@ def test_a_non_finite_render_gradient_refuses_the_step():
     assert step(False)  # and the buffers were cleared: the next step is clean
 
 
-def test_total_variation_on_the_rows_a_step_read_matches_its_definition_and_the_kernel():
+@pytest.mark.parametrize("channels", [1, 3, 4, 27])
+def test_total_variation_on_the_rows_a_step_read_matches_its_definition_and_the_kernel(channels):
     """tv_gradient_rows is the float64 autograd gradient of weight / (2M) * sum_v sum_n |g_v - g_n|^2
     over the marked rows v with their neighbours n held; the kernel gives the same on float32 (edge
-    and corner rows included), leaves unmarked rows alone, and the same bits on 1 or 2 threads."""
+    and corner rows included), leaves unmarked rows alone, and the same bits on 1 or 2 threads (for the
+    grid's usual channel counts, which the kernel unrolls, and for another)."""
     from stages.nerf.grid import tv_gradient_rows
 
     gen = torch.Generator().manual_seed(11)
     res = (6, 5, 7)
     n = math.prod(res)
-    grid = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    grid = torch.randn(n, channels, generator=gen, dtype=torch.float64)
     mark = torch.rand(n, generator=gen) < 0.35
     mark[[0, n - 1]] = True  # two corners
     rows = mark.nonzero().squeeze(1)
@@ -407,14 +409,14 @@ def test_total_variation_on_the_rows_a_step_read_matches_its_definition_and_the_
         before = torch.get_num_threads()
         torch.set_num_threads(threads)
         try:
-            buf = torch.full((n, 4), 0.25)
+            buf = torch.full((n, channels), 0.25)
             assert k.tv_add_rows(grid.float(), buf, mark, list(res), weight) == len(rows)
         finally:
             torch.set_num_threads(before)
         outs.append(buf)
     assert torch.equal(outs[0], outs[1])
     _close(outs[0][rows] - 0.25, ref.float(), 1e-5)
-    assert torch.equal(outs[0][~mark], torch.full((int((~mark).sum()), 4), 0.25))
+    assert torch.equal(outs[0][~mark], torch.full((int((~mark).sum()), channels), 0.25))
 
 
 def test_mismatched_buffers_are_refused_not_read_past():

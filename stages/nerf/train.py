@@ -711,7 +711,9 @@ class Trainer:
                 continue
             k = _fused(p)
             if k is not None and getattr(p, "row_grad", None) is not None:
-                mark = k.touched_rows(p.row_grad, list(reads))[0]
+                # the render kernel's own row mask is the answer (touched_rows would scan its gradient too)
+                one = len(reads) == 1 and reads[0].dtype == torch.bool and reads[0].numel() == p.shape[0]
+                mark = reads[0] if one else k.touched_rows(p.row_grad, list(reads))[0]
                 k.tv_add_rows(p.detach(), p.row_grad, mark, list(m.res), float(weight))
                 continue
             mark = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)

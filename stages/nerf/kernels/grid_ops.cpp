@@ -301,6 +301,39 @@ void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, t
   });
 }
 
+namespace {
+// tv_add_rows on the rows [i0, i1) of the first axis, C channels (a template argument where it is one of
+// the grid's usual widths, so that the channel loops unroll); neighbours in the order +x -x +y -y +z -z
+template <int64_t CT>
+void tv_slab(const float* __restrict__ g, float* __restrict__ out, const bool* __restrict__ mk, int64_t C_rt,
+             const int64_t* res, float scale, int64_t i0, int64_t i1) {
+  const int64_t C = CT > 0 ? CT : C_rt;
+  const int64_t R0 = res[0], R1 = res[1], R2 = res[2];
+  const int64_t sx = R1 * R2 * C, sy = R2 * C;
+  float acc[32];
+  std::vector<float> wide(CT > 0 ? 0 : C);
+  float* a = CT > 0 ? acc : wide.data();
+  for (int64_t i = i0; i < i1; ++i)
+    for (int64_t j = 0; j < R1; ++j) {
+      const int64_t row0 = (i * R1 + j) * R2;
+      for (int64_t l = 0; l < R2; ++l) {
+        if (!mk[row0 + l]) continue;
+        const float* gv = g + (row0 + l) * C;
+        for (int64_t c = 0; c < C; ++c) a[c] = 0.f;
+        const bool has[6] = {i + 1 < R0, i > 0, j + 1 < R1, j > 0, l + 1 < R2, l > 0};
+        const int64_t step[6] = {sx, -sx, sy, -sy, C, -C};
+        for (int n = 0; n < 6; ++n) {
+          if (!has[n]) continue;
+          const float* gn = gv + step[n];
+          for (int64_t c = 0; c < C; ++c) a[c] += gv[c] - gn[c];
+        }
+        float* o = out + (row0 + l) * C;
+        for (int64_t c = 0; c < C; ++c) o[c] += scale * a[c];
+      }
+    }
+}
+}  // namespace
+
 // Total variation on the marked rows (the ones the step's render read): each gets
 // weight / M * sum over its 6 grid neighbours of (g_v - g_n), M the number of marked rows: the
 // gradient of weight / (2M) * sum_v sum_n |g_v - g_n|^2 with the neighbours held, so that a step
@@ -311,33 +344,30 @@ int64_t tv_add_rows(torch::Tensor grid, torch::Tensor grad, torch::Tensor mark, 
   TORCH_CHECK(grid.is_contiguous() && grad.is_contiguous() && mark.is_contiguous(), "grid_ops: contiguous tv");
   TORCH_CHECK(res.size() == 3 && grid.size(0) == res[0] * res[1] * res[2] && mark.numel() == grid.size(0) &&
                   grad.sizes() == grid.sizes(), "grid_ops: tv shapes");
-  const int64_t N = grid.size(0), C = grid.size(1), R1 = res[1], R2 = res[2];
-  const int64_t strides[3] = {R1 * R2, R2, 1};
+  const int64_t N = grid.size(0), C = grid.size(1);
   const float* g = grid.data_ptr<float>();
   float* out = grad.data_ptr<float>();
   const bool* mk = mark.data_ptr<bool>();
-  int64_t M = 0;
-  for (int64_t r = 0; r < N; ++r) M += mk[r];
+  const uint8_t* mb = reinterpret_cast<const uint8_t*>(mk);
+  const int64_t M = at::parallel_reduce(
+      0, N, 1 << 16, int64_t(0),
+      [&](int64_t b, int64_t e, int64_t n) {
+        for (int64_t r = b; r < e; ++r) n += mb[r];
+        return n;
+      },
+      [](int64_t x, int64_t y) { return x + y; });
   if (M == 0 || weight == 0.0) return M;
   const float scale = static_cast<float>(weight / static_cast<double>(M));
-  at::parallel_for(0, N, 4096, [&](int64_t begin, int64_t end) {
-    std::vector<float> acc(C);
-    for (int64_t r = begin; r < end; ++r) {
-      if (!mk[r]) continue;
-      const int64_t ijk[3] = {r / strides[0], (r / R2) % R1, r % R2};
-      std::fill(acc.begin(), acc.end(), 0.f);
-      const float* gv = g + r * C;
-      for (int d = 0; d < 3; ++d) {
-        if (ijk[d] + 1 < res[d]) {
-          const float* gn = gv + strides[d] * C;
-          for (int64_t c = 0; c < C; ++c) acc[c] += gv[c] - gn[c];
-        }
-        if (ijk[d] > 0) {
-          const float* gn = gv - strides[d] * C;
-          for (int64_t c = 0; c < C; ++c) acc[c] += gv[c] - gn[c];
-        }
-      }
-      for (int64_t c = 0; c < C; ++c) out[r * C + c] += scale * acc[c];
+  const int64_t rs[3] = {res[0], res[1], res[2]};
+  // by slabs of the first axis: each row's sum is its own, in a fixed order, so the same bits on any
+  // number of threads
+  at::parallel_for(0, res[0], 1, [&](int64_t i0, int64_t i1) {
+    switch (C) {
+      case 1: tv_slab<1>(g, out, mk, C, rs, scale, i0, i1); break;
+      case 3: tv_slab<3>(g, out, mk, C, rs, scale, i0, i1); break;
+      case 12: tv_slab<12>(g, out, mk, C, rs, scale, i0, i1); break;
+      case 27: tv_slab<27>(g, out, mk, C, rs, scale, i0, i1); break;
+      default: tv_slab<0>(g, out, mk, C, rs, scale, i0, i1);
     }
   });
   return M;
