@@ -18,7 +18,7 @@ $(STAMP): requirements.txt scripts/system-deps.sh $(wildcard stages/nerf/kernels
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.txt
 	$(PY) -c "import open3d, pymeshlab, pycolmap, cv2, torch; print('environment ready: torch', torch.__version__)"
-	$(PY) -m stages.nerf.kernels || echo "grid kernels not built: the pure-torch path runs instead (3-4x slower)"
+	$(PY) -m stages.nerf.kernels || echo "grid kernels not built: the pure-torch path runs instead (about 5x slower)"
 	touch $(STAMP)
 
 # the report's 3-D view (three.js from npm, bundled once); without it the report says why and keeps its pictures
