@@ -530,3 +530,17 @@ def test_the_avx2_build_trains_the_same_bits_as_the_baseline_build(tmp_path):
         finally:
             kernels._state["module"] = avx2
         assert torch.equal(ours[0], base[0]) and torch.equal(ours[1], base[1])
+
+
+def test_the_instruction_set_follows_the_cpu_and_can_be_turned_off(monkeypatch):
+    """AVX2 only where torch finds it on an x86-64 CPU, never with fused multiply-add (it would round
+    differently from the torch path), and PIPELINE_KERNELS_ISA=baseline turns it off."""
+    import platform
+
+    flags = kernels.isa_flags()
+    x86 = platform.machine().lower() in ("x86_64", "amd64")
+    has_avx2 = torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")
+    assert (flags == ["-mavx2", "-ffp-contract=off"]) == (x86 and has_avx2)
+    assert not any("fma" in f or f.startswith("-march") for f in flags)
+    monkeypatch.setenv("PIPELINE_KERNELS_ISA", "baseline")
+    assert kernels.isa_flags() == []
