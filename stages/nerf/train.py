@@ -346,8 +346,8 @@ def render_rays(model, rays_o, rays_d, near, far, background, generator=None, ji
 
 PER_RAY = ("rgb", "opacity", "depth_expected", "depth_median")
 DENSITY_RAW_BOUNDS = (-60.0, 60.0)
-"""The grid's raw density stays in this range: softplus(60) / voxel is opaque at any step, softplus(-60)
-is zero, and beyond it a gradient step could overflow."""
+"""The grid's raw density stays in this range (RowAdam clamps what a step moves): at 60 a half-voxel step
+is opaque (alpha within 1e-12 of 1), at -60 the density is about 1e-26, and past it a step could overflow."""
 
 
 def probe_stride(height: int, width: int, max_pixels: int) -> int:
