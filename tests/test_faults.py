@@ -53,7 +53,9 @@ def _cfg():
     return load_config("tiny", overrides=POSED_FULL_SETS)
 
 
-@pytest.mark.parametrize("stage", LATER)
+# the nerf case retrains the field (~50 s): `make test-all` runs it; a kill during training and its rerun are
+# in test_signal_during_training_then_rerun_gives_the_same_mesh, which `make test` keeps
+@pytest.mark.parametrize("stage", [pytest.param("nerf", marks=pytest.mark.slow)] + LATER[1:])
 def test_crash_in_a_stage_keeps_the_finished_ones_and_the_rerun_matches(stage, posed_full_run, tmp_path, monkeypatch):
     import importlib
 

@@ -78,6 +78,7 @@ def test_a_dark_noisy_capture_registers_and_meshes_like_a_normal_one(tmp_path):
     assert _chamfer(dark) <= 1.5 * _chamfer(normal), (_chamfer(dark), _chamfer(normal))
 
 
+@pytest.mark.slow  # the whole pipeline's plane sweep without masks (~90 s); `make test-all` runs it
 def test_known_poses_with_almost_no_features_still_give_a_box_and_a_mesh(tmp_path, turntable):
     """The photos blurred until SIFT finds next to nothing, no masks: the box comes from what the photos
     agree on (not from points) and holds the object, and the plane sweep still makes a closed mesh whose
