@@ -238,7 +238,8 @@ constexpr int64_t ADAM_TILE = 64;  // rows per tile: one cache line of the row m
 }  // namespace
 
 // Adam on the marked rows, in place; the same arithmetic, in the same order, as grid.RowAdam, each
-// updated value then clamped to [lo, hi] (the rows a step did not move need no clamp). With zero_grad_rows the gradient is a persistent buffer (see grid.RowAdam): its rows are cleared
+// updated value then clamped to [lo, hi] (the rows a step did not move need no clamp). With
+// zero_grad_rows the gradient is a persistent buffer (see grid.RowAdam): its rows are cleared
 // once used, so that the next step's backward accumulates into zeros without touching all N rows.
 void row_adam_update(torch::Tensor param, torch::Tensor grad, torch::Tensor m, torch::Tensor v, torch::Tensor mark,
                      double lr, double beta1, double beta2, double c1, double c2, double eps, bool zero_grad_rows,
