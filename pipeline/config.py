@@ -172,6 +172,12 @@ class NerfConfig:
     fitted into the budget: for benchmarks of quality at a given training time, not repeatable."""
     batch_rays: int = 4096
     """Rays per training step (grid model)."""
+    pixel_samples: int = 1
+    """Rays a pixel, averaged into its colour (a square: s x s cells over the pixel, a stratified random
+    point in each while training, the cells' centres when evaluating). A photo's pixel is the mean of
+    the light over its area; one ray through its centre sees a point, which aliases along silhouettes
+    and fine structure. Training then draws batch_rays / pixel_samples pixels a step. The depth stage
+    still reads one ray through each pixel's centre."""
     holdout_every: int = 8
     """Views 0, n, 2n, ... are held out for evaluation (0: none); --holdout FILE overrides."""
     eval_every: int = 100

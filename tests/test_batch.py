@@ -110,6 +110,7 @@ def test_ray_batch_survives_a_killed_worker_and_gives_the_serial_meshes(serial, 
     assert not [p for p in out.rglob("*") if p.name.endswith((".tmp", ".partial"))]
 
 
+@pytest.mark.slow  # ~25 s beside the fixture: a local Ray cluster started for one scene (make test-all)
 def test_depth_views_on_two_ray_workers_match_the_in_process_ones(posed_full_run, tmp_path):
     """depth.ray_workers=2: each view rendered and refined by one of two Ray actors (a local Ray
     instance), written by the stage in view order: the same depth maps as the stage's own loop."""

@@ -477,3 +477,108 @@ def test_a_dark_capture_trains_at_the_gain_and_gives_back_photo_colours(tmp_path
     sel = mask & (z["z_depth_rendered"] > 0)
     ratio = z["rgb"][sel].mean() / photo[sel].mean()
     assert 0.6 < ratio < 1.4, ratio
+
+
+def test_subpixel_offsets_are_one_per_cell_of_the_pixel():
+    from stages.nerf.train import TrainingError, subpixel_offsets
+
+    fixed = subpixel_offsets(3, 4)
+    assert fixed.shape == (3, 4, 2)
+    assert sorted(map(tuple, fixed[0].tolist())) == [(-0.25, -0.25), (-0.25, 0.25), (0.25, -0.25), (0.25, 0.25)]
+    assert torch.equal(subpixel_offsets(1, 1), torch.zeros(1, 1, 2, dtype=torch.float64))
+    s = 3
+    drawn = subpixel_offsets(500, s * s, torch.Generator().manual_seed(0))
+    # each ray lies in its own 1/s x 1/s cell of the pixel, and covers that cell uniformly
+    cell = torch.floor((drawn + 0.5) * s)
+    assert torch.equal(cell, torch.floor((subpixel_offsets(500, s * s) + 0.5) * s))
+    assert drawn.abs().max() < 0.5
+    within = (drawn + 0.5) * s - cell
+    assert within.mean().item() == pytest.approx(0.5, abs=0.02) and within.std().item() == pytest.approx(12 ** -0.5, abs=0.02)
+    with pytest.raises(TrainingError, match="square"):
+        subpixel_offsets(1, 2)
+
+
+def test_rays_off_the_pixel_centre_go_through_the_offset_point(views):
+    from pipeline.geometry import pixels_to_rays
+    from stages.nerf.train import pixel_rays
+
+    train, _, cams, _ = views
+    H, W = train.sizes[1]
+    idx = torch.tensor([H * W + 5, H * W + 7 * W + 3, 2 * H * W - 1])  # view 1 (and its last pixel)
+    offsets = torch.tensor([[[0.3, -0.2], [-0.45, 0.45]]], dtype=torch.float64).expand(3, -1, -1)
+    o, d, near, far = pixel_rays(train, idx, offsets)
+    assert o.shape == (6, 3) and d.shape == (6, 3) and near.shape == (6,)
+    cam = cams[1]
+    pix = (idx - H * W).numpy()
+    uv = np.stack([pix % W + 0.5, pix // W + 0.5], 1).repeat(2, 0) + offsets.reshape(-1, 2).numpy()
+    o_ref, d_ref = pixels_to_rays(uv, np.asarray(cam["K"]), np.asarray(cam["c2w"]))
+    np.testing.assert_allclose(d.numpy(), d_ref, atol=1e-6)
+    np.testing.assert_allclose(o.numpy(), o_ref, atol=1e-6)
+    np.testing.assert_allclose(torch.stack([near, far], 1).numpy(), np.tile(cam["near_far"], (6, 1)), atol=1e-6)
+    centre = pixel_rays(train, idx, None)
+    assert torch.equal(centre[1], train.directions[idx])
+    # offsets of zero are the centre rays
+    assert torch.allclose(pixel_rays(train, idx, torch.zeros(3, 2, 2, dtype=torch.float64))[1].reshape(3, 2, 3)[:, 0],
+                          centre[1], atol=1e-7)
+
+
+def test_a_pixel_of_many_rays_sees_a_silhouette_as_the_fraction_it_covers():
+    """An opaque half-space seen square-on: a pixel rendered as the mean of s x s rays is covered by
+    the fraction of its area the half-space fills, to within the 1/(2s) of one column of cells; one
+    ray through its centre says 0 or 1."""
+    from stages.nerf.field import GridField
+    from stages.nerf.train import CameraRays, PixelColours, Views, render_views
+
+    H = W = 12
+    f = 40.0
+    cam = {"width": W, "height": H, "K": [[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]], "near_far": [1.0, 5.0],
+           "c2w": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -3.0], [0, 0, 0, 1]]}
+    rays = CameraRays([cam], "origins", "cpu")
+    blank = torch.zeros(H * W, 3, dtype=torch.uint8)
+    views = Views(["v"], rays, rays.column("directions"),
+                  PixelColours(blank, torch.full((H * W,), 255, dtype=torch.uint8), True, 1.0, 1.0, "rgb"),
+                  PixelColours(blank, torch.full((H * W,), 255, dtype=torch.uint8), True, 1.0, 1.0, "mask"),
+                  rays.column("near_far"), [(H, W)])
+    # a plate at z = 0 (3 units from the camera), opaque for x > edge_x: its edge falls at u = 6.42,
+    # off any pixel's centre and any cell boundary
+    u_edge = 6.42
+    edge_x = (u_edge - W / 2) * 3.0 / f
+    res = (641, 9, 9)
+    field = GridField(torch.tensor([[-1.0, -1, -1], [1, 1, 1]]), res)
+    with torch.no_grad():
+        x = torch.linspace(-1, 1, res[0])[:, None, None]
+        z = torch.linspace(-1, 1, res[2])[None, None, :]
+        raw = torch.where((x > edge_x) & (z.abs() < 1e-6), 60.0, -60.0).expand(*res)
+        field.density.copy_(raw.reshape(field.density.shape))
+    cols = torch.arange(W, dtype=torch.float64)
+    covered = (cols + 1 - u_edge).clamp(0, 1)
+    for s, tol in ((1, 0.5), (4, 1 / 8 + 0.03)):
+        opacity = render_views(field, views, torch.ones(3), per_pixel=s * s)[0]["opacity"].double()
+        err = (opacity[H // 2] - covered).abs()
+        assert err.max() <= tol, (s, opacity[H // 2], covered)
+        if s == 1:
+            assert err.max() > 0.3  # the centre ray misses the partial cover
+
+
+def test_training_on_many_rays_a_pixel_fits_the_photos(views):
+    curves = {}
+    for s in (1, 4):
+        t = _trainer(views, _small_cfg(pixel_samples=s, batch_rays=1024 * s, max_steps=60, eval_every=20))
+        t.fit()
+        assert t.step == 60 and t.events["nonfinite_steps"] == 0
+        curves[s] = [c["holdout_psnr_db"] for c in t.curve]
+    # measured: 19.3 -> 20.0 dB on one ray a pixel, 19.4 -> 20.2 dB on four, the same pixels a step
+    for s, curve in curves.items():
+        assert all(np.isfinite(curve)) and curve[-1] > curve[0] + 0.5, curves
+    assert curves[4][-1] > curves[1][-1] - 0.3, curves
+
+
+def test_many_rays_a_pixel_need_the_cameras():
+    from stages.nerf.train import TrainingError, Views, pixel_rays, subpixel_offsets
+
+    n = 4
+    views = Views(["v"], torch.zeros(n, 3), torch.tensor([[0.0, 0, 1]]).expand(n, 3), torch.zeros(n, 3),
+                  torch.ones(n), torch.tensor([[1.0, 2.0]]).expand(n, 2), [(2, 2)])
+    with pytest.raises(TrainingError, match="cameras"):
+        pixel_rays(views, torch.arange(n), subpixel_offsets(n, 4))
+    assert pixel_rays(views, torch.arange(n), None)[1].shape == (n, 3)

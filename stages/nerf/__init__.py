@@ -168,14 +168,14 @@ def run(ctx: StageContext) -> dict:
     held_eval = held if eval_names == held_names and gain == 1.0 else load_views(rays_dir, cams, eval_names, device,
                                                                                  has_masks)
     rows = evaluate_views(model, held_eval, bg, ctx.out_dir / "holdout", cfg.render_chunk, gain=gain,
-                          has_masks=has_masks) if held_names else []
+                          has_masks=has_masks, per_pixel=cfg.pixel_samples) if held_names else []
     eval_seconds = time.perf_counter() - t_eval
     # a few training views too, to show over-fitting next to the held-out figure
     n_probe = max(0, cfg.train_probe_views)
     probe = train_names[:: max(1, len(train_names) // max(n_probe, 1))][:n_probe]
     train_rows = evaluate_views(model, load_views(rays_dir, cams, probe, device, has_masks), bg,
                                 chunk=cfg.render_chunk, gain=gain, has_masks=has_masks,
-                                max_pixels=cfg.train_probe_max_pixels) if probe else []
+                                max_pixels=cfg.train_probe_max_pixels, per_pixel=cfg.pixel_samples) if probe else []
 
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, ctx.out_dir / "model.pt")
     spec = dict(model.spec(), background=bg.cpu().tolist(), has_masks=has_masks, exposure_gain=gain)

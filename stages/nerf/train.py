@@ -126,6 +126,12 @@ class CameraRays(_Column):
         return other
 
     def _rows(self, idx):
+        return self.through(idx, None)
+
+    def through(self, idx: torch.Tensor, offsets: torch.Tensor | None) -> torch.Tensor:
+        """The column's rows for the rays through pixel ``idx`` (N,) moved by ``offsets`` (N,2) pixels
+        (x, y) from the pixel centre (None: through the centre)."""
+        idx = idx.long()
         view = torch.searchsorted(self.starts, idx, right=True) - 1
         if self.what == "near_far":
             return self.near_far[view]
@@ -136,6 +142,9 @@ class CameraRays(_Column):
         width = self.width[view]
         u = (pix % width).double() + 0.5
         v = torch.div(pix, width, rounding_mode="floor").double() + 0.5
+        if offsets is not None:
+            u = u + offsets[:, 0].double()
+            v = v + offsets[:, 1].double()
         K = self.K[view]
         x = (u - K[:, 0, 2] - K[:, 0, 1] * (v - K[:, 1, 2]) / K[:, 1, 1]) / K[:, 0, 0]
         y = (v - K[:, 1, 2]) / K[:, 1, 1]
@@ -335,6 +344,41 @@ def view_dependence(field: GridField, views: Views, idx: torch.Tensor, backgroun
 # ---------------------------------------------------------------------------------- rendering
 
 
+def subpixel_offsets(pixels: int, per_pixel: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """(pixels, per_pixel, 2) offsets from each pixel's centre, in pixels: the centres of an s x s grid
+    of equal cells over the pixel (s = sqrt(per_pixel)), each moved to a uniform point of its own cell
+    when a generator is given (stratified), fixed when not. per_pixel 1 without a generator: the centre."""
+    s = int(round(math.sqrt(per_pixel)))
+    if s * s != per_pixel or s < 1:
+        raise TrainingError(f"nerf.pixel_samples must be a square (1, 4, 9, ...), not {per_pixel}")
+    g = (torch.arange(s, dtype=torch.float64) + 0.5) / s - 0.5
+    gv, gu = torch.meshgrid(g, g, indexing="ij")
+    cells = torch.stack([gu.reshape(-1), gv.reshape(-1)], 1)
+    if generator is None:
+        return cells.expand(pixels, -1, -1)
+    return cells + (torch.rand(pixels, per_pixel, 2, generator=generator, dtype=torch.float64) - 0.5) / s
+
+
+def pixel_rays(views: Views, idx: torch.Tensor, offsets: torch.Tensor | None):
+    """Origins, directions, near and far of the rays through pixels ``idx`` (N,) of ``views`` at
+    ``offsets`` (N,S,2) from their centres, as (N*S, ...) rows, pixel by pixel (None: one ray through
+    each centre)."""
+    if offsets is None or (offsets.shape[1] == 1 and not bool(offsets.any())):
+        return views.origins[idx], views.directions[idx], views.near_far[idx, 0], views.near_far[idx, 1]
+    if not isinstance(views.directions, CameraRays):
+        raise TrainingError("rays off the pixel centre (nerf.pixel_samples > 1) need views with their cameras")
+    S = offsets.shape[1]
+    rep = idx.long().repeat_interleave(S)
+    off = offsets.reshape(-1, 2).to(rep.device)
+    nf = views.near_far.through(rep, None)
+    return views.origins.through(rep, None), views.directions.through(rep, off), nf[:, 0], nf[:, 1]
+
+
+def pixel_mean(values: torch.Tensor, per_pixel: int) -> torch.Tensor:
+    """A pixel's value from its ``per_pixel`` rays: their mean (a photo's pixel averages the light over its area)."""
+    return values if per_pixel == 1 else values.reshape(-1, per_pixel, *values.shape[1:]).mean(1)
+
+
 def render_rays(model, rays_o, rays_d, near, far, background, generator=None, jitter=None,
                 want_depth=False, want_distortion=False):
     if isinstance(model, GridField):
@@ -371,27 +415,31 @@ def view_pixels(start: int, height: int, width: int, stride: int) -> tuple[torch
 
 @torch.no_grad()
 def _render_pixels(model, views: Views, idx: torch.Tensor, background, chunk: int, height: int, width: int,
-                   want_depth=False) -> dict:
-    """The rays ``idx`` of ``views`` rendered ``chunk`` at a time, as (height, width, ...) CPU tensors."""
+                   want_depth=False, per_pixel: int = 1) -> dict:
+    """The pixels ``idx`` of ``views`` rendered ``chunk`` rays at a time, as (height, width, ...) CPU
+    tensors; with ``per_pixel`` > 1 each pixel is the mean of that many rays on a fixed s x s pattern."""
     parts = []
-    for s in range(0, len(idx), chunk):
-        i = idx[s:s + chunk]
-        r = render_rays(model, views.origins[i], views.directions[i], views.near_far[i, 0], views.near_far[i, 1],
-                        background, want_depth=want_depth)
-        parts.append({k: r[k].cpu() for k in PER_RAY if k in r})
+    step = max(1, chunk // per_pixel)
+    for s in range(0, len(idx), step):
+        i = idx[s:s + step]
+        offsets = subpixel_offsets(len(i), per_pixel) if per_pixel > 1 else None
+        r = render_rays(model, *pixel_rays(views, i, offsets), background, want_depth=want_depth)
+        parts.append({k: pixel_mean(r[k], per_pixel).cpu() for k in PER_RAY if k in r})
     return {k: torch.cat([p[k] for p in parts]).reshape(height, width, *parts[0][k].shape[1:]) for k in parts[0]}
 
 
 @torch.no_grad()
-def render_views(model, views: Views, background, chunk: int = 8192, want_depth=False, stride: int = 1):
+def render_views(model, views: Views, background, chunk: int = 8192, want_depth=False, stride: int = 1,
+                 per_pixel: int = 1):
     """Render every view of ``views`` in chunks; returns a list of dicts of (H,W,...) CPU tensors
-    (with ``stride`` > 1: every stride-th row and column, (ceil(H/s), ceil(W/s), ...))."""
+    (with ``stride`` > 1: every stride-th row and column, (ceil(H/s), ceil(W/s), ...); ``per_pixel``
+    rays a pixel, averaged)."""
     was = model.training
     model.eval()
     outs, start = [], 0
     for H, W in views.sizes:
         idx, h, w = view_pixels(start, H, W, stride)
-        outs.append(_render_pixels(model, views, idx, background, chunk, h, w, want_depth))
+        outs.append(_render_pixels(model, views, idx, background, chunk, h, w, want_depth, per_pixel))
         start += H * W
     model.train(was)
     return outs
@@ -639,16 +687,21 @@ class Trainer:
     def train_step(self):
         cfg = self.cfg
         batch = cfg.batch_rays if isinstance(self.model, GridField) else cfg.vanilla_batch_rays
-        idx = self.train.sample(batch, self.gen)
+        S = cfg.pixel_samples
+        # S rays a pixel: as many rays a step, 1/S the pixels
+        idx = self.train.sample(max(1, batch // S), self.gen)
         tr = self.train
-        jitter = torch.rand(batch, generator=self.gen).to(self.device)
+        offsets = subpixel_offsets(len(idx), S, self.gen) if S > 1 else None
+        jitter = torch.rand(len(idx) * S, generator=self.gen).to(self.device)
         self.touched = ([], [])
         if isinstance(self.model, GridField):
             self.model.touched = self.touched
         grid = isinstance(self.model, GridField)
         distortion = grid and cfg.distortion_weight > 0
-        out = render_rays(self.model, tr.origins[idx], tr.directions[idx], tr.near_far[idx, 0], tr.near_far[idx, 1],
+        out = render_rays(self.model, *pixel_rays(tr, idx, offsets),
                           self.background(), generator=self.gen, jitter=jitter, want_distortion=distortion)
+        if S > 1:
+            out = dict(out, **{k: pixel_mean(out[k], S) for k in ("rgb", "opacity", "rgb_coarse") if k in out})
         target = tr.rgb[idx]
         mse = torch.mean((out["rgb"] - target) ** 2)
         loss = mse
@@ -694,7 +747,7 @@ class Trainer:
                 raise TrainingError(f"training diverged: {self.events['nonfinite_steps']} non-finite steps; "
                                     "lower nerf.lr_density / nerf.lr_colour (or nerf.vanilla_lr)")
             return None
-        return float(mse.detach()), out["samples"] / batch
+        return float(mse.detach()), out["samples"] / (len(idx) * S)
 
     @torch.no_grad()
     def add_total_variation(self):
@@ -734,11 +787,13 @@ class Trainer:
         self.model.eval()
         h = self.held
         vals = []
-        for s in range(0, len(self.val_idx), 8192):
-            i = self.val_idx[s:s + 8192]
-            r = render_rays(self.model, h.origins[i], h.directions[i], h.near_far[i, 0], h.near_far[i, 1],
+        S = self.cfg.pixel_samples
+        step = max(1, 8192 // S)
+        for s in range(0, len(self.val_idx), step):
+            i = self.val_idx[s:s + step]
+            r = render_rays(self.model, *pixel_rays(h, i, subpixel_offsets(len(i), S) if S > 1 else None),
                             self.background())
-            vals.append(((r["rgb"].clamp(0, 1) - h.rgb[i]) ** 2).sum())
+            vals.append(((pixel_mean(r["rgb"], S).clamp(0, 1) - h.rgb[i]) ** 2).sum())
         self.model.train()
         mse = float(sum(vals)) / (len(self.val_idx) * 3)
         return -10 * math.log10(max(mse, 1e-12))
@@ -860,11 +915,12 @@ def to_photo_exposure(rgb, opacity, background, gain: float, has_masks: bool):
 
 
 def evaluate_views(model, views: Views, background, out_dir: Path | None = None, chunk: int = 8192,
-                   gain: float = 1.0, has_masks: bool = True, max_pixels: int = 0):
+                   gain: float = 1.0, has_masks: bool = True, max_pixels: int = 0, per_pixel: int = 1):
     """Full-image PSNR and SSIM on ``views`` (photos at their own exposure: a field trained at ``gain``
     is rendered back to it); writes rendered | real side by side when out_dir is set. With
     ``max_pixels``, a larger view is scored on every s-th row and column (``stride`` s in its row): for
-    figures that only show a trend, such as the training views' PSNR beside the held-out one."""
+    figures that only show a trend, such as the training views' PSNR beside the held-out one. Each
+    pixel is the mean of ``per_pixel`` rays (``nerf.pixel_samples``: rendered as it was trained)."""
     import cv2
 
     was = model.training
@@ -873,7 +929,7 @@ def evaluate_views(model, views: Views, background, out_dir: Path | None = None,
     for name, (H, W) in zip(views.names, views.sizes):
         stride = probe_stride(H, W, max_pixels)
         idx, h, w = view_pixels(start, H, W, stride)
-        r = _render_pixels(model, views, idx, background, chunk, h, w)
+        r = _render_pixels(model, views, idx, background, chunk, h, w, per_pixel=per_pixel)
         real = views.rgb[idx].cpu().reshape(h, w, 3)
         pred = to_photo_exposure(r["rgb"], r["opacity"], background, gain, has_masks).clamp(0, 1)
         row = {"name": name}
