@@ -363,7 +363,7 @@ def pixel_rays(views: Views, idx: torch.Tensor, offsets: torch.Tensor | None):
     """Origins, directions, near and far of the rays through pixels ``idx`` (N,) of ``views`` at
     ``offsets`` (N,S,2) from their centres, as (N*S, ...) rows, pixel by pixel (None: one ray through
     each centre)."""
-    if offsets is None or (offsets.shape[1] == 1 and not bool(offsets.any())):
+    if offsets is None:
         return views.origins[idx], views.directions[idx], views.near_far[idx, 0], views.near_far[idx, 1]
     if not isinstance(views.directions, CameraRays):
         raise TrainingError("rays off the pixel centre (nerf.pixel_samples > 1) need views with their cameras")
