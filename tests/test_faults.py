@@ -132,6 +132,7 @@ def test_signal_during_training_then_rerun_gives_the_same_mesh(sig, turntable, p
     _same_mesh(ws, posed_full_run[0])
 
 
+@pytest.mark.slow  # 20-45 s alone: in make test-all, to keep make test inside CI's 15 minutes
 def test_disk_full_while_writing_fails_that_stage_cleanly(posed_full_run, tmp_path, monkeypatch):
     import stages.depth as depth
 

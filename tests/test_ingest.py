@@ -87,6 +87,7 @@ def test_huge_jpeg_is_decoded_reduced(tmp_path):
     assert d["scale"] == pytest.approx(1600 / 12000)
 
 
+@pytest.mark.slow  # 20-45 s alone: in make test-all, to keep make test inside CI's 15 minutes
 def test_alpha_that_marks_valid_pixels_is_not_an_object_mask(turntable, tmp_path):
     """RGBA photos whose alpha is the object (NeRF-style) give masks; the same photos with an alpha that
     is opaque except in the corners (what undistortion writes, e.g. the robovision set) do not: that

@@ -451,6 +451,7 @@ def test_a_render_at_the_gain_goes_back_to_the_photos_exposure_by_the_over_opera
     assert torch.equal(to_photo_exposure(rendered, a, white, 1.0, True), rendered)
 
 
+@pytest.mark.slow  # 20-45 s alone: in make test-all, to keep make test inside CI's 15 minutes
 def test_a_dark_capture_trains_at_the_gain_and_gives_back_photo_colours(tmp_path, turntable):
     """Photos darkened x 0.2: the nerf stage trains at ~5x (its targets the object brightened, over the
     same white background), and the depth stage's colours come back at the photos' exposure."""

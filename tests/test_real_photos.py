@@ -139,6 +139,7 @@ WALNUT_CHAMFER = 0.0105  # measured 0.0076 (F 0.82), 2026-12-16
 WALNUT_F = 0.7
 
 
+@pytest.mark.slow  # 20-45 s alone: in make test-all, to keep make test inside CI's 15 minutes
 def test_a_set_nothing_can_be_made_of_ends_with_a_clear_error(tmp_path, turntable):
     """Known cameras, photos of nothing (an even grey with sensor noise only): no view can judge any
     depth, so there is no surface; the run stops with a message that says so and what to check, never a
