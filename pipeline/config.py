@@ -178,6 +178,16 @@ class NerfConfig:
     the light over its area; one ray through its centre sees a point, which aliases along silhouettes
     and fine structure. Training then draws batch_rays / pixel_samples pixels a step. The depth stage
     still reads one ray through each pixel's centre."""
+    train_downscale: int = 0
+    """The field trains on the photos averaged over f x f pixel blocks (a coarser mip level, rays through
+    the blocks' centres); held-out views are still scored at the working size and the depth stage still
+    renders it. 0: f from ``train_pixels_per_voxel``; 1: every pixel as it is."""
+    train_pixels_per_voxel: float = 4.0
+    """With train_downscale 0: when the grid's finest voxel spans more pixels than this (the voxel was
+    capped above the pixel footprint by nerf.max_resolution or the memory budget), f is the largest power
+    of two that still leaves this many pixels across a voxel. A ray through one of many pixels that share
+    a voxel is a target the grid cannot fit; their mean is one it can. Fountain at 1600 px, 96 voxels
+    (17.5 pixels a voxel): bench/NOTES.md. 0: never downscale."""
     holdout_every: int = 8
     """Views 0, n, 2n, ... are held out for evaluation (0: none); --holdout FILE overrides."""
     eval_every: int = 100

@@ -583,3 +583,65 @@ def test_many_rays_a_pixel_need_the_cameras():
     with pytest.raises(TrainingError, match="cameras"):
         pixel_rays(views, torch.arange(n), subpixel_offsets(n, 4))
     assert pixel_rays(views, torch.arange(n), None)[1].shape == (n, 3)
+
+
+def test_views_at_a_coarser_mip_are_block_means_seen_through_the_blocks_centres(turntable_posed_run):
+    """load_views(downscale=f): a coarse pixel's ray is the full view's ray through its block's centre
+    (checked against pixels_to_rays), and its target is the mean of the block's targets (composited on
+    the background, so a rim block mixes object and background by the mask's share) to the 8-bit step."""
+    from pipeline.geometry import pixels_to_rays
+    from stages.nerf.train import load_views
+
+    ws, _ = turntable_posed_run
+    rays = ws / "rays"
+    cams = json.loads((rays / "cameras.json").read_text())
+    names = [cams[2]["name"], cams[0]["name"]]
+    by = {c["name"]: c for c in cams}
+    bg = 0.25
+    full = load_views(rays, cams, names, "cpu", True, background=bg)
+    for f in (2, 3):
+        coarse = load_views(rays, cams, names, "cpu", True, background=bg, downscale=f)
+        start_full = start = 0
+        for n in names:
+            H, W = by[n]["height"], by[n]["width"]
+            h, w = H // f, W // f
+            assert coarse.sizes[names.index(n)] == (h, w)
+            target = coarse.rgb[start:start + h * w].reshape(h, w, 3)
+            fine = full.rgb[start_full:start_full + H * W].reshape(H, W, 3)[:h * f, :w * f]
+            mean = fine.reshape(h, f, w, f, 3).mean((1, 3))
+            assert (target - mean).abs().max() <= 1.5 / 255, (f, n)
+            mask = coarse.mask[start:start + h * w].reshape(h, w)
+            fine_mask = full.mask[start_full:start_full + H * W].reshape(H, W)[:h * f, :w * f]
+            assert (mask - fine_mask.reshape(h, f, w, f).mean((1, 3))).abs().max() <= 0.5 / 255 + 1e-6
+            rim = (mask > 0.2) & (mask < 0.8)
+            assert rim.sum() > 10  # blocks across the silhouette exist and were checked above
+            pick = torch.tensor([0, w - 1, (h // 2) * w + w // 3, h * w - 1])
+            uv = np.stack([(pick % w).numpy() * f + f / 2, (pick // w).numpy() * f + f / 2], 1)
+            o_ref, d_ref = pixels_to_rays(uv, np.asarray(by[n]["K"]), np.asarray(by[n]["c2w"]))
+            np.testing.assert_allclose(coarse.directions[pick + start].numpy(), d_ref, atol=1e-6)
+            np.testing.assert_allclose(coarse.origins[pick + start].numpy(), o_ref, atol=1e-6)
+            start, start_full = start + h * w, start_full + H * W
+        assert len(coarse) == start
+
+
+def test_the_field_trains_at_the_mip_its_voxel_resolves(views, turntable_posed_run, tmp_path):
+    """choose_train_downscale: a grid as fine as the pixels trains on every pixel; one whose voxel spans
+    5 pixels, asked for at least 2 a voxel, trains on 2x2 blocks (2.5 pixels a voxel; 4x4 would leave
+    1.25), and nerf.train_downscale overrides. Training at the mip fits the held-out views."""
+    from stages.nerf.train import choose_train_downscale, load_views
+
+    train, held, cams, aabb = views
+    fine, info = choose_train_downscale(_small_cfg(max_resolution=512, voxels_per_pixel=1.0), cams, aabb)
+    assert fine == 1 and info["pixels_per_voxel"] == pytest.approx(1.0, rel=0.15)
+    coarse_cfg = _small_cfg(max_resolution=512, voxels_per_pixel=0.2, train_pixels_per_voxel=2.0)
+    f, info = choose_train_downscale(coarse_cfg, cams, aabb)
+    assert info["pixels_per_voxel"] == pytest.approx(5.0, rel=0.15) and f == 2
+    assert choose_train_downscale(dataclasses.replace(coarse_cfg, train_pixels_per_voxel=0), cams, aabb)[0] == 1
+    assert choose_train_downscale(dataclasses.replace(coarse_cfg, train_downscale=3), cams, aabb)[0] == 3
+    ws, _ = turntable_posed_run
+    all_cams = json.loads((ws / "rays" / "cameras.json").read_text())
+    mip = load_views(ws / "rays", all_cams, train.names, "cpu", True, downscale=2)
+    t = _trainer((mip, held, cams, aabb), _small_cfg(max_steps=60, eval_every=20))
+    t.fit()
+    curve = [c["holdout_psnr_db"] for c in t.curve]
+    assert t.events["nonfinite_steps"] == 0 and curve[-1] > curve[0] + 0.5, curve

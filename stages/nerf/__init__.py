@@ -50,9 +50,10 @@ def load_model(nerf_dir, device="cpu"):
     return model.to(device).eval(), spec
 
 
-def training_depth_prior(path, cams_train: list):
+def training_depth_prior(path, cams_train: list, downscale: int = 1):
     """The rays stage's depth prior restricted to the training views, as (indices into the training
-    Views' rays, distances): a held-out view's depths never reach training."""
+    Views' rays, distances): a held-out view's depths never reach training. With ``downscale`` f the
+    training views are f x f blocks: a prior pixel goes to the block that holds it."""
     import torch
 
     if not path.exists():
@@ -63,9 +64,13 @@ def training_depth_prior(path, cams_train: list):
     for c in cams_train:
         n = c["width"] * c["height"]
         m = (g >= c["offset"]) & (g < c["offset"] + n)
-        local.append(g[m] - c["offset"] + start)
-        dist.append(t[m])
-        start += n
+        pix = g[m] - c["offset"]
+        w, h = c["width"] // downscale, c["height"] // downscale
+        x, y = pix % c["width"] // downscale, pix // c["width"] // downscale
+        inside = (x < w) & (y < h)
+        local.append(y[inside] * w + x[inside] + start)
+        dist.append(t[m][inside])
+        start += w * h
     return torch.from_numpy(np.concatenate(local)), torch.from_numpy(np.concatenate(dist).astype(np.float32))
 
 
@@ -96,7 +101,7 @@ def run(ctx: StageContext) -> dict:
     import torch
 
     from .field import GridField
-    from .train import Trainer, TrainingError, evaluate_views, holdout_split, load_views
+    from .train import Trainer, TrainingError, choose_train_downscale, evaluate_views, holdout_split, load_views
 
     cfg = ctx.config
     rays_dir = ctx.inputs["rays"]
@@ -132,7 +137,16 @@ def run(ctx: StageContext) -> dict:
     gain = training_exposure_gain(rays_dir, cams, train_names, has_masks, cfg)
     if gain != 1.0:
         ctx.log(f"[nerf] the photos are dark: trained at {gain:.2f}x their exposure (nerf.exposure_normalise)")
-    train = load_views(rays_dir, cams, train_names, device, has_masks, gain=gain)
+    by_name = {c["name"]: c for c in cams}
+    aabb = np.asarray(scene["aabb_norm"], dtype=np.float64)
+    mip = {"train_downscale": 1}
+    if cfg.model == "grid" and train_names:
+        _, mip = choose_train_downscale(cfg, [by_name[n] for n in train_names], aabb)
+        if mip["train_downscale"] > 1:
+            ctx.log(f"[nerf] the grid's finest voxel spans {mip['pixels_per_voxel']:.1f} pixels: training on the photos "
+                    f"averaged over {mip['train_downscale']}x{mip['train_downscale']} blocks ({mip['by']}); "
+                    "held-out views are scored at the working size")
+    train = load_views(rays_dir, cams, train_names, device, has_masks, gain=gain, downscale=mip["train_downscale"])
     held = load_views(rays_dir, cams, held_names, device, has_masks, gain=gain)
     eval_names = held_names
     if cfg.eval_max_views and len(held_names) > cfg.eval_max_views:
@@ -145,15 +159,14 @@ def run(ctx: StageContext) -> dict:
         masks = [cv2.imread(str(rays_dir / "masks" / (n + ".png")), cv2.IMREAD_GRAYSCALE) for n in train_names]
         if any(m is None for m in masks):
             masks = None
-    by_name = {c["name"]: c for c in cams}
     if device.type == "cpu":
         ctx.log(f"[nerf] grid kernels: {kernels_status()}")
     ctx.log(f"[nerf] {len(train_names)} training views ({len(train)} rays), {len(held_names)} held out, "
             f"loaded in {time.perf_counter() - t_load:.1f} s, device {device}")
-    aabb = np.asarray(scene["aabb_norm"], dtype=np.float64)
     checkpoint = ctx.resume_dir / "checkpoint.pt" if ctx.resume_dir is not None else None
     try:
-        prior = training_depth_prior(rays_dir / "depth_prior.npz", [by_name[n] for n in train_names]) \
+        prior = training_depth_prior(rays_dir / "depth_prior.npz", [by_name[n] for n in train_names],
+                                     mip["train_downscale"]) \
             if cfg.depth_weight > 0 else None
         trainer = Trainer(cfg, train, held, [by_name[n] for n in train_names], aabb, has_masks, device, ctx.log,
                           depth_prior=prior,
@@ -187,7 +200,8 @@ def run(ctx: StageContext) -> dict:
     params = model.params()
     figures = {
         "model": cfg.model, "steps": trainer.step, "train_seconds": round(trainer.seconds, 2),
-        "exposure_gain": round(gain, 4),
+        "exposure_gain": round(gain, 4), "train_downscale": mip["train_downscale"],
+        "pixels_per_voxel": mip.get("pixels_per_voxel"),
         "stopped_by": trainer.stopped_by, "stop_reason": trainer.stop_reason,
         "converged": trainer.stopped_by == "converged", "max_steps": cfg.max_steps, "params": int(params),
         "param_mb": round(params * 4 / 2**20, 2),

@@ -173,11 +173,47 @@ class PixelColours(_Column):
         return rgb * mask[:, None] + self.background * (1 - mask[:, None])
 
 
+def downscale_camera(cam: dict, f: int) -> dict:
+    """The camera of a view averaged over f x f pixel blocks: W // f x H // f pixels, K scaled so that
+    a block's centre, f (u + 0.5) in the full view, is the centre u + 0.5 of coarse pixel u."""
+    out = dict(cam)
+    out["width"], out["height"] = int(cam["width"]) // f, int(cam["height"]) // f
+    K = np.array(cam["K"], dtype=np.float64)
+    K[:2] /= f
+    out["K"] = K.tolist()
+    return out
+
+
+def downscale_pixels(rgb: np.ndarray, mask: np.ndarray, valid: np.ndarray, f: int, has_masks: bool):
+    """A view's 8-bit colours (H,W,3), mask and valid flags (H,W) averaged over f x f blocks (the last
+    H % f rows and W % f columns dropped). With masks the colour is mask-weighted, so that the coarse
+    pixel composited on a background is the mean of its block's composites; a block is valid only if all
+    of its pixels are."""
+    H, W = mask.shape
+    h, w = H // f, W // f
+
+    def block_sum(a):
+        a = np.asarray(a[:h * f, :w * f], dtype=np.float64)
+        return a.reshape(h, f, w, f, *a.shape[2:]).sum((1, 3))
+
+    plain = block_sum(rgb) / (f * f)
+    if has_masks:
+        weight = block_sum(mask)[..., None]
+        colour = np.where(weight > 0, block_sum(rgb * mask[..., None].astype(np.float64)) / np.maximum(weight, 1e-12),
+                          plain)
+    else:
+        colour = plain
+    to_u8 = lambda a: np.clip(np.rint(a), 0, 255).astype(np.uint8)  # noqa: E731
+    ok = np.asarray(valid[:h * f, :w * f]).reshape(h, f, w, f).min((1, 3))
+    return to_u8(colour), to_u8(block_sum(mask) / (f * f)), ok.astype(np.uint8)
+
+
 def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool, background: float = 1.0,
-               gain: float = 1.0) -> Views:
+               gain: float = 1.0, downscale: int = 1) -> Views:
     """The views ``names`` of the rays stage's bundle: their photos' 8-bit colours, masks and valid flags
     (5 bytes a pixel), with each ray's origin, direction and near/far made from its camera when a batch
-    asks for it (the bundle's float rays are 32 bytes a pixel and are not read)."""
+    asks for it (the bundle's float rays are 32 bytes a pixel and are not read). ``downscale`` f > 1:
+    each view averaged over f x f pixel blocks (``downscale_pixels``, ``downscale_camera``)."""
     c = np.load(rays_dir / "rgb.npy", mmap_mode="r")
     m = np.load(rays_dir / "mask.npy", mmap_mode="r")
     # bundles from before the valid-pixel flag have none: every pixel counts as real
@@ -187,9 +223,18 @@ def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool,
     parts = {k: [] for k in ("c", "m", "v")}
     for cam in chosen:
         sl = slice(cam["offset"], cam["offset"] + cam["width"] * cam["height"])
-        parts["c"].append(np.asarray(c[sl]))
-        parts["m"].append(np.asarray(m[sl]))
-        parts["v"].append(np.asarray(v[sl]) if v is not None else np.full(sl.stop - sl.start, 255, np.uint8))
+        rgb, mask = np.asarray(c[sl]), np.asarray(m[sl])
+        valid = np.asarray(v[sl]) if v is not None else np.full(sl.stop - sl.start, 255, np.uint8)
+        if downscale > 1:
+            hw = (cam["height"], cam["width"])
+            rgb, mask, valid = (a.reshape(-1, *a.shape[2:]) for a in downscale_pixels(
+                rgb.reshape(*hw, 3), mask.reshape(hw), valid.reshape(hw), downscale, has_masks))
+            rgb = rgb.reshape(-1, 3)
+        parts["c"].append(rgb)
+        parts["m"].append(mask)
+        parts["v"].append(valid)
+    if downscale > 1:
+        chosen = [downscale_camera(cam, downscale) for cam in chosen]
     cat = {k: torch.from_numpy(np.concatenate(x) if x else np.zeros((0,), np.uint8)) for k, x in parts.items()}
     rgb_u8, mask_u8 = cat["c"].reshape(-1, 3).to(device), cat["m"].to(device)
     valid = cat["v"] > 0
@@ -234,6 +279,24 @@ def pixel_footprint(cams: list, aabb: np.ndarray) -> float:
         K = np.asarray(c["K"])
         f.append(dist / (0.5 * (K[0, 0] + K[1, 1])))
     return float(np.median(f))
+
+
+def choose_train_downscale(cfg, cams: list, aabb: np.ndarray) -> tuple[int, dict]:
+    """The mip level f the field trains at (``nerf.train_downscale``; 0: the largest power of two that
+    leaves ``nerf.train_pixels_per_voxel`` pixels across the grid's finest voxel, never below 32 pixels
+    on a view's short side), with the pixels a voxel spans at the working size."""
+    res, _ = choose_resolution(cfg, cams, aabb)
+    voxel = float(np.max((aabb[1] - aabb[0]) / np.maximum(np.asarray(res) - 1, 1)))
+    per_voxel = voxel / pixel_footprint(cams, aabb)
+    shortest = min(min(int(c["width"]), int(c["height"])) for c in cams)
+    if cfg.train_downscale > 0:
+        f, why = int(cfg.train_downscale), "nerf.train_downscale"
+    else:
+        f, why = 1, "nerf.train_pixels_per_voxel"
+        if cfg.train_pixels_per_voxel > 0:
+            while per_voxel / (2 * f) >= cfg.train_pixels_per_voxel and shortest // (2 * f) >= 32:
+                f *= 2
+    return f, {"pixels_per_voxel": round(per_voxel, 3), "train_downscale": f, "by": why}
 
 
 def choose_resolution(cfg, cams: list, aabb: np.ndarray):
