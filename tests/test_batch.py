@@ -60,6 +60,7 @@ def test_serial_batch_reconstructs_every_folder_into_its_own_workspace(serial, s
     assert _mesh_bytes(out, "part0") != _mesh_bytes(out, "part1")
 
 
+@pytest.mark.slow  # 15-30 s alone: in make test-all, to keep make test inside CI's 15 minutes
 def test_without_ray_installed_the_batch_runs_serially_with_the_same_meshes(serial, shelf, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray now fails as if it were not installed
     said = []

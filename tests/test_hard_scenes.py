@@ -38,7 +38,8 @@ def test_repeated_texture_is_registered_correctly_or_refused(tmp_path):
     assert pe["rotation_error_deg_max"] < 2.0 and pe["center_error_rel_median"] < 0.02
 
 
-@pytest.mark.parametrize("baseline_m", [0.0, 0.004])
+# pure rotation in make test-all (15 s), the tiny baseline in make test
+@pytest.mark.parametrize("baseline_m", [pytest.param(0.0, marks=pytest.mark.slow), 0.004])
 def test_pure_rotation_and_tiny_baseline_are_refused(tmp_path, baseline_m):
     """Cameras that turn in place (or move 1 % of their distance) cannot triangulate depth: the stage
     must stop with an error about the baseline, not hand a flat or folded model to the NeRF."""
@@ -61,6 +62,7 @@ def test_only_two_overlapping_views_is_a_clear_error(tmp_path):
         _sfm(photos, tmp_path / "ws")
 
 
+@pytest.mark.slow  # 15-30 s alone: in make test-all, to keep make test inside CI's 15 minutes
 def test_two_unrelated_scenes_keep_one_and_list_the_others(tmp_path):
     a = _render(tmp_path, "a", views=16)
     b = _render(tmp_path, "b", scene="thin", views=8, seed=5, marker=False)
