@@ -645,3 +645,27 @@ def test_the_field_trains_at_the_mip_its_voxel_resolves(views, turntable_posed_r
     t.fit()
     curve = [c["holdout_psnr_db"] for c in t.curve]
     assert t.events["nonfinite_steps"] == 0 and curve[-1] > curve[0] + 0.5, curve
+
+
+def test_the_depth_prior_follows_its_pixels_to_their_blocks(tmp_path):
+    """training_depth_prior(downscale=f): a prior pixel (x, y) of a training view lands on block
+    (x // f, y // f) of that view in the coarse training Views, the cropped edge drops out, and the
+    held-out view's pixels never reach training."""
+    from stages.nerf import training_depth_prior
+
+    cams = [{"name": "a", "width": 5, "height": 4, "offset": 0}, {"name": "held", "width": 5, "height": 4, "offset": 20},
+            {"name": "b", "width": 6, "height": 3, "offset": 40}]
+    # (view, x, y, t): a's pixel at x 4 lies in the column a 2x2 crop of 5 columns drops, b's at y 2 in
+    # the row a crop of 3 rows drops
+    prior = [("a", 0, 0, 1.0), ("a", 3, 3, 2.0), ("a", 4, 1, 3.0), ("held", 1, 1, 9.0), ("b", 3, 1, 4.0),
+             ("b", 5, 0, 5.0), ("b", 1, 2, 6.0)]
+    by = {c["name"]: c for c in cams}
+    g = [by[v]["offset"] + y * by[v]["width"] + x for v, x, y, _ in prior]
+    np.savez(tmp_path / "prior.npz", ray_index=np.array(g), t=np.array([p[3] for p in prior]))
+    idx, t = training_depth_prior(tmp_path / "prior.npz", [by["a"], by["b"]], downscale=2)
+    # coarse a: 2x2 blocks (20 -> 4 rays); coarse b: 3x1 (starts at 4)
+    got = dict(zip(t.tolist(), idx.tolist()))
+    assert got == {1.0: 0, 2.0: 1 * 2 + 1, 4.0: 4 + 0 * 3 + 1, 5.0: 4 + 0 * 3 + 2}, got
+    full_idx, full_t = training_depth_prior(tmp_path / "prior.npz", [by["a"], by["b"]])
+    assert dict(zip(full_t.tolist(), full_idx.tolist())) == {1.0: 0, 2.0: 18, 3.0: 9, 4.0: 20 + 9, 5.0: 20 + 5,
+                                                             6.0: 20 + 13}
