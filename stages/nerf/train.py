@@ -197,15 +197,14 @@ def downscale_pixels(rgb: np.ndarray, mask: np.ndarray, valid: np.ndarray, f: in
         return a.reshape(h, f, w, f, *a.shape[2:]).sum((1, 3))
 
     plain = block_sum(rgb) / (f * f)
+    weight = block_sum(mask)
+    colour = plain
     if has_masks:
-        weight = block_sum(mask)[..., None]
-        colour = np.where(weight > 0, block_sum(rgb * mask[..., None].astype(np.float64)) / np.maximum(weight, 1e-12),
-                          plain)
-    else:
-        colour = plain
+        colour = np.where(weight[..., None] > 0, block_sum(rgb * mask[..., None].astype(np.float64))
+                          / np.maximum(weight[..., None], 1e-12), plain)
     to_u8 = lambda a: np.clip(np.rint(a), 0, 255).astype(np.uint8)  # noqa: E731
     ok = np.asarray(valid[:h * f, :w * f]).reshape(h, f, w, f).min((1, 3))
-    return to_u8(colour), to_u8(block_sum(mask) / (f * f)), ok.astype(np.uint8)
+    return to_u8(colour), to_u8(weight / (f * f)), ok.astype(np.uint8)
 
 
 def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool, background: float = 1.0,
@@ -227,9 +226,9 @@ def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool,
         valid = np.asarray(v[sl]) if v is not None else np.full(sl.stop - sl.start, 255, np.uint8)
         if downscale > 1:
             hw = (cam["height"], cam["width"])
-            rgb, mask, valid = (a.reshape(-1, *a.shape[2:]) for a in downscale_pixels(
-                rgb.reshape(*hw, 3), mask.reshape(hw), valid.reshape(hw), downscale, has_masks))
-            rgb = rgb.reshape(-1, 3)
+            rgb, mask, valid = downscale_pixels(rgb.reshape(*hw, 3), mask.reshape(hw), valid.reshape(hw),
+                                                downscale, has_masks)
+            rgb, mask, valid = rgb.reshape(-1, 3), mask.reshape(-1), valid.reshape(-1)
         parts["c"].append(rgb)
         parts["m"].append(mask)
         parts["v"].append(valid)
