@@ -313,6 +313,49 @@ def test_the_fused_march_and_composite_matches_the_reference(case):
         assert float(grads[0].abs().max()) > 0  # the first sample of each ray still learns
 
 
+@pytest.mark.parametrize("case", ["random", "huge", "zero", "miss", "far-from-origin", "sparse", "step-0.7"])
+def test_the_fused_distortion_loss_and_its_gradient_match_the_reference(case):
+    """render_ops' distortion (summed in the march, its gradient through the same closed form as the
+    colour's) against render.distortion_loss on the torch path, with a loss on colour beside it."""
+    from stages.nerf.field import render_grid_fused
+
+    field0, rays = _render_case(case)
+    # a field that puts weight on several separated runs along a ray, so the pairwise term is not small
+    if case == "random":
+        with torch.no_grad():
+            field0.density.mul_(3.0)
+
+    def loss_of(out):
+        return (out["rgb"] ** 2).sum() + 0.7 * out["distortion"].sum()
+
+    def fused():
+        f = _field(res=field0.res, step_voxels=field0.step_voxels)
+        f.load_state_dict(field0.state_dict())
+        out = render_grid_fused(f, *rays, terminate=False)
+        loss_of(out).backward()
+        return out["distortion"].detach(), [p.grad if p.grad is not None else torch.zeros_like(p)
+                                            for p in (f.density, f.colour)]
+
+    def reference():
+        f = _field(res=field0.res, step_voxels=field0.step_voxels)
+        f.load_state_dict(field0.state_dict())
+        with kernels.pure_torch():
+            out = render_grid(f, *rays, want_distortion=True)
+            loss_of(out).backward()
+        return out["distortion"].detach(), [p.grad if p.grad is not None else torch.zeros_like(p)
+                                            for p in (f.density, f.colour)]
+
+    dist, grads = fused()
+    dist_r, grads_r = reference()
+    _close(dist, dist_r, tol=1e-5)
+    for a, b in zip(grads, grads_r):
+        _close(a, b, tol=1e-4)
+    if case in ("random", "sparse", "step-0.7"):
+        assert float(dist_r.max()) > 1e-3  # the case exercises the loss
+    if case in ("zero", "miss"):
+        assert float(dist.abs().max()) < 1e-6
+
+
 @pytest.mark.parametrize("case", ["random", "huge"])
 def test_early_termination_changes_the_render_by_less_than_its_threshold(case):
     from stages.nerf.field import render_grid_fused
@@ -422,7 +465,7 @@ def test_total_variation_on_the_rows_a_step_read_matches_its_definition_and_the_
 def test_mismatched_buffers_are_refused_not_read_past():
     """A shape mismatch that the kernels would otherwise read or write past (an Adam state sized for
     another grid, a row mask too short, near/far for fewer rays, an SH degree the per-sample buffers do
-    not hold, a grid with one vertex on an axis) raises instead of corrupting memory."""
+    not hold, a grid with one vertex on an axis, a distortion gradient for fewer rays) raises instead of corrupting memory."""
     k = kernels.load()
     p, g = torch.zeros(64, 4), torch.zeros(64, 4)
     good = dict(m=torch.zeros(64, 4), v=torch.zeros(64, 4), mark=torch.ones(64, dtype=torch.bool))
@@ -442,7 +485,15 @@ def test_mismatched_buffers_are_refused_not_read_past():
             field.step]
     tail = [1e-4, 1e-4, False, 4096, True]
     out = k.render_forward(*args, o, d, near, far, o.new_zeros(0), *rest, field.sh_degree, *tail)
-    assert int(out[6].sum()) == len(out[7]) > 0  # every slot the count pass made room for is used
+    assert int(out[7].sum()) == len(out[8]) > 0  # every slot the count pass made room for is used
+    R = len(o)
+    grads = [torch.zeros(R, 3), torch.zeros(R)]
+    buffers = [list(field.res), field.voxel_size, field.step, field.sh_degree, torch.zeros(len(field.density), 1),
+               torch.zeros(len(field.colour), field.colour.shape[1]), torch.zeros(len(field.density), dtype=torch.bool),
+               torch.zeros(len(field.colour), dtype=torch.bool)]
+    k.render_backward(*grads, torch.ones(R), d, *out[6:], *buffers)
+    with pytest.raises(RuntimeError):  # a distortion gradient for fewer rays
+        k.render_backward(*grads, torch.ones(R - 1), d, *out[6:], *buffers)
     with pytest.raises(RuntimeError):
         k.render_forward(*args, o, d, near[:-1], far, o.new_zeros(0), *rest, field.sh_degree, *tail)
     with pytest.raises(RuntimeError):

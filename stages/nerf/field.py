@@ -304,7 +304,8 @@ def _occupancy_blocks(field, k) -> torch.Tensor:
 
 class _FusedRender(torch.autograd.Function):
     """The compiled march-and-composite (kernels/render_ops.cpp): rgb before the background, opacity,
-    and (without gradient) the expected and median depth."""
+    (without gradient) the expected and median depth, and (where a gradient is taken, else 0) the
+    distortion loss per ray."""
 
     @staticmethod
     def forward(ctx, density, colour, field, rays_o, rays_d, near, far, jitter, colour_weight_threshold,
@@ -319,7 +320,7 @@ class _FusedRender(torch.autograd.Function):
                                near, far, jitter if jitter is not None else rays_o.new_zeros(0), aabb, res,
                                field.shift, field.voxel_size, field.step, field.sh_degree,
                                colour_weight_threshold, render.T_TERMINATE, terminate, 4096, save)
-        rgb, opacity, stats, depth_expected, depth_median = out[:5]
+        rgb, opacity, stats, depth_expected, depth_median, distortion = out[:6]
         ctx.mark_non_differentiable(stats, depth_expected, depth_median)
         ctx.consts = (res, field.voxel_size, field.step, field.sh_degree)
         ctx.buffers = (getattr(density, "row_grad", None), getattr(colour, "row_grad", None))
@@ -330,16 +331,18 @@ class _FusedRender(torch.autograd.Function):
                 ctx.marks = (torch.zeros(len(density), dtype=torch.bool), torch.zeros(len(colour), dtype=torch.bool))
                 touched[0].append(ctx.marks[0])
                 touched[1].append(ctx.marks[1])
-            ctx.save_for_backward(rays_d, *out[5:])
-        return rgb, opacity, stats, depth_expected, depth_median
+            ctx.save_for_backward(rays_d, *out[6:])
+        return rgb, opacity, stats, depth_expected, depth_median, distortion
 
     @staticmethod
-    def backward(ctx, grad_rgb, grad_opacity, *_):
+    def backward(ctx, grad_rgb, grad_opacity, _stats, _de, _dm, grad_distortion):
         from .kernels import load
 
         res, voxel, step, degree = ctx.consts
         rays_d, *saved = ctx.saved_tensors
         n = len(saved[2])  # the base index of each saved sample
+        if grad_distortion is None:
+            grad_distortion = grad_rgb.new_zeros(0)
         n_rows = res[0] * res[1] * res[2]
         C = 3 * (degree + 1) ** 2
         gd, gc = ctx.buffers
@@ -349,7 +352,7 @@ class _FusedRender(torch.autograd.Function):
         marks = ctx.marks or (torch.zeros(n_rows, dtype=torch.bool), torch.zeros(n_rows, dtype=torch.bool))
         finite = (True, True)
         if n:
-            finite = load().render_backward(grad_rgb, grad_opacity, rays_d, *saved, res, voxel, step, degree, gd, gc,
+            finite = load().render_backward(grad_rgb, grad_opacity, grad_distortion, rays_d, *saved, res, voxel, step, degree, gd, gc,
                                             *marks)
         for mark, ok in zip(marks, finite):
             mark.finite = bool(ok)  # every row it marks, it wrote and checked: RowAdam need not scan them again
@@ -378,12 +381,15 @@ def render_grid_fused(field: GridField, rays_o, rays_d, near, far, background, j
     save = torch.is_grad_enabled() and (field.density.requires_grad or field.colour.requires_grad)
     if terminate is None:
         terminate = not save
-    rgb, opacity, stats, depth_expected, depth_median = _FusedRender.apply(field.density, field.colour, field, rays_o.contiguous(),
-                                             rays_d.contiguous(), near.contiguous(), far.contiguous(), jitter,
-                                             colour_weight_threshold, terminate, save, field.touched)
+    rgb, opacity, stats, depth_expected, depth_median, distortion = _FusedRender.apply(
+        field.density, field.colour, field, rays_o.contiguous(), rays_d.contiguous(), near.contiguous(),
+        far.contiguous(), jitter, colour_weight_threshold, terminate, save, field.touched)
     rgb = rgb + (1.0 - opacity)[:, None] * background
-    return {"rgb": rgb, "opacity": opacity, "samples": int(stats[0]), "colour_samples": int(stats[1]),
-            "depth_expected": depth_expected, "depth_median": depth_median}
+    out = {"rgb": rgb, "opacity": opacity, "samples": int(stats[0]), "colour_samples": int(stats[1]),
+           "depth_expected": depth_expected, "depth_median": depth_median}
+    if save:
+        out["distortion"] = distortion  # the kernel sums it only where it keeps the samples for a backward
+    return out
 
 
 def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=None,
@@ -398,12 +404,13 @@ def render_grid(field: GridField, rays_o, rays_d, near, far, background, jitter=
     (R,) ray distances, out["depth_loss"] (R,) is sum_i w_i (t_i - t*)^2 / sigma^2 + (1 - opacity)^2:
     the weight pulled into one opaque layer at t* (DS-NeRF's aim, in a form without a log).
 
-    Colour, opacity and (where no gradient is taken) depth go through the compiled kernel where it
-    applies (render_grid_fused, with ``terminate``); this torch code is its reference, and the path for
-    the distortion and depth losses, a depth with gradients, and CUDA.
+    Colour, opacity, (where no gradient is taken) depth and (where one is) the distortion go through the
+    compiled kernel where it applies (render_grid_fused, with ``terminate``); this torch code is its
+    reference, and the path for the depth loss, a depth with gradients, the distortion without one, and
+    CUDA.
     """
     grad = torch.is_grad_enabled() and (field.density.requires_grad or field.colour.requires_grad)
-    if (not (want_distortion or depth_target is not None or (want_depth and grad))
+    if (not ((want_distortion and not grad) or depth_target is not None or (want_depth and grad))
             and fused_render_applies(field, rays_o)):
         return render_grid_fused(field, rays_o, rays_d, near, far, background, jitter, colour_weight_threshold,
                                  terminate)

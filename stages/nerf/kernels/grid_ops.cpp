@@ -382,10 +382,11 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
                                           std::vector<int64_t> res, double shift, double voxel, double step,
                                           int64_t degree, double colour_thr, double t_term, bool terminate,
                                           int64_t max_samples, bool save);
-std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opacity, torch::Tensor rays_d,
-                     torch::Tensor first, torch::Tensor count,
+std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opacity, torch::Tensor grad_distortion,
+                     torch::Tensor rays_d, torch::Tensor first, torch::Tensor count,
                      torch::Tensor base, torch::Tensor frac, torch::Tensor dsigmas, torch::Tensor Ts,
-                     torch::Tensor ws, torch::Tensor crgb, torch::Tensor live, torch::Tensor ray, std::vector<int64_t> res,
+                     torch::Tensor ws, torch::Tensor crgb, torch::Tensor live, torch::Tensor ray, torch::Tensor ts,
+                     std::vector<int64_t> res,
                      double voxel, double step, int64_t degree, torch::Tensor grad_density, torch::Tensor grad_colour,
                      torch::Tensor mark_density, torch::Tensor mark_colour);
 

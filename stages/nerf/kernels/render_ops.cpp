@@ -10,7 +10,11 @@
 // O = sum_i w_i. The backward
 // uses the closed forms
 //     dC/dtau_i = T_{i+1} c_i [i live] - (C - C_{<=i}),   dO/dtau_i = T_{i+1} - (O - O_{<=i})
-// with the partial sums in double, so no (R, K) cumsum is ever built.
+// with the partial sums in double, so no (R, K) cumsum is ever built. Any loss L = sum_i g_i w_i with
+// g_i fixed has this form, dL/dtau_k = g_k T_{k+1} - sum_{i>k} g_i w_i; the distortion loss
+// (render.distortion_loss, D = sum_ij w_i w_j |t_i - t_j| + step/3 sum_i w_i^2) is not linear in w,
+// but its gradient is, at g_i = dD/dw_i = 2 sum_j w_j |t_i - t_j| + 2/3 step w_i, so it takes the
+// same two passes over a ray.
 //
 // The gradient scatter is split by grid rows, not by rays: each thread walks every sample and writes
 // only the rows of its own slice, so there are no atomics and a row's sum is taken in sample order
@@ -306,10 +310,10 @@ struct MarchIn {
 };
 struct MarchOut {
   int64_t* pb;
-  float *pf, *pds, *pT, *pw, *pc;
+  float *pf, *pds, *pT, *pw, *pc, *pt;
   bool* pl;
   int64_t* pr;
-  float *out_rgb, *out_op, *out_de, *out_dm;
+  float *out_rgb, *out_op, *out_de, *out_dm, *out_dist;
   int64_t* cnt;
 };
 
@@ -335,12 +339,14 @@ void march_rays(const Setup s, const MarchIn in, const MarchOut out, const int64
   float* __restrict__ pT = out.pT;
   float* __restrict__ pw = out.pw;
   float* __restrict__ pc = out.pc;
+  float* __restrict__ pt = out.pt;
   bool* __restrict__ pl = out.pl;
   int64_t* __restrict__ pr = out.pr;
   float* __restrict__ out_rgb = out.out_rgb;
   float* __restrict__ out_op = out.out_op;
   float* __restrict__ out_de = out.out_de;
   float* __restrict__ out_dm = out.out_dm;
+  float* __restrict__ out_dist = out.out_dist;
   int64_t* __restrict__ cnt = out.cnt;
   int64_t off[8];
   for (int c = 0; c < 8; ++c) off[c] = off8[c];
@@ -356,6 +362,7 @@ void march_rays(const Setup s, const MarchIn in, const MarchOut out, const int64
     float T = 1.f;
     float acc_rgb[3] = {0.f, 0.f, 0.f}, acc_w = 0.f, acc_wt = 0.f, t_median = 0.f;
     bool crossed = false;
+    double dist = 0.0, w_before = 0.0, wt_before = 0.0;  // the distortion and its exclusive sums (SAVE)
     int64_t slot = SAVE ? fs[r] : 0, n = 0, ncol = 0;
     for (int64_t k = 0; k < s.max_samples; ++k) {
       const float t = sample_t(s, t0, u, k);
@@ -412,6 +419,10 @@ void march_rays(const Setup s, const MarchIn in, const MarchOut out, const int64
         ++ncol;
       }
       if (SAVE) {
+        dist += 2.0 * w * (t * w_before - wt_before) + static_cast<double>(w) * w * s.step / 3.0;
+        w_before += w;
+        wt_before += static_cast<double>(w) * t;
+        pt[slot] = t;
         pb[slot] = cell.base;
         for (int a = 0; a < 3; ++a) pf[3 * slot + a] = cell.f[a];
         pds[slot] = op.dsigma;
@@ -432,6 +443,7 @@ void march_rays(const Setup s, const MarchIn in, const MarchOut out, const int64
     out_op[r] = acc_w;
     out_de[r] = acc_w > 1e-10f ? acc_wt / acc_w : 0.f;
     out_dm[r] = t_median;
+    if (SAVE) out_dist[r] = static_cast<float>(dist);
     cnt[r] = n;
     n_samples += n;
     n_colour += ncol;
@@ -456,9 +468,10 @@ torch::Tensor occupancy_blocks(torch::Tensor occupancy) {
 }
 
 // rgb (R,3) without background, opacity (R,), stats [samples, colour samples], the expected and median
-// depth (R,) (0 where the ray gathered no weight / never reached half), and, with save, what the
-// backward needs: per ray its first sample slot (R+1) and sample count (R); per slot the cell, the
-// softplus slope at its raw density, T, the colour (where live) and the ray.
+// depth (R,) (0 where the ray gathered no weight / never reached half), the distortion loss (R,; with
+// save, else 0), and, with save, what the backward needs: per ray its first sample slot (R+1) and sample
+// count (R); per slot the cell, the softplus slope at its raw density, T, the colour (where live), the
+// ray and the distance t.
 std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor colour, torch::Tensor occupancy,
                                           torch::Tensor blocks, torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor near,
                                           torch::Tensor far, torch::Tensor jitter, std::vector<double> aabb,
@@ -495,6 +508,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   auto opacity = torch::zeros({R}, f32);
   auto depth_expected = torch::zeros({R}, f32);
   auto depth_median = torch::zeros({R}, f32);
+  auto distortion = torch::zeros({R}, f32);
   auto first = torch::zeros({R + 1}, i64);
   auto count = torch::zeros({R}, i64);
   int64_t* fs = first.data_ptr<int64_t>();
@@ -514,6 +528,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   auto crgb = torch::empty({M, 3}, f32);
   auto live = torch::empty({M}, f32.dtype(torch::kBool));
   auto ray = torch::empty({M}, i64);
+  auto ts = torch::empty({M}, f32);
   int64_t* pb = base.data_ptr<int64_t>();
   float* pf = frac.data_ptr<float>();
   float* pds = dsigmas.data_ptr<float>();
@@ -522,6 +537,7 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   float* pc = crgb.data_ptr<float>();
   bool* pl = live.data_ptr<bool>();
   int64_t* pr = ray.data_ptr<int64_t>();
+  float* pt = ts.data_ptr<float>();
   float* out_rgb = rgb.data_ptr<float>();
   float* out_op = opacity.data_ptr<float>();
   float* out_de = depth_expected.data_ptr<float>();
@@ -533,7 +549,8 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
   const int nthreads = at::get_num_threads();
   std::vector<int64_t> n_samples(nthreads + 1, 0), n_colour(nthreads + 1, 0);
   const MarchIn in{O, D, NR, FR, J, dens, col, fs};
-  const MarchOut out{pb, pf, pds, pT, pw, pc, pl, pr, out_rgb, out_op, out_de, out_dm, cnt};
+  const MarchOut out{pb,     pf,     pds,    pT,     pw,     pc, pt, pl, pr, out_rgb, out_op, out_de, out_dm,
+                     distortion.data_ptr<float>(), cnt};
   at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
     const int tid = at::get_thread_num();
     int64_t ns = 0, nc = 0;
@@ -549,8 +566,8 @@ std::vector<torch::Tensor> render_forward(torch::Tensor density, torch::Tensor c
     total_c += n_colour[i];
   }
   auto stats = torch::tensor({total, total_c}, i64);
-  return {rgb, opacity, stats, depth_expected, depth_median, first, count, base, frac, dsigmas, Ts, ws, crgb, live,
-          ray};
+  return {rgb, opacity, stats, depth_expected, depth_median, distortion, first, count, base, frac, dsigmas, Ts, ws,
+          crgb, live, ray, ts};
 }
 
 namespace {
@@ -644,14 +661,15 @@ void scatter_rows(const ScatterIn in, const ScatterOut out, const int64_t* off8,
 
 }  // namespace
 
-// Gradients of a loss on (rgb, opacity) into the density (N,1) and colour (N,3K) gradient buffers
+// Gradients of a loss on (rgb, opacity, distortion; grad_distortion empty where it has none) into the density (N,1) and colour (N,3K) gradient buffers
 // (accumulated), and the rows the forward read set in the two (N,) masks. Returns whether every row it
 // wrote is finite in each buffer (checked as it writes: a non-finite sum stays non-finite), so that the
 // optimiser need not scan the rows again.
-std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opacity, torch::Tensor rays_d,
-                     torch::Tensor first, torch::Tensor count,
+std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opacity, torch::Tensor grad_distortion,
+                     torch::Tensor rays_d, torch::Tensor first, torch::Tensor count,
                      torch::Tensor base, torch::Tensor frac, torch::Tensor dsigmas, torch::Tensor Ts,
-                     torch::Tensor ws, torch::Tensor crgb, torch::Tensor live, torch::Tensor ray, std::vector<int64_t> res,
+                     torch::Tensor ws, torch::Tensor crgb, torch::Tensor live, torch::Tensor ray, torch::Tensor ts,
+                     std::vector<int64_t> res,
                      double voxel, double step, int64_t degree, torch::Tensor grad_density, torch::Tensor grad_colour,
                      torch::Tensor mark_density, torch::Tensor mark_colour) {
   grad_rgb = grad_rgb.contiguous();
@@ -661,6 +679,10 @@ std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opa
                   mark_colour.is_contiguous(),
               "render_ops: contiguous gradient buffers");
   const int64_t R = count.size(0), M = base.size(0);
+  const bool has_dist = grad_distortion.numel() > 0;
+  if (has_dist) grad_distortion = grad_distortion.contiguous();
+  TORCH_CHECK(!has_dist || grad_distortion.numel() == R, "render_ops: grad_distortion (R,) or empty");
+  TORCH_CHECK(ts.numel() == M && ws.numel() == M && Ts.numel() == M, "render_ops: saved samples do not match");
   const int K = static_cast<int>((degree + 1) * (degree + 1));
   const int64_t C3 = 3 * K, N = res[0] * res[1] * res[2];
   TORCH_CHECK(grad_density.size(0) == N && grad_colour.size(0) == N && grad_colour.size(1) == C3,
@@ -678,29 +700,54 @@ std::vector<bool> render_backward(torch::Tensor grad_rgb, torch::Tensor grad_opa
   const float* pc = crgb.data_ptr<float>();
   const bool* pl = live.data_ptr<bool>();
   const int64_t* pr = ray.data_ptr<int64_t>();
+  const float* ptt = ts.data_ptr<float>();
+  const float* gDist = has_dist ? grad_distortion.data_ptr<float>() : nullptr;
   const float fstep = static_cast<float>(step), fvoxel = static_cast<float>(voxel);
 
   // per slot: d loss / d raw density, and d loss / d colour logit (3)
   std::vector<float> g_raw(M, 0.f), g_logit(3 * M, 0.f);
   at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+    std::vector<double> g_w;  // this ray's dD/dw_i (distortion)
     for (int64_t r = b; r < e; ++r) {
       const int64_t s0 = fs[r], n = cnt[r];
       if (n == 0) continue;
-      double C[3] = {0, 0, 0}, Otot = 0;
+      double C[3] = {0, 0, 0}, Otot = 0, WTtot = 0;
       for (int64_t i = s0; i < s0 + n; ++i) {
         const double w = pw[i];
         Otot += w;
+        WTtot += w * ptt[i];
         if (pl[i])
           for (int ch = 0; ch < 3; ++ch) C[ch] += w * pc[3 * i + ch];
       }
+      const double gd_r = gDist ? gDist[r] : 0.0;
+      double G = 0;  // sum_i g_i w_i
+      if (gd_r != 0.0) {
+        // sum_j w_j |t_i - t_j| = t_i W_<i - S_<i + (S_>i - t_i W_>i), S the sums of w t
+        g_w.resize(n);
+        double Wb = 0, Sb = 0;
+        for (int64_t i = s0; i < s0 + n; ++i) {
+          const double w = pw[i], t = ptt[i];
+          const double Wa = Otot - Wb - w, Sa = WTtot - Sb - w * t;
+          const double g = 2.0 * (t * Wb - Sb + Sa - t * Wa) + 2.0 / 3.0 * step * w;
+          g_w[i - s0] = g;
+          G += g * w;
+          Wb += w;
+          Sb += w * t;
+        }
+      }
       const float gc[3] = {gC[3 * r], gC[3 * r + 1], gC[3 * r + 2]};
       const float go = gO[r];
-      double Cle[3] = {0, 0, 0}, Ole = 0;
+      double Cle[3] = {0, 0, 0}, Ole = 0, Gle = 0;
       for (int64_t i = s0; i < s0 + n; ++i) {
         const float w = pw[i];
         const double T_next = std::max(0.0, static_cast<double>(pT[i]) - w);  // T_i (1 - alpha_i)
         Ole += w;
         double g_tau = go * (T_next - (Otot - Ole));
+        if (gd_r != 0.0) {
+          const double g = g_w[i - s0];
+          Gle += g * w;
+          g_tau += gd_r * (T_next * g - (G - Gle));
+        }
         if (pl[i]) {
           for (int ch = 0; ch < 3; ++ch) {
             const double c = pc[3 * i + ch];
