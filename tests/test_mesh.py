@@ -255,6 +255,37 @@ def test_close_to_ground_leaves_an_object_without_a_rim_on_the_ground_alone():
     assert "skipped" in info and len(f2) == len(f)
 
 
+def test_the_marker_plane_is_refined_by_the_points_on_the_ground():
+    """A rough ground (0.8 units low and 1 deg off, as a few marker corners give it) refined by noisy
+    points on the true ground, beside an object's walls and top and stray points: the plane comes back
+    to a tenth of the points' noise; with too few points, or none near the rough plane, it is refused."""
+    from scipy.spatial.transform import Rotation
+
+    from stages.mesh import refine_ground_plane
+
+    rng = np.random.default_rng(4)
+    R = Rotation.from_euler("xyz", [20, -35, 70], degrees=True).as_matrix()
+    t = np.array([5.0, -3.0, 2.0])
+    r, a = rng.uniform(70, 200, 3000), rng.uniform(0, 2 * np.pi, 3000)
+    ground = np.c_[r * np.cos(a), r * np.sin(a), rng.normal(0, 0.4, 3000)]
+    wall = np.c_[rng.uniform(-60, 60, 800), np.full(800, 45.0), rng.uniform(0, 45, 800)]  # a side, down to the ground
+    top = np.c_[rng.uniform(-60, 60, 800), rng.uniform(-45, 45, 800), np.full(800, 45.0)]
+    stray = rng.uniform(-200, 200, (150, 3))
+    pts = np.vstack([ground, wall, top, stray]) @ R.T + t
+    up = R[:, 2]
+    tilt = Rotation.from_rotvec(np.radians(1.0) * R[:, 0]).as_matrix()
+    rough_origin, rough_normal = t - 0.8 * up + R[:, 0] * 30, tilt @ up
+
+    found = refine_ground_plane(rough_origin, rough_normal, pts, band=3.0)
+    assert found is not None
+    origin, normal, info = found
+    assert np.degrees(np.arccos(min(1.0, float(normal @ up)))) < 0.05, info
+    assert abs(float((origin - t) @ up)) < 0.04, info  # 0.4 noise, ~2500 points
+    assert abs(info["shift"] - 0.8) < 0.1 and info["points"] > 2000
+    assert refine_ground_plane(rough_origin, rough_normal, pts[:3000:40], band=3.0) is None  # 75 points
+    assert refine_ground_plane(rough_origin + 10 * up, rough_normal, pts, band=3.0) is None  # the ground is not near it
+
+
 def test_the_ground_is_read_from_a_flat_open_rim_when_no_marker_gives_it():
     """The sample's frame tilted and moved: its open underside's rim gives the ground plane back (the
     largest rim, flat, every camera above); a camera below it, or a rim that is not flat, gives none."""

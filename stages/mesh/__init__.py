@@ -26,16 +26,29 @@ from pipeline.runner import StageContext, StageError
 from . import step
 from .cleanup import _largest_component_faces, clean_mesh, decimate, fill_small_loops  # noqa: F401
 from .export import UNIT_PER_METRE, export_cad_mesh, export_mesh, mesh_measures, nerfstudio_transforms, stl_check
-from .ground import _join_pinched, boundary_loops, close_to_ground, ground_outline, mask_see_through, rim_plane  # noqa: F401
+from .ground import (_join_pinched, boundary_loops, close_to_ground, ground_outline, mask_see_through,  # noqa: F401
+                     refine_ground_plane, rim_plane)
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 15
+VERSION = 16
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
 
 # ------------------------------------------------------------------------------------------ stage
+
+
+def sparse_points(sfm_dir) -> np.ndarray:
+    """(N,3) SfM points seen in three or more photos (world frame); empty without a sparse model."""
+    import pycolmap
+
+    model = sfm_dir / "sparse" / "0"
+    if not (model / "points3D.bin").exists() and not (model / "points3D.txt").exists():
+        return np.zeros((0, 3))
+    rec = pycolmap.Reconstruction(str(model))
+    pts = [p.xyz for p in rec.points3D.values() if p.track.length() >= 3]
+    return np.asarray(pts, np.float64).reshape(-1, 3)
 
 
 def view_concentration(centres: np.ndarray, object_points: np.ndarray) -> float:
@@ -117,10 +130,21 @@ def run(ctx: StageContext) -> dict:
     if cfg.level and markers:
         pts = np.concatenate([m["corners"] for m in markers.values()])
         origin, normal, rms = fit_plane(pts)
-        first = markers[min(markers)]["corners"]
-        R_T = frame_from_axes(origin, normal if np.dot(normal, up_hint) >= 0 else -normal, first[1] - first[0])
-        levelled_by = "marker plane"
+        normal = normal if np.dot(normal, up_hint) >= 0 else -normal
         scale_info["marker_plane_rms"] = rms
+        if cfg.ground_from_points:
+            refined = refine_ground_plane(origin, normal, sparse_points(sfm_dir), cfg.ground_band_voxels * voxel)
+            if refined is None:
+                scale_info["ground_from_points"] = "kept the marker plane: fewer than 100 SfM points lie on it"
+            else:
+                origin, normal, info = refined
+                # lengths in the exported mesh's units
+                scale_info["ground_from_points"] = {**info, **{k: info[k] * unit_scale for k in ("shift", "band", "rms")}}
+                ctx.log(f"[mesh] ground plane refined by {info['points']} SfM points: moved "
+                        f"{info['shift'] * unit_scale:+.3f} {units} and tilted {info['tilt_deg']:.2f} deg from the marker plane")
+        first = markers[min(markers)]["corners"]
+        R_T = frame_from_axes(origin, normal, first[1] - first[0])
+        levelled_by = "marker plane"
     elif cfg.level and cfg.close_to_ground and cfg.closing == "auto":
         rim = rim_plane(v, f, centres, voxel)
         if rim is not None:  # no marker, but the surface's own flat open rim says where the ground was

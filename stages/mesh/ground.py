@@ -47,6 +47,50 @@ def boundary_loops(n_vertices: int, triangles) -> list[list[int]]:
     return loops
 
 
+def refine_ground_plane(origin, normal, points, band: float, min_points: int = 100, rounds: int = 6,
+                        max_tilt_deg: float = 3.0):
+    """The ground plane from the many sparse points on it, starting from a rough plane (the few
+    triangulated marker corners). Points within ``band`` of the plane are fitted by least squares, the
+    band shrinks to 3 robust sigmas of their residuals, and the fit repeats; the plane goes through the
+    inliers' median height. Returns (origin, normal, info) or None (fewer than ``min_points`` inliers,
+    a plane tilted more than ``max_tilt_deg`` from the first, or moved by more than ``band``: the points
+    are not that ground).
+
+    Why: marker corners are a handful of points, each found to a fraction of a pixel at a grazing
+    angle. On the built-in sample the 8 corners put the ground 0.6-0.9 mm (about 0.8 px) below the true
+    one, while the 3790 SfM points on the textured ground agree with it to 0.1 mm."""
+    from pipeline.geometry import fit_plane
+
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    o = np.asarray(origin, np.float64)
+    n0 = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+    n, width = n0.copy(), float(band)
+    sel = np.zeros(len(p), bool)
+    for _ in range(rounds):
+        h = (p - o) @ n
+        sel = np.abs(h) <= width
+        if sel.sum() < min_points:
+            return None
+        o, n_fit, _ = fit_plane(p[sel])
+        n = n_fit if n_fit @ n0 >= 0 else -n_fit
+        r = (p[sel] - o) @ n
+        sigma = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        width = min(width, max(3.0 * sigma, 1e-12))
+    h = (p - o) @ n
+    sel = np.abs(h) <= width
+    if sel.sum() < min_points:
+        return None
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(float(n @ n0))))))
+    if tilt > max_tilt_deg:
+        return None
+    o = o + n * float(np.median(h[sel]))
+    shift = float((o - np.asarray(origin, np.float64)) @ n0)
+    if abs(shift) > band:  # walked off to another plane (a tilted first guess crossing the ground far out)
+        return None
+    return o, n, {"points": int(sel.sum()), "band": width, "tilt_deg": tilt, "shift": shift,
+                  "rms": float(np.sqrt(np.mean(((p[sel] - o) @ n) ** 2)))}
+
+
 def rim_plane(vertices, triangles, centres, voxel: float, max_rms_voxels: float = 2.0,
               min_extent: float = 0.5, max_below: float = 0.01):
     """The ground an object stood on, read from its own fused surface when no marker gives it: the
