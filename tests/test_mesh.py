@@ -419,6 +419,30 @@ def test_planes_of_a_noisy_box_with_a_hole_come_back_and_flattening_puts_it_on_t
     assert mesh_measures(fv, ff)["watertight"]
 
 
+def test_cleanup_snaps_again_after_the_re_extraction_and_stays_a_solid():
+    """The noisy box with a hole (noise 0.3 of a 1-unit voxel) through clean_mesh with flattening and
+    the solid re-extraction: the second snap (on the re-extracted surface, then re-extracted again)
+    is kept, the result is a valid solid as a CAD program reads it, and it lies at RMS 0.029 from the
+    true surface (bound 0.05; the first snap and its re-extraction alone: 0.103)."""
+    import dataclasses
+
+    from pipeline.config import MeshConfig
+    from stages.mesh import clean_mesh
+    from stages.mesh.export import solid_check
+
+    v, f, sdf = _box_with_hole()
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
+    m.compute_vertex_normals()
+    noisy = v + np.asarray(m.vertex_normals) * np.random.default_rng(0).normal(0, 0.3, len(v))[:, None]
+    cfg = dataclasses.replace(MeshConfig(), flatten_planes=True, max_faces=0)
+    fv, ff, _, steps = clean_mesh(noisy, f, np.full_like(v, 0.5), cfg, voxel=1.0)
+    second = steps["planes"]["second_pass"]
+    assert second["kept"] and second["planes"] == 10, second
+    assert solid_check(fv, ff)["valid_solid"]
+    assert np.sqrt(np.mean(sdf(noisy) ** 2)) > 0.28
+    assert np.sqrt(np.mean(sdf(fv) ** 2)) < 0.05
+
+
 def test_decimating_a_box_with_a_hole_keeps_it_closed_and_on_its_planes():
     """Twentyfold fewer faces: still closed with its hole (genus 1), every face within half a cell of the
     true surface (measured 0.46: the bevels), and the reported deviation covers that."""

@@ -31,7 +31,7 @@ from .ground import (_join_pinched, boundary_loops, close_to_ground, ground_outl
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 16
+VERSION = 17
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -169,6 +169,8 @@ def run(ctx: StageContext) -> dict:
         p["box"] = (np.asarray(p["box"]) * unit_scale).tolist()
     if "planes" in steps:
         steps["planes"]["max_move"] *= unit_scale
+        if "second_pass" in steps["planes"]:
+            steps["planes"]["second_pass"]["max_move"] *= unit_scale
     v = apply_transform(np.linalg.inv(R_T), v)
     if len(f) == 0:
         raise StageError("cleanup removed every face (the fused surface was only small pieces); "

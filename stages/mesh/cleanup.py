@@ -171,7 +171,27 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         if log:
             log(f"[mesh] re-extracted as the boundary of the enclosed volume (cell {cell:.4g}): "
                 f"{len(f)} faces, {steps['solid_remesh']['seconds']} s")
-        if "planes" in steps:  # the planes as the exported surface has them (edges bevelled at one cell)
+        if "planes" in steps:
+            # the re-extraction re-meshes the snapped faces (scatter 0.05-0.16 % of the diagonal on the
+            # sample) and only now shows the regions the fused surface was too rough to yield (the
+            # sample's through-hole walls): find and snap once more, and re-extract again (the snap folds
+            # faces at the creases: 713 crossing faces on the sample), kept only while it is a solid
+            from .export import solid_check
+
+            area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+            v2, f2, c2, again = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel, cfg.plane_max_angle_deg,
+                                             cfg.plane_min_area_fraction * area)
+            v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction)
+            check = solid_check(v2, f2)
+            steps["planes"]["second_pass"] = {"planes": len(again["planes"]), "vertices_moved": again["vertices_moved"],
+                                              "max_move": again["max_move"], "valid_solid": check["valid_solid"],
+                                              "kept": bool(check["valid_solid"])}
+            if check["valid_solid"]:
+                v, f, col = v2, f2, c2
+            if log:
+                log(f"[mesh] after the re-extraction, {len(again['planes'])} planar region(s) snapped again"
+                    + ("" if check["valid_solid"] else ": not kept, the result would not be a valid solid"))
+            # the planes as the exported surface has them (edges bevelled at one cell)
             for p, rms in zip(steps["planes"]["planes"], plane_residuals(v, f, steps["planes"]["planes"],
                                                                           cfg.plane_tolerance_voxels * voxel)):
                 p["rms_after"] = rms
