@@ -11,7 +11,7 @@ Methods
   ours      the grid field, capacity sized from the scene (the product)
   ours-sfm  the same with poses recovered by SfM instead of given (pose error measured)
   ours-tv   the same tuned for held-out PSNR (total variation over the first half of 3000 steps)
-  ours-tv-dist  ours-tv over 5000 steps with the distortion loss: the best measured inside 600 s of training
+  ours-tv-dist  ours-tv over 5000 steps with the distortion loss and finer voxels: the best measured inside 600 s of training
   outside   without masks: the field forced, a small object grid with the outside grid behind it
   fixed     the same field with capacity not sized by the scene: the whole box at nerf.max_resolution
   vanilla   the seed's positional-encoding MLP NeRF, same pipeline otherwise
@@ -114,10 +114,10 @@ TV_FOR_PSNR = ["nerf.tv_density=0.0001", "nerf.tv_colour=0.00003", "nerf.tv_unti
 schedule. It lifts the chair by ~0.9 dB and costs the sample's mesh (F 0.977 -> 0.938 at 1 %,
 bench/NOTES.md), so `ours` keeps it off."""
 TV_DIST_FOR_PSNR = [o for o in TV_FOR_PSNR if not o.startswith("nerf.max_steps=")] + [
-    "nerf.max_steps=5000", "nerf.distortion_weight=0.01"]
+    "nerf.max_steps=5000", "nerf.distortion_weight=0.01", "nerf.voxels_per_pixel=1.3"]
 """The most held-out PSNR measured on the chair inside 600 s of training: ours-tv over 5000 steps with the
-distortion loss (pure-torch path, ~400 s). It costs the sample's mesh as TV does (F 0.977 -> 0.953 with
-the distortion loss alone, bench/NOTES.md)."""
+distortion loss (in the fused kernel) and voxels 1/1.3 of the pixel footprint (110 M parameters, ~290 s).
+It costs the sample's mesh as TV does (F 0.977 -> 0.953 with the distortion loss alone, bench/NOTES.md)."""
 OUTSIDE_FIELD = ["nerf.model=grid", "nerf.background=grid", "nerf.max_resolution=96"]
 """Without masks, a field forced with the outside grid behind a small object grid (bench/NOTES.md: the
 fountain at 20.06 dB held-out with 2.7 M parameters)."""

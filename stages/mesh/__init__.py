@@ -135,7 +135,8 @@ def run(ctx: StageContext) -> dict:
         if cfg.ground_from_points:
             refined = refine_ground_plane(origin, normal, sparse_points(sfm_dir), cfg.ground_band_voxels * voxel)
             if refined is None:
-                scale_info["ground_from_points"] = "kept the marker plane: fewer than 100 SfM points lie on it"
+                scale_info["ground_from_points"] = ("kept the marker plane: the SfM points near it give no one "
+                                                     "plane (under 100 of them, or tilted or moved too far)")
             else:
                 origin, normal, info = refined
                 # lengths in the exported mesh's units
