@@ -53,6 +53,14 @@ def planarity(ws: Path, prep: dict) -> str | None:
     return last[0] if last[0].startswith("all planar faces") else None
 
 
+def planes_found(mesh_report: dict) -> str:
+    """Planar regions snapped: the first pass, and the second after the re-extraction ("6 / 10")."""
+    planes = mesh_report.get("cleanup", {}).get("planes", {})
+    second = planes.get("second_pass")
+    first = str(len(planes.get("planes", [])))
+    return first if second is None else f"{first} / {second['planes']}" + ("" if second["kept"] else " (not kept)")
+
+
 def run_case(scene_name: str, source: str, sets: list[str]) -> dict:
     from pipeline.config import load_config
     from pipeline.runner import RunInputs, reconstruct
@@ -91,7 +99,7 @@ def run_case(scene_name: str, source: str, sets: list[str]) -> dict:
            "cad_stl_check": cad.get("stl_check"), "step": cad.get("step"),
            "chamfer_pct": 100 * (m.get("error", {}).get("chamfer_rel_diagonal") or float("nan")),
            "fscore": m.get("error", {}).get("fscore"),
-           "planes": len(m.get("cleanup", {}).get("planes", {}).get("planes", []))}
+           "planes": planes_found(m)}
     row["freecad"] = freecad_check(ws / "mesh" / "mesh_cad.stl", ws / "mesh" / "mesh.step")
     row["planarity"] = planarity(ws, prep) if scene_name == "sample" else None
     return row
