@@ -231,7 +231,7 @@ def test_depth_loss_is_zero_for_an_opaque_layer_at_the_target_and_pulls_towards_
         f.density.fill_(-40.0)
     empty = render_grid(f, o, d, torch.zeros(1), torch.full((1,), 10.0), torch.ones(3),
                         depth_target=torch.tensor([3.0]), depth_sigma=0.1)["depth_loss"][0]
-    assert float(empty) == pytest.approx(1.0, abs=1e-3)  # nothing opaque: the (1 - opacity)^2 term
+    assert float(empty.detach()) == pytest.approx(1.0, abs=1e-3)  # nothing opaque: the (1 - opacity)^2 term
     # from a half-transparent field, descending the loss raises density at the target, not far from it
     with torch.no_grad():
         f.density.fill_(0.0)

@@ -95,6 +95,8 @@ def test_aruco_scale_without_poses(turntable, turntable_run, tmp_path):
     assert m["error"]["metric_scale_error_rel"] < 0.02, m["error"]
     size = np.sort(m["bbox_size"])[::-1] / [120, 90, 45]
     assert np.all(size > 0.95) and np.all(size < 1.3), size
+    ground = m["ground_from_points"]  # the marker plane refitted to the SfM points on the textured ground
+    assert isinstance(ground, dict) and ground["points"] >= 100 and ground["tilt_deg"] < 3.0, ground
 
 
 def _finite(obj, where=""):
