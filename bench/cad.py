@@ -49,8 +49,11 @@ def freecad_check(stl: Path, step: Path | None) -> dict:
 def planarity(ws: Path, prep: dict) -> str | None:
     res = subprocess.run([sys.executable, str(ROOT / "bench" / "planarity.py"), str(ws), str(prep["poses"]),
                           str(prep["truth_mesh"])], capture_output=True, text=True)
-    last = res.stdout.strip().splitlines()[-1:] or [""]
-    return last[0] if last[0].startswith("all planar faces") else None
+    lines = res.stdout.strip().splitlines()
+    if not lines or not lines[-1].startswith("all planar faces"):
+        return None
+    six = [ln for ln in lines if ln.startswith("the six largest faces")]
+    return lines[-1] + ("; " + six[0].replace("the six largest faces: RMS", "the box's six outer faces") if six else "")
 
 
 def planes_found(mesh_report: dict) -> str:

@@ -443,6 +443,11 @@ class MeshConfig:
     """... and its normal within this angle of the plane's."""
     plane_min_area_fraction: float = 0.01
     """Planar regions smaller than this fraction of the mesh's area are left alone."""
+    planes_from_points: bool = True
+    """With ``flatten_planes``: each region's plane is refitted to the SfM points on it (within
+    ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 15 points
+    at least), along the mesh's own normal: the fused surface of a flat face sits a fraction of a voxel
+    inside the true one (the sample's box faces: 0.08-0.24 mm)."""
     target_faces: int = 0
     """Beside the full mesh, a decimated one for CAD with about this many faces (mesh_cad.stl / .ply;
     quadric edge collapse keeping boundaries, normals and topology), and its deviation from the full mesh
@@ -461,6 +466,7 @@ class MeshConfig:
     sample's ground 0.8 mm low, its 3790 ground points within 0.1 mm. Kept as the markers give it when
     fewer than 100 points lie there."""
     ground_band_voxels: float = 3.0
+    """The first band, in fusion voxels, of that fit (and of ``planes_from_points``'s)."""
     known_distance_mm: float = 0.0
     """A known distance between the two markers named in ``known_distance_ids``, or between the two
     points given by ``known_distance_points`` (0: unused)."""

@@ -419,6 +419,51 @@ def test_planes_of_a_noisy_box_with_a_hole_come_back_and_flattening_puts_it_on_t
     assert mesh_measures(fv, ff)["watertight"]
 
 
+def test_planes_refitted_to_the_points_on_them_undo_the_fused_surfaces_inward_offset():
+    """The box with a hole as a fused surface gives it, 0.3 inside the true one (sdf = -0.3), and
+    points on its outer faces only (noise 0.05; none in the hole): each outer face's plane moves onto
+    its points (offset at the face's centre measured 0.009 at most, bound 0.03), the hole walls, without points, keep
+    the mesh's own plane (0.3 off), and the outer faces' vertices end at RMS 0.004 from the truth
+    (bound 0.03) where the mesh's own planes leave 0.3."""
+    from skimage.measure import marching_cubes
+
+    from stages.mesh.planes import flatten_mesh
+
+    v0, f0, sdf = _box_with_hole()
+    axes = [np.arange(-5, n, 1.0) for n in (66, 46, 26)]
+    v, f, _, _ = marching_cubes(sdf(np.stack(np.meshgrid(*axes, indexing="ij"), -1)) + 0.3, 0.0, spacing=(1.0,) * 3)
+    v, f = v - 5.0, f.astype(np.int64)
+    outer = np.min(np.abs(np.c_[v0, v0 - [60, 40, 20]]), 1) < 1e-6
+    outer &= ~((v0[:, 0] > 19) & (v0[:, 0] < 41) & (v0[:, 1] > 11) & (v0[:, 1] < 29))
+    rng = np.random.default_rng(0)
+    pts = v0[outer][::3] + rng.normal(0, 0.05, (len(v0[outer][::3]), 3))
+    area = mesh_measures(v, f)["area"]
+    kw = dict(tol=1.0, max_angle_deg=30.0, min_area=0.01 * area)
+    fv_own, ff_own, _, own = flatten_mesh(v, f, np.full_like(v, 0.5), **kw)
+    fv, ff, _, info = flatten_mesh(v, f, np.full_like(v, 0.5), **kw, points=pts, points_band=3.0)
+    assert len(info["planes"]) == 10
+    hole = [p for p in info["planes"] if 15 < np.mean(p["box"], 0)[0] < 45 and 8 < np.mean(p["box"], 0)[1] < 32
+            and abs(p["normal"][2]) < 0.5]
+    assert len(hole) == 4 and all(p["from_points"] is None for p in hole)
+    for p in info["planes"]:
+        axis = int(np.argmax(np.abs(p["normal"])))
+        true_offsets = {0: (0, 60, 20, 40), 1: (0, 40, 12, 28), 2: (0, 20)}[axis]
+        c = np.mean(p["box"], 0)
+        on_plane = c - (np.asarray(p["normal"]) @ c - p["offset"]) * np.asarray(p["normal"])  # at the face, not the origin
+        err = min(abs(on_plane[axis] - t) for t in true_offsets)
+        if p["from_points"] is None:
+            assert abs(err - 0.3) < 0.05, p
+        else:
+            assert err < 0.03 and abs(abs(p["from_points"]["shift"]) - 0.3) < 0.05 and p["from_points"]["points"] >= 30, p
+    on_outer = np.min(np.abs(np.c_[fv, fv - [60, 40, 20]]), 1) < 0.6
+    on_outer &= ~((fv[:, 0] > 18) & (fv[:, 0] < 42) & (fv[:, 1] > 10) & (fv[:, 1] < 30))
+    own_outer = np.min(np.abs(np.c_[fv_own, fv_own - [60, 40, 20]]), 1) < 0.6
+    own_outer &= ~((fv_own[:, 0] > 18) & (fv_own[:, 0] < 42) & (fv_own[:, 1] > 10) & (fv_own[:, 1] < 30))
+    assert np.sqrt(np.mean(sdf(fv_own[own_outer]) ** 2)) > 0.25
+    assert np.sqrt(np.mean(sdf(fv[on_outer]) ** 2)) < 0.03
+    assert mesh_measures(fv, ff)["watertight"]
+
+
 def test_cleanup_snaps_again_after_the_re_extraction_and_stays_a_solid():
     """The noisy box with a hole (noise 0.3 of a 1-unit voxel) through clean_mesh with flattening and
     the solid re-extraction: the second snap (on the re-extracted surface, then re-extracted again)

@@ -31,7 +31,7 @@ from .ground import (_join_pinched, boundary_loops, close_to_ground, ground_outl
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 17
+VERSION = 18
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -159,19 +159,26 @@ def run(ctx: StageContext) -> dict:
         ground = (cfg.ground_rim_voxels * voxel, voxel, mask_see_through(cams, rays_dir, np.linalg.inv(R_T)))
     closing, why = choose_closing(cfg.closing, levelled_by if ground is not None else None, centres, v)
     ctx.log(f"[mesh] closing: {closing} ({why})")
+    points = apply_transform(R_T, sparse_points(sfm_dir)) if cfg.flatten_planes and cfg.planes_from_points else None
     v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground,
-                                  poisson_voxel=voxel if closing == "poisson" else None, voxel=voxel)
+                                  poisson_voxel=voxel if closing == "poisson" else None, voxel=voxel, points=points)
     steps["closing"] = {"method": closing, "why": why}
     for p in steps.get("planes", {}).get("planes", []):  # into the exported mesh's frame and units
-        for k in ("offset", "rms_before", "max_before", "rms_after_snap", "rms_after"):
+        for k in ("offset", "mesh_fit_offset", "rms_before", "max_before", "rms_after_snap", "rms_after"):
             if p.get(k) is not None:
                 p[k] *= unit_scale
         p["area"] *= unit_scale ** 2
+        if p.get("from_points"):
+            p["from_points"] = {**p["from_points"], **{k: p["from_points"][k] * unit_scale for k in ("shift", "band", "rms")}}
         p["box"] = (np.asarray(p["box"]) * unit_scale).tolist()
     if "planes" in steps:
         steps["planes"]["max_move"] *= unit_scale
         if "second_pass" in steps["planes"]:
             steps["planes"]["second_pass"]["max_move"] *= unit_scale
+            for p in steps["planes"]["second_pass"]["regions"]:
+                p["offset"], p["rms_before"], p["area"] = p["offset"] * unit_scale, p["rms_before"] * unit_scale, p["area"] * unit_scale ** 2
+                if p.get("from_points"):
+                    p["from_points"] = {**p["from_points"], **{k: p["from_points"][k] * unit_scale for k in ("shift", "band", "rms")}}
     v = apply_transform(np.linalg.inv(R_T), v)
     if len(f) == 0:
         raise StageError("cleanup removed every face (the fused surface was only small pieces); "

@@ -50,7 +50,7 @@ def poisson_surface(ms, depth: int, log=None, trim_distance: float = 0.0) -> dic
 
 
 def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson_voxel: float | None = None,
-               voxel: float | None = None):
+               voxel: float | None = None, points=None):
     """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
     optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps).
 
@@ -59,7 +59,9 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     ``poisson_voxel``: close the surface with a screened Poisson reconstruction at about this voxel
     instead (for an object seen from all around with no ground to close onto).
     ``voxel``: the fusion's voxel; with mesh.solid_remesh a closed result is re-extracted on a grid of
-    mesh.solid_cell_voxels of it (remesh_solid), so that no face crosses another."""
+    mesh.solid_cell_voxels of it (remesh_solid), so that no face crosses another.
+    ``points``: the SfM points in this frame; with mesh.planes_from_points the snapped planes are
+    refitted to those on them (planes_from_points)."""
     import pymeshlab as ml
 
     ms = ml.MeshSet()
@@ -152,8 +154,11 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         from .planes import flatten_mesh, plane_residuals
 
         area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+        plane_points = points if cfg.planes_from_points else None
+        band = cfg.ground_band_voxels * voxel
         v, f, col, steps["planes"] = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel,
-                                                  cfg.plane_max_angle_deg, cfg.plane_min_area_fraction * area)
+                                                  cfg.plane_max_angle_deg, cfg.plane_min_area_fraction * area,
+                                                  plane_points, band)
         if log:
             log(f"[mesh] {len(steps['planes']['planes'])} planar region(s) flattened, "
                 f"{steps['planes']['vertices_moved']} vertices moved")
@@ -180,10 +185,13 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
 
             area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
             v2, f2, c2, again = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel, cfg.plane_max_angle_deg,
-                                             cfg.plane_min_area_fraction * area)
+                                             cfg.plane_min_area_fraction * area, plane_points, band)
             v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction)
             check = solid_check(v2, f2)
             steps["planes"]["second_pass"] = {"planes": len(again["planes"]), "vertices_moved": again["vertices_moved"],
+                                              "from_points": sum(p["from_points"] is not None for p in again["planes"]),
+                                              "regions": [{k: p[k] for k in ("normal", "offset", "area", "faces", "rms_before",
+                                                                             "from_points")} for p in again["planes"]],
                                               "max_move": again["max_move"], "valid_solid": check["valid_solid"],
                                               "kept": bool(check["valid_solid"])}
             if check["valid_solid"]:

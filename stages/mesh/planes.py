@@ -175,12 +175,90 @@ def flatten(vertices, triangles, planes: list[dict], tol: float, stiffness: floa
     return out, moved
 
 
-def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float):
-    """find_planes, flatten, and a cleanup of what the snapping collapsed (faces along a sharpened edge
-    can become slivers of zero area). Returns (vertices, triangles, colours, info)."""
+def plane_offset_from_points(heights: np.ndarray, band: float, min_points: int, rounds: int = 6):
+    """The offset along a known normal that points at signed ``heights`` (from the current plane) put it
+    at: their median, within a band that starts at ``band`` and shrinks to 3 robust sigmas about it.
+    Returns (shift, info) or None (fewer than ``min_points`` inside the band)."""
+    h = np.asarray(heights, np.float64)
+    centre, width = 0.0, float(band)
+    for _ in range(rounds):
+        sel = np.abs(h - centre) <= width
+        if sel.sum() < min_points:
+            return None
+        centre = float(np.median(h[sel]))
+        sigma = 1.4826 * float(np.median(np.abs(h[sel] - centre)))
+        width = min(width, max(3.0 * sigma, 1e-12))
+    sel = np.abs(h - centre) <= width
+    if sel.sum() < min_points or abs(centre) > band:
+        return None
+    return centre, {"points": int(sel.sum()), "shift": centre, "band": width,
+                    "rms": float(np.sqrt(np.mean((h[sel] - centre) ** 2)))}
+
+
+def _region_rim(f: np.ndarray, adj, faces: np.ndarray, close_rings: int = 2) -> np.ndarray:
+    """Vertices on a region's rim after closing its small gaps (a few faces inside it that missed the
+    plane's tolerance are not its edge): dilate by ``close_rings`` face rings, erode back, and take the
+    vertices the closed region shares with the rest."""
+    inside = np.zeros(len(f), bool)
+    inside[faces] = True
+    for _ in range(close_rings):
+        inside |= adj @ inside.astype(np.float64) > 0
+    for _ in range(close_rings):
+        inside &= ~(adj @ (~inside).astype(np.float64) > 0)
+    return np.intersect1d(np.unique(f[inside]), np.unique(f[~inside]))
+
+
+def planes_from_points(planes: list[dict], vertices, triangles, points, band: float, min_points: int = 15
+                       ) -> list[dict | None]:
+    """Each region's plane moved along its normal onto the SfM points on it: those within ``band`` of
+    the plane whose projection lies on the region and at least half ``band`` inside its rim (a point
+    on a neighbouring face near the common edge is that face's), their robust median
+    (plane_offset_from_points). The normal stays the mesh's: thousands of vertices fix it better than a
+    few dozen points, which would tilt a 50 mm face by a degree. A region keeps its plane when fewer
+    than ``min_points`` are there. Updates the planes in place; returns per plane {points, shift, band,
+    rms} or None.
+
+    Why: the fused surface of a flat face sits a fraction of a voxel inside the true face (on the
+    sample 0.08-0.24 mm, a quarter of a voxel), so the mesh's own best plane is offset, not merely
+    rough; the face's triangulated feature points are not."""
+    from scipy.spatial import cKDTree
+
+    p_all = np.asarray(points, np.float64).reshape(-1, 3)
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    adj = _face_adjacency(f) if planes else None
+    out: list[dict | None] = []
+    for p in planes:
+        n, d = np.asarray(p["normal"], np.float64), float(p["offset"])
+        h = p_all @ n - d
+        near, h = p_all[np.abs(h) <= band], h[np.abs(h) <= band]
+        refined = None
+        if len(near) >= min_points:
+            flat = near - np.outer(h, n)
+            on_region = np.isfinite(cKDTree(v[np.unique(f[p["faces"]])]).query(flat, distance_upper_bound=band)[0])
+            rim = _region_rim(f, adj, np.asarray(p["faces"]))
+            if len(rim):
+                on_region &= ~np.isfinite(cKDTree(v[rim]).query(flat, distance_upper_bound=0.5 * band)[0])
+            refined = plane_offset_from_points(h[on_region], band, min_points)
+        if refined is None:
+            out.append(None)
+            continue
+        shift, info = refined
+        p["offset"] = d + shift
+        out.append(info)
+    return out
+
+
+def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float,
+                 points=None, points_band: float = 0.0):
+    """find_planes, (with ``points``) planes_from_points, flatten, and a cleanup of what the snapping
+    collapsed (faces along a sharpened edge can become slivers of zero area). Returns (vertices,
+    triangles, colours, info)."""
     import pymeshlab as ml
 
     planes = find_planes(vertices, triangles, tol, max_angle_deg, min_area)
+    mesh_fit = [(p["normal"].copy(), p["offset"]) for p in planes]
+    from_points = (planes_from_points(planes, vertices, triangles, points, points_band)
+                   if points is not None and len(points) and points_band > 0 else [None] * len(planes))
     v2, moved = flatten(vertices, triangles, planes, tol)
     after = []
     for p in planes:
@@ -195,9 +273,10 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
     f0 = np.asarray(triangles)
     info = {"planes": [{"normal": np.round(p["normal"], 6).tolist(), "offset": p["offset"], "area": p["area"],
                         "faces": int(len(p["faces"])), "rms_before": p["rms"], "max_before": p["max"],
-                        "rms_after_snap": a, "box": [np.asarray(vertices)[np.unique(f0[p["faces"]])].min(0).tolist(),
+                        "rms_after_snap": a, "from_points": fp,
+                        "mesh_fit_offset": float(mf[1] * np.sign(mf[0] @ p["normal"])), "box": [np.asarray(vertices)[np.unique(f0[p["faces"]])].min(0).tolist(),
                                                 np.asarray(vertices)[np.unique(f0[p["faces"]])].max(0).tolist()]}
-                       for p, a in zip(planes, after)],
+                       for p, a, fp, mf in zip(planes, after, from_points, mesh_fit)],
             "vertices_moved": int(moved.sum()),
             "max_move": float(np.linalg.norm(v2 - np.asarray(vertices), axis=1).max()) if len(v2) else 0.0,
             "faces_removed": int(len(triangles) - m.face_number())}
