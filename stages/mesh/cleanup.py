@@ -28,7 +28,9 @@ def poisson_surface(ms, depth: int, log=None, trim_distance: float = 0.0) -> dic
     src_v, src_c = m.vertex_matrix().copy(), m.vertex_color_matrix()[:, :3].copy()
     ms.compute_normal_per_vertex()
     faces_before = m.face_number()
-    ms.generate_surface_reconstruction_screened_poisson(depth=int(depth), pointweight=4.0, preclean=True)
+    # one thread: with its default 16 the surface's vertex order changes from run to run (so did the
+    # planes found on it, and the CAD mesh), and on 2 cores it took 40-69 s where one thread takes 3 s
+    ms.generate_surface_reconstruction_screened_poisson(depth=int(depth), pointweight=4.0, preclean=True, threads=1)
     out = ms.current_mesh()
     v, f = out.vertex_matrix().copy(), out.face_matrix().copy()
     distance, nearest = cKDTree(src_v).query(v, workers=-1)
