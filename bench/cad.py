@@ -1,6 +1,6 @@
 """The CAD deliverable, measured (issue 16): `--cad` on the built-in sample (with and without
 mesh.flatten_planes) and on a robovision capture, each from the bench's cached workspace (only the
-mesh stage reruns), then FreeCAD 0.20 (Debian's freecadcmd) turning mesh_cad.stl into a solid and
+mesh stage reruns; without one, from its own last run's, or from the photos), then FreeCAD 0.20 (Debian's freecadcmd) turning mesh_cad.stl into a solid and
 reading mesh.step, with seconds; flatness of the sample's true planes by bench/planarity.py.
 
     python -m bench.cad          (after `make bench` has made the workspaces)
@@ -71,11 +71,14 @@ def run_case(scene_name: str, source: str, sets: list[str]) -> dict:
     src = WORK / source
     tag = "+".join(s.split("=")[0].split(".")[-1] for s in sets) or "default"
     ws = WORK / "cad" / f"{scene_name}-{tag}"
-    shutil.rmtree(ws, ignore_errors=True)
-    ws.mkdir(parents=True)
-    for stage in ("sfm", "rays", "nerf", "depth", "fuse", "photos"):
-        if (src / stage).exists():
-            shutil.copytree(src / stage, ws / stage)
+    if src.exists() or not ws.exists():
+        shutil.rmtree(ws, ignore_errors=True)
+        ws.mkdir(parents=True)
+        for stage in ("sfm", "rays", "nerf", "depth", "fuse", "photos"):
+            if (src / stage).exists():
+                shutil.copytree(src / stage, ws / stage)
+    else:  # no bench workspace to start from: this one's own upstream stages, from its last run
+        shutil.rmtree(ws / "mesh", ignore_errors=True)
     t = time.perf_counter()
     if scene_name == "sample":  # as a user runs it
         cmd = [sys.executable, "-m", "pipeline", "reconstruct", "--out", str(ws), "--cad"]

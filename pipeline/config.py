@@ -452,6 +452,9 @@ class MeshConfig:
     """Beside the full mesh, a decimated one for CAD with about this many faces (mesh_cad.stl / .ply;
     quadric edge collapse keeping boundaries, normals and topology), and its deviation from the full mesh
     in mesh.json (0: none; ``--cad`` sets 20000 and ``flatten_planes``)."""
+    step_plane_tolerance: float = 1e-4
+    """mesh.step: the CAD mesh's planar regions (flat within this fraction of its diagonal, 0.016 mm on
+    the sample) are written as one B-rep face each instead of their triangles (0: triangles only)."""
     level: bool = True
     """Level the mesh: the marker/ground plane (when found) becomes z = 0, else principal axes."""
     marker_dictionary: str = "DICT_4X4_50"

@@ -180,6 +180,28 @@ def test_poisson_trim_caps_what_no_fused_surface_supports_instead_of_a_dome():
     assert top[0.0] > 0.35 and top[3.0] < 0.2 + 4.5 * voxel, top
 
 
+def test_poisson_closing_gives_the_same_surface_every_run():
+    """The same fused surface through the Poisson closing three times: the same vertices in the same
+    order (with pymeshlab's default 16 threads the order changed from run to run, and with it the
+    planes found and the CAD mesh of a robovision capture)."""
+    import pymeshlab as ml
+
+    from stages.mesh.cleanup import poisson_surface
+
+    v, f = sphere(0.5, 80)
+    v = v + np.random.default_rng(0).normal(0, 0.004, v.shape)
+    out = []
+    for _ in range(3):
+        ms = ml.MeshSet()
+        ms.add_mesh(ml.Mesh(vertex_matrix=v, face_matrix=f.astype(np.int32),
+                            v_color_matrix=np.full((len(v), 4), 0.5)))
+        poisson_surface(ms, 7)
+        out.append((ms.current_mesh().vertex_matrix().copy(), ms.current_mesh().face_matrix().copy()))
+    assert len(out[0][1]) > 1000
+    for vv, ff in out[1:]:
+        assert np.array_equal(vv, out[0][0]) and np.array_equal(ff, out[0][1])
+
+
 def test_fan_fill_closes_two_holes_that_touch_at_a_vertex():
     """Two holes sharing one rim vertex (two border edges leave it: the rim pymeshlab refuses): each is
     closed by its own fan, so no edge stays open and the volume is the sphere's."""
@@ -633,10 +655,51 @@ def test_step_round_trip_through_opencascade_is_a_valid_closed_solid_of_the_same
 
 
 @pytest.mark.skipif(not step_export.available(), reason="cadquery-ocp (OpenCASCADE) is not installed")
+def test_step_writes_each_planar_region_as_one_face(tmp_path):
+    """The box with a hole, decimated tenfold: the STEP file read back is one valid solid of the mesh's
+    volume (0.5 %) in which the six outer faces and the four hole walls are one planar B-rep face each
+    (the ten faces of over 100 square units, all planes), and it has far fewer faces than the mesh has
+    triangles (measured: 87 of 1 920; the bevels along the edges are strips of small faces)."""
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.BRepGProp import BRepGProp
+    from OCP.GeomAbs import GeomAbs_Plane
+    from OCP.GProp import GProp_GProps
+    from OCP.TopAbs import TopAbs_FACE
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+    from skimage.measure import marching_cubes
+
+    from stages.mesh import decimate
+
+    _, _, sdf = _box_with_hole()
+    axes = [np.arange(-5.3, n, 1.0) for n in (66, 46, 26)]  # no grid node on the surface: no coincident vertices
+    v, f, _, _ = marching_cubes(sdf(np.stack(np.meshgrid(*axes, indexing="ij"), -1)), 0.0, spacing=(1.0,) * 3)
+    v, f = v - 5.3, f.astype(np.int64)
+    vd, fd, _, _ = decimate(v, f, np.full_like(v, 0.5), len(f) // 10)
+    diag = float(np.linalg.norm(np.ptp(vd, axis=0)))
+    info = step_export.write_step(tmp_path / "mesh.step", vd, fd, "mm", plane_tol=1e-4 * diag)
+    assert info["valid"] and info["planar_faces"]["kept"], info
+    shape = step_export.read_step(tmp_path / "mesh.step")
+    big = []
+    explorer = TopExp_Explorer(shape, TopAbs_FACE)
+    while explorer.More():
+        face = TopoDS.Face(explorer.Current())
+        props = GProp_GProps()
+        BRepGProp.SurfaceProperties_s(face, props)
+        if props.Mass() > 100:
+            big.append((props.Mass(), BRepAdaptor_Surface(face).GetType() == GeomAbs_Plane))
+        explorer.Next()
+    assert len(big) == 10 and all(is_plane for _, is_plane in big), big
+    assert info["faces"] == step_export.count_faces(shape) < 0.1 * len(fd)
+    assert step_export.solid_volume(shape) == pytest.approx(mesh_measures(vd, fd)["volume"], rel=5e-3)
+
+
+@pytest.mark.skipif(not step_export.available(), reason="cadquery-ocp (OpenCASCADE) is not installed")
 def test_freecad_makes_a_valid_solid_of_the_cad_stl_and_reads_the_step_file(tmp_path):
     """FreeCAD, as a CAD user would use it (bench/freecad_check.py under freecadcmd): the CAD STL through
-    Part.makeShapeFromMesh to a valid solid, the STEP file read back as one valid solid, each with the
-    mesh's volume. Skips where Debian's freecad is not installed."""
+    Part.makeShapeFromMesh to a valid solid, the STEP file (a box with a hole, its planar regions one
+    face each) read back as one valid solid with those faces, each with the mesh's volume. Skips where
+    Debian's freecad is not installed."""
     import os
     import shutil
     import subprocess
@@ -646,9 +709,18 @@ def test_freecad_makes_a_valid_solid_of_the_cad_stl_and_reads_the_step_file(tmp_
     exe = shutil.which("freecadcmd")
     if exe is None:
         pytest.skip("freecadcmd not installed (Debian package freecad-python3)")
+    from skimage.measure import marching_cubes
+
+    from stages.mesh import decimate
+
     v, f = sphere(20.0, 24)
     export_cad_mesh(tmp_path, v, f, np.full_like(v, 0.5), "mm")
-    step_export.write_step(tmp_path / "mesh.step", v, f, "mm")
+    _, _, sdf = _box_with_hole()  # the STEP file: a box with a hole whose planar regions are one face each
+    axes = [np.arange(-5.3, n, 1.0) for n in (66, 46, 26)]
+    bv, bf, _, _ = marching_cubes(sdf(np.stack(np.meshgrid(*axes, indexing="ij"), -1)), 0.0, spacing=(1.0,) * 3)
+    bv, bf, _, _ = decimate(bv - 5.3, bf.astype(np.int64), np.full_like(bv, 0.5), len(bf) // 10)
+    written = step_export.write_step(tmp_path / "mesh.step", bv, bf, "mm", plane_tol=1e-4 * np.linalg.norm(np.ptp(bv, 0)))
+    assert written["planar_faces"]["kept"]
     out = tmp_path / "fc.json"
     env = dict(os.environ, FC_STL=str(tmp_path / "mesh_cad.stl"), FC_STEP=str(tmp_path / "mesh.step"), FC_OUT=str(out))
     subprocess.run([exe, str(Path(__file__).resolve().parents[1] / "bench" / "freecad_check.py")], env=env,
@@ -657,8 +729,8 @@ def test_freecad_makes_a_valid_solid_of_the_cad_stl_and_reads_the_step_file(tmp_
     volume = mesh_measures(v, f)["volume"]
     assert r["stl"]["solid_valid"] and r["stl"]["solids"] == 1 and not r["stl"]["mesh_self_intersections"], r
     assert r["stl"]["volume"] == pytest.approx(volume, rel=1e-3)
-    assert r["step"]["valid"] and r["step"]["solids"] == 1 and r["step"]["faces"] == len(f)
-    assert r["step"]["volume"] == pytest.approx(volume, rel=1e-3)
+    assert r["step"]["valid"] and r["step"]["solids"] == 1 and r["step"]["faces"] == written["faces"] < len(bf) / 10
+    assert r["step"]["volume"] == pytest.approx(mesh_measures(bv, bf)["volume"], rel=1e-3)
 
 @pytest.mark.parametrize("units", ["mm", "cm", "sfm"])
 def test_glb_and_3mf_round_trip_in_their_own_units(tmp_path, units):

@@ -31,7 +31,7 @@ from .ground import (_join_pinched, boundary_loops, close_to_ground, ground_outl
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 18
+VERSION = 19
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -212,9 +212,11 @@ def run(ctx: StageContext) -> dict:
         if not cad["watertight"]:
             cad["step"] = {"skipped": "the CAD mesh is not closed: no solid to write"}
         elif step.available():
-            cad["step"] = step.write_step(ctx.out_dir / "mesh.step", vc, fc, units)
-            ctx.log(f"[mesh] mesh.step: valid {cad['step']['valid']}, volume {cad['step']['volume']:.6g} "
-                    f"(mesh {cad['volume']:.6g}), {cad['step']['seconds']:.1f} s")
+            cad["step"] = step.write_step(ctx.out_dir / "mesh.step", vc, fc, units,
+                                          cfg.step_plane_tolerance * float(np.linalg.norm(np.ptp(vc, axis=0))))
+            ctx.log(f"[mesh] mesh.step: valid {cad['step']['valid']}, {cad['step']['faces']} faces "
+                    f"({cad['step'].get('planar_faces', {}).get('planes', 0)} planar regions as one face each), volume "
+                    f"{cad['step']['volume']:.6g} (mesh {cad['volume']:.6g}), {cad['step']['seconds']:.1f} s")
         else:
             cad["step"] = {"skipped": "OCP (cadquery-ocp) is not installed"}
         figures["cad"] = cad

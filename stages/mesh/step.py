@@ -1,6 +1,10 @@
 """STEP export through OpenCASCADE (the OCP bindings, ``cadquery-ocp`` on PyPI): the CAD mesh as one
 closed shell of planar triangular faces that share their edges, made a solid, checked with OCP's own
-validity analyser, written with its units.
+validity analyser, written with its units. Planar regions become one B-rep face each: their
+triangles' corners are put exactly onto the regions' planes (find_planes and flatten, at a tolerance
+of a few hundredths of a millimetre), and OpenCASCADE's ShapeUpgrade_UnifySameDomain merges the
+coplanar faces, ShapeFix_Shape mending the merged wires; a box face is then one face with its holes, as
+a CAD user picks it.
 
 Built directly (one OCP vertex per mesh vertex, one edge per mesh edge) rather than by sewing loose
 faces: sewing searches for coincident edges with a tolerance, which is slow and can merge what should
@@ -79,6 +83,48 @@ def mesh_to_solid(vertices, triangles):
     return solid, bool(BRepCheck_Analyzer(solid).IsValid())
 
 
+def count_faces(shape) -> int:
+    from OCP.TopAbs import TopAbs_FACE
+    from OCP.TopExp import TopExp_Explorer
+
+    explorer, n = TopExp_Explorer(shape, TopAbs_FACE), 0
+    while explorer.More():
+        n += 1
+        explorer.Next()
+    return n
+
+
+def planar_faces_exact(vertices, triangles, tol: float, max_angle_deg: float = 2.0, min_area_fraction: float = 0.002):
+    """The mesh's planar regions (within ``tol``, normals within ``max_angle_deg``, each at least
+    ``min_area_fraction`` of the area) with their vertices moved exactly onto their planes, the edges'
+    onto the intersections. Returns (vertices, planes, max_move)."""
+    from .planes import find_planes, flatten
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+    planes = find_planes(v, f, tol, max_angle_deg, min_area_fraction * area)
+    v2, _ = flatten(v, f, planes, tol)
+    return v2, planes, float(np.linalg.norm(v2 - v, axis=1).max()) if len(v) else 0.0
+
+
+def merge_coplanar_faces(solid, linear_tol: float, angular_tol_deg: float = 0.01):
+    """Adjacent coplanar faces of a solid merged into one (UnifySameDomain), the result mended
+    (ShapeFix_Shape: the merged faces' wires come out of the unification not valid by themselves).
+    Returns (shape, valid)."""
+    from OCP.BRepCheck import BRepCheck_Analyzer
+    from OCP.ShapeFix import ShapeFix_Shape
+    from OCP.ShapeUpgrade import ShapeUpgrade_UnifySameDomain
+
+    unify = ShapeUpgrade_UnifySameDomain(solid, True, True, False)
+    unify.SetLinearTolerance(float(linear_tol))
+    unify.SetAngularTolerance(float(np.radians(angular_tol_deg)))
+    unify.Build()
+    fix = ShapeFix_Shape(unify.Shape())
+    fix.Perform()
+    merged = fix.Shape()
+    return merged, bool(BRepCheck_Analyzer(merged).IsValid())
+
+
 def solid_volume(shape) -> float:
     from OCP.BRepGProp import BRepGProp
     from OCP.GProp import GProp_GProps
@@ -88,15 +134,35 @@ def solid_volume(shape) -> float:
     return float(props.Mass())
 
 
-def write_step(path: Path, vertices, triangles, units: str) -> dict:
-    """mesh -> STEP file; the figures for the report (valid, faces, volume, seconds)."""
+def write_step(path: Path, vertices, triangles, units: str, plane_tol: float = 0.0) -> dict:
+    """mesh -> STEP file; the figures for the report (valid, faces, volume, seconds). With ``plane_tol``
+    > 0, planar regions become one face each (planar_faces_exact, merge_coplanar_faces), kept when the
+    merged solid is valid and encloses the mesh's volume to 1e-4; else the triangles are written."""
     from OCP.Interface import Interface_Static
     from OCP.STEPControl import STEPControl_AsIs, STEPControl_Writer
 
     t0 = time.perf_counter()
-    solid, valid = mesh_to_solid(vertices, triangles)
-    info = {"valid": valid, "faces": int(len(triangles)), "volume": solid_volume(solid),
+    merged = None
+    if plane_tol > 0:
+        flat, planes, moved = planar_faces_exact(vertices, triangles, plane_tol)
+        if planes:
+            solid, valid = mesh_to_solid(flat, triangles)
+            if valid:
+                volume = solid_volume(solid)
+                shape, ok = merge_coplanar_faces(solid, 1e-3 * plane_tol)
+                merged = {"planes": len(planes), "triangles_in_planes": int(sum(len(p["faces"]) for p in planes)),
+                          "max_move": moved, "valid": ok}
+                if ok and abs(solid_volume(shape) - volume) <= 1e-4 * abs(volume):
+                    merged["faces"] = count_faces(shape)
+                    solid = shape
+                else:
+                    merged = {**merged, "kept": False}
+    if merged is None or merged.get("kept") is False:
+        solid, valid = mesh_to_solid(vertices, triangles)
+    info = {"valid": valid, "faces": count_faces(solid), "triangles": int(len(triangles)), "volume": solid_volume(solid),
             "units": units if units in STEP_UNITS else "sfm (written as mm)"}
+    if merged is not None:
+        info["planar_faces"] = {**merged, "kept": merged.get("kept", True)}
     if not valid:  # a CAD program would refuse it: say so instead of writing it
         info["seconds"] = round(time.perf_counter() - t0, 2)
         return info
