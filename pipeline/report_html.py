@@ -222,6 +222,39 @@ def viewer_html(ws: Path) -> str:
             f"<script>{bundle.read_text()}</script>")
 
 
+def cad_rows(mesh: dict) -> list[tuple]:
+    """mesh.json's CAD figures as the page's rows: the decimated copy and its deviation, the files as a
+    CAD program reads them, the STEP solid against the mesh, the planar regions snapped."""
+    cad, units = mesh["cad"], mesh.get("units", "")
+    step = cad.get("step", {})
+    rows = [("mesh_cad faces", cad.get("faces")),
+            ("deviation from the full mesh, max / mean", f"{_fmt(cad.get('deviation_max'))} / {_fmt(cad.get('deviation_mean'))} "
+             f"{units} ({_fmt(100 * cad.get('deviation_max_rel_diagonal', float('nan')))} / "
+             f"{_fmt(100 * cad.get('deviation_mean_rel_diagonal', float('nan')))} % of the diagonal)"),
+            ("mesh_cad.stl a valid solid as read back", cad.get("stl_check", {}).get("valid_solid")),
+            ("mesh.stl a valid solid as read back", mesh.get("stl_check", {}).get("valid_solid"))]
+    if "skipped" in step:
+        rows.append(("mesh.step", step["skipped"]))
+    else:
+        planar = step.get("planar_faces", {})
+        rows += [("mesh.step valid (OpenCASCADE)", step.get("valid")),
+                 ("mesh.step faces", f"{step.get('faces')} ({planar.get('planes', 0)} planar regions as one face each"
+                                     f"{'' if planar.get('kept', True) else ', not kept: written as triangles'}; "
+                                     f"{step.get('triangles', cad.get('faces'))} triangles)"),
+                 ("mesh.step volume / the mesh's", f"{_fmt(step.get('volume'))} / {_fmt(cad.get('volume'))} {units}³")]
+    planes = mesh.get("cleanup", {}).get("planes")
+    if planes:
+        second = planes.get("second_pass", {})
+        rows.append(("planar regions snapped (first / second pass)",
+                     f"{len(planes.get('planes', []))} / {second.get('planes', '-')}"))
+        rows += [(f"plane {i}: RMS before → after snapping, {units}",
+                  f"{_fmt(p.get('rms_before'))} → {_fmt(p.get('rms_after', p.get('rms_after_snap')))}"
+                  + (f" (moved {_fmt(p['from_points']['shift'])} onto {p['from_points']['points']} SfM points)"
+                     if p.get("from_points") else ""))
+                 for i, p in enumerate(planes.get("planes", []))]
+    return rows
+
+
 def write_report_html(workspace: Path) -> Path:
     import matplotlib
 
@@ -329,6 +362,8 @@ def write_report_html(workspace: Path) -> Path:
         keys = ("units", "scale_source", "vertices", "faces", "watertight", "edge_manifold", "vertex_manifold",
                 "components", "boundary_loops", "area", "volume", "bbox_size", "levelled_by")
         parts.append(_table([(k, mesh.get(k)) for k in keys if k in mesh]))
+        if "cad" in mesh:
+            parts.append("<h3>CAD deliverable</h3>" + _table(cad_rows(mesh)))
         if "error" in mesh:
             parts.append("<h3>Mesh error against the truth</h3>" + _table(list(mesh["error"].items())))
     style = ("body{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}table{border-collapse:collapse;"

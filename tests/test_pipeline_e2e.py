@@ -171,6 +171,37 @@ def test_the_exported_stl_is_a_valid_solid_as_a_cad_program_reads_it(posed_full_
     assert check["self_intersecting_faces"] == 0
     assert report["mesh"]["stl_check"] == check
 
+def test_cad_run_reports_its_step_solid_and_planes_on_the_page(posed_full_run, tmp_path):
+    """`--cad`'s settings on the sample (the mesh stage alone reruns, 3 000 faces for speed): the STEP
+    solid is valid, of the CAD mesh's volume (0.5 %), with its planar regions one face each (fewer faces
+    than triangles), and the page's CAD table gives those figures as mesh.json has them."""
+    import html
+
+    from conftest import POSED_FULL_SETS
+
+    from pipeline.__main__ import cad_sets
+    from pipeline.report_html import write_report_html
+    from stages.mesh import step
+
+    if not step.available():
+        pytest.skip("cadquery-ocp (OpenCASCADE) is not installed")
+    src, run, _ = posed_full_run
+    ws = tmp_path / "ws"
+    shutil.copytree(src, ws)
+    cfg = load_config("tiny", overrides=cad_sets(POSED_FULL_SETS + ["mesh.target_faces=3000"]))
+    report = reconstruct(run, ws, cfg, log=lambda s: None)
+    assert report["stages"]["fuse"]["cached"] and not report["stages"]["mesh"]["cached"]
+    cad = json.loads((ws / "mesh" / "mesh.json").read_text())["cad"]
+    st = cad["step"]
+    assert st["valid"] and (ws / "mesh" / "mesh.step").exists()
+    assert st["volume"] == pytest.approx(cad["volume"], rel=5e-3)
+    assert st["planar_faces"]["kept"] and st["planar_faces"]["planes"] >= 1 and st["faces"] < st["triangles"]
+    page = html.unescape(write_report_html(ws).read_text())
+    assert "<h3>CAD deliverable" in page
+    assert f"<td>{st['faces']} ({st['planar_faces']['planes']} planar regions as one face each; {st['triangles']} triangles)</td>" in page
+    assert "<td>mesh.step valid (OpenCASCADE)</td><td>True</td>" in page
+
+
 def test_report_3d_view_draws_the_mesh_in_headless_chromium(posed_full_run, tmp_path):
     """The report's turnable view (three.js, inlined): the page needs no network, its canvas draws the
     mesh (pixels unlike the background), and nothing reaches the console as an error."""
