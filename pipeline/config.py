@@ -445,7 +445,7 @@ class MeshConfig:
     """Planar regions smaller than this fraction of the mesh's area are left alone."""
     planes_from_points: bool = True
     """With ``flatten_planes``: each region's plane is refitted to the SfM points on it (within
-    ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 15 points
+    ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 20 points
     at least), along the mesh's own normal: the fused surface of a flat face sits a fraction of a voxel
     inside the true one (the sample's box faces: 0.08-0.24 mm)."""
     target_faces: int = 0

@@ -208,7 +208,7 @@ def _region_rim(f: np.ndarray, adj, faces: np.ndarray, close_rings: int = 2) -> 
     return np.intersect1d(np.unique(f[inside]), np.unique(f[~inside]))
 
 
-def planes_from_points(planes: list[dict], vertices, triangles, points, band: float, min_points: int = 15
+def planes_from_points(planes: list[dict], vertices, triangles, points, band: float, min_points: int = 20
                        ) -> list[dict | None]:
     """Each region's plane moved along its normal onto the SfM points on it: those within ``band`` of
     the plane whose projection lies on the region and at least half ``band`` inside its rim (a point
