@@ -338,8 +338,8 @@ def cad_table(path: Path | None = None) -> list[str]:
          "solid (Part.makeShapeFromMesh, makeSolid, isValid) and reads `mesh.step`. Targets: deviation mean <= 0.1 %, "
          "max <= 0.3 % of the diagonal; FreeCAD <= 30 s each.", "",
          "| scene | overrides | planes (first / second pass) | full faces | mesh.stl solid | CAD max % | CAD mean % | mesh_cad.stl solid | STEP valid | "
-         "STEP s (write) | FreeCAD STL->solid | s | FreeCAD STEP read | s | Chamfer % | flatness |",
-         "|---|---|---:|---:|---|---:|---:|---|---|---:|---|---:|---|---:|---:|---|"]
+         "STEP faces (planar regions) | STEP s (write) | FreeCAD STL->solid | s | FreeCAD STEP read | s | Chamfer % | flatness |",
+         "|---|---|---:|---:|---|---:|---:|---|---|---:|---:|---|---:|---|---:|---:|---|"]
     for r in e.get("rows", []):
         fc = r.get("freecad", {})
         st, sp = fc.get("stl", {}), fc.get("step", {})
@@ -347,7 +347,8 @@ def cad_table(path: Path | None = None) -> list[str]:
         L.append(f"| {r['scene']} | {' '.join(r.get('sets') or []) or '-'} | {r.get('planes', '-')} | {r.get('faces_full')} | "
                  f"{(r.get('stl_check') or {}).get('valid_solid')} | {r.get('deviation_max_pct', 0):.3f} | "
                  f"{r.get('deviation_mean_pct', 0):.4f} | {(r.get('cad_stl_check') or {}).get('valid_solid')} | "
-                 f"{step.get('valid')} | {step.get('seconds', '-')} | {st.get('solid_valid', fc.get('skipped', '-'))} | "
+                 f"{step.get('valid')} | {step.get('faces', '-')} ({(step.get('planar_faces') or {}).get('planes', 0)}) | "
+                 f"{step.get('seconds', '-')} | {st.get('solid_valid', fc.get('skipped', '-'))} | "
                  f"{st.get('seconds', '-')} | {sp.get('valid', '-')} | {sp.get('seconds', '-')} | "
                  f"{r.get('chamfer_pct', float('nan')):.3f} | {(r.get('planarity') or '-').replace('all planar faces: ', '')} |")
     return L + [""]
