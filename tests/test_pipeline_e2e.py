@@ -172,7 +172,7 @@ def test_the_exported_stl_is_a_valid_solid_as_a_cad_program_reads_it(posed_full_
     assert report["mesh"]["stl_check"] == check
 
 def test_cad_run_reports_its_step_solid_and_planes_on_the_page(posed_full_run, tmp_path):
-    """`--cad`'s settings on the sample (the mesh stage alone reruns, 3 000 faces for speed): the STEP
+    """`--cad`'s settings on the sample (from the cached depth maps, 3 000 faces for speed): the STEP
     solid is valid, of the CAD mesh's volume (0.5 %), with its planar regions one face each (fewer faces
     than triangles), and the page's CAD table gives those figures as mesh.json has them."""
     import html
@@ -190,7 +190,7 @@ def test_cad_run_reports_its_step_solid_and_planes_on_the_page(posed_full_run, t
     shutil.copytree(src, ws)
     cfg = load_config("tiny", overrides=cad_sets(POSED_FULL_SETS + ["mesh.target_faces=3000"]))
     report = reconstruct(run, ws, cfg, log=lambda s: None)
-    assert report["stages"]["fuse"]["cached"] and not report["stages"]["mesh"]["cached"]
+    assert report["stages"]["depth"]["cached"] and not report["stages"]["mesh"]["cached"]  # (another test may change fuse)
     cad = json.loads((ws / "mesh" / "mesh.json").read_text())["cad"]
     st = cad["step"]
     assert st["valid"] and (ws / "mesh" / "mesh.step").exists()
