@@ -233,8 +233,8 @@ def cad_rows(mesh: dict) -> list[tuple]:
              f"{_fmt(100 * cad.get('deviation_mean_rel_diagonal', float('nan')))} % of the diagonal)"),
             ("mesh_cad.stl a valid solid as read back", cad.get("stl_check", {}).get("valid_solid")),
             ("mesh.stl a valid solid as read back", mesh.get("stl_check", {}).get("valid_solid"))]
-    if "skipped" in step:
-        rows.append(("mesh.step", step["skipped"]))
+    if "skipped" in step or "error" in step:
+        rows.append(("mesh.step", step.get("skipped") or f"not written: OpenCASCADE refused the mesh ({step['error']})"))
     else:
         planar = step.get("planar_faces", {})
         rows += [("mesh.step valid (OpenCASCADE)", step.get("valid")),

@@ -695,6 +695,20 @@ def test_step_writes_each_planar_region_as_one_face(tmp_path):
 
 
 @pytest.mark.skipif(not step_export.available(), reason="cadquery-ocp (OpenCASCADE) is not installed")
+def test_step_of_a_mesh_the_kernel_refuses_says_so_instead_of_failing_the_stage(tmp_path):
+    """Marching cubes on a grid whose nodes lie on the box's faces gives coincident vertices, and
+    OpenCASCADE refuses their zero-length edges: write_step reports it (not valid, the error) and
+    writes no file, with and without the planar faces."""
+    from stages.mesh import decimate
+
+    v, f, _ = _box_with_hole()
+    vd, fd, _, _ = decimate(v, f, np.full_like(v, 0.5), len(f) // 20)
+    for tol in (0.0, 0.01):
+        info = step_export.write_step(tmp_path / "mesh.step", vd, fd, "mm", plane_tol=tol)
+        assert info["valid"] is False and "error" in info and not (tmp_path / "mesh.step").exists(), info
+
+
+@pytest.mark.skipif(not step_export.available(), reason="cadquery-ocp (OpenCASCADE) is not installed")
 def test_freecad_makes_a_valid_solid_of_the_cad_stl_and_reads_the_step_file(tmp_path):
     """FreeCAD, as a CAD user would use it (bench/freecad_check.py under freecadcmd): the CAD STL through
     Part.makeShapeFromMesh to a valid solid, the STEP file (a box with a hole, its planar regions one

@@ -214,9 +214,12 @@ def run(ctx: StageContext) -> dict:
         elif step.available():
             cad["step"] = step.write_step(ctx.out_dir / "mesh.step", vc, fc, units,
                                           cfg.step_plane_tolerance * float(np.linalg.norm(np.ptp(vc, axis=0))))
-            ctx.log(f"[mesh] mesh.step: valid {cad['step']['valid']}, {cad['step']['faces']} faces "
-                    f"({cad['step'].get('planar_faces', {}).get('planes', 0)} planar regions as one face each), volume "
-                    f"{cad['step']['volume']:.6g} (mesh {cad['volume']:.6g}), {cad['step']['seconds']:.1f} s")
+            if "error" in cad["step"]:
+                ctx.log(f"[mesh] warning: mesh.step not written: OpenCASCADE refused the CAD mesh ({cad['step']['error']})")
+            else:
+                ctx.log(f"[mesh] mesh.step: valid {cad['step']['valid']}, {cad['step']['faces']} faces "
+                        f"({cad['step'].get('planar_faces', {}).get('planes', 0)} planar regions as one face each), volume "
+                        f"{cad['step']['volume']:.6g} (mesh {cad['volume']:.6g}), {cad['step']['seconds']:.1f} s")
         else:
             cad["step"] = {"skipped": "OCP (cadquery-ocp) is not installed"}
         figures["cad"] = cad

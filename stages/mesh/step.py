@@ -146,7 +146,11 @@ def write_step(path: Path, vertices, triangles, units: str, plane_tol: float = 0
     if plane_tol > 0:
         flat, planes, moved = planar_faces_exact(vertices, triangles, plane_tol)
         if planes:
-            solid, valid = mesh_to_solid(flat, triangles)
+            try:
+                solid, valid = mesh_to_solid(flat, triangles)
+            except Exception as e:  # OCP refuses an edge of zero length: two corners snapped onto one
+                solid, valid = None, False
+                merged = {"planes": len(planes), "valid": False, "kept": False, "why": f"{type(e).__name__}: {e}"}
             if valid:
                 volume = solid_volume(solid)
                 shape, ok = merge_coplanar_faces(solid, 1e-3 * plane_tol)
@@ -158,7 +162,11 @@ def write_step(path: Path, vertices, triangles, units: str, plane_tol: float = 0
                 else:
                     merged = {**merged, "kept": False}
     if merged is None or merged.get("kept") is False:
-        solid, valid = mesh_to_solid(vertices, triangles)
+        try:
+            solid, valid = mesh_to_solid(vertices, triangles)
+        except Exception as e:  # coincident vertices: a CAD kernel cannot take this mesh as it is
+            return {"valid": False, "faces": 0, "triangles": int(len(triangles)), "error": f"{type(e).__name__}: {e}",
+                    "seconds": round(time.perf_counter() - t0, 2)}
     info = {"valid": valid, "faces": count_faces(solid), "triangles": int(len(triangles)), "volume": solid_volume(solid),
             "units": units if units in STEP_UNITS else "sfm (written as mm)"}
     if merged is not None:
