@@ -51,6 +51,18 @@ def sparse_points(sfm_dir) -> np.ndarray:
     return np.asarray(pts, np.float64).reshape(-1, 3)
 
 
+def _plane_in_units(p: dict, unit_scale: float) -> None:
+    """A snapped plane's figures (flatten_mesh's) from SfM units into the exported mesh's, in place."""
+    for k in ("offset", "mesh_fit_offset", "rms_before", "max_before", "rms_after_snap", "rms_after"):
+        if p.get(k) is not None:
+            p[k] *= unit_scale
+    p["area"] *= unit_scale ** 2
+    if p.get("from_points"):
+        p["from_points"] = {**p["from_points"], **{k: p["from_points"][k] * unit_scale for k in ("shift", "band", "rms")}}
+    if "box" in p:
+        p["box"] = (np.asarray(p["box"]) * unit_scale).tolist()
+
+
 def view_concentration(centres: np.ndarray, object_points: np.ndarray) -> float:
     """Length of the mean unit vector from the object's centre to the cameras: 0 for cameras all around
     it, 1 for cameras all on one side (a facade, a forward-facing capture)."""
@@ -121,6 +133,13 @@ def run(ctx: StageContext) -> dict:
     ctx.log(f"[mesh] scale from {scale_source}" + (f": {metres_per_unit:.6g} m per SfM unit, exported in {units}"
                                                     if metres_per_unit is not None else ": arbitrary (SfM units)"))
 
+    loaded: list[np.ndarray] = []
+
+    def sfm_points() -> np.ndarray:  # read once, by whichever step needs them first
+        if not loaded:
+            loaded.append(sparse_points(sfm_dir))
+        return loaded[0]
+
     # 2. levelling by the marker plane (z = 0, z towards the cameras) before cleanup, which then knows
     # the ground; without markers, by the cleaned mesh's principal axes after it
     levelled_by = "none"
@@ -133,7 +152,7 @@ def run(ctx: StageContext) -> dict:
         normal = normal if np.dot(normal, up_hint) >= 0 else -normal
         scale_info["marker_plane_rms"] = rms
         if cfg.ground_from_points:
-            refined = refine_ground_plane(origin, normal, sparse_points(sfm_dir), cfg.ground_band_voxels * voxel)
+            refined = refine_ground_plane(origin, normal, sfm_points(), cfg.ground_band_voxels * voxel)
             if refined is None:
                 scale_info["ground_from_points"] = ("kept the marker plane: the SfM points near it give no one "
                                                      "plane (under 100 of them, or tilted or moved too far)")
@@ -159,26 +178,18 @@ def run(ctx: StageContext) -> dict:
         ground = (cfg.ground_rim_voxels * voxel, voxel, mask_see_through(cams, rays_dir, np.linalg.inv(R_T)))
     closing, why = choose_closing(cfg.closing, levelled_by if ground is not None else None, centres, v)
     ctx.log(f"[mesh] closing: {closing} ({why})")
-    points = apply_transform(R_T, sparse_points(sfm_dir)) if cfg.flatten_planes and cfg.planes_from_points else None
+    points = apply_transform(R_T, sfm_points()) if cfg.flatten_planes and cfg.planes_from_points else None
     v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground,
                                   poisson_voxel=voxel if closing == "poisson" else None, voxel=voxel, points=points)
     steps["closing"] = {"method": closing, "why": why}
-    for p in steps.get("planes", {}).get("planes", []):  # into the exported mesh's frame and units
-        for k in ("offset", "mesh_fit_offset", "rms_before", "max_before", "rms_after_snap", "rms_after"):
-            if p.get(k) is not None:
-                p[k] *= unit_scale
-        p["area"] *= unit_scale ** 2
-        if p.get("from_points"):
-            p["from_points"] = {**p["from_points"], **{k: p["from_points"][k] * unit_scale for k in ("shift", "band", "rms")}}
-        p["box"] = (np.asarray(p["box"]) * unit_scale).tolist()
-    if "planes" in steps:
-        steps["planes"]["max_move"] *= unit_scale
-        if "second_pass" in steps["planes"]:
-            steps["planes"]["second_pass"]["max_move"] *= unit_scale
-            for p in steps["planes"]["second_pass"]["regions"]:
-                p["offset"], p["rms_before"], p["area"] = p["offset"] * unit_scale, p["rms_before"] * unit_scale, p["area"] * unit_scale ** 2
-                if p.get("from_points"):
-                    p["from_points"] = {**p["from_points"], **{k: p["from_points"][k] * unit_scale for k in ("shift", "band", "rms")}}
+    if "planes" in steps:  # into the exported mesh's units
+        planes = steps["planes"]
+        planes["max_move"] *= unit_scale
+        second = planes.get("second_pass", {})
+        if second:
+            second["max_move"] *= unit_scale
+        for p in planes["planes"] + second.get("regions", []):
+            _plane_in_units(p, unit_scale)
     v = apply_transform(np.linalg.inv(R_T), v)
     if len(f) == 0:
         raise StageError("cleanup removed every face (the fused surface was only small pieces); "

@@ -98,11 +98,10 @@ def planar_faces_exact(vertices, triangles, tol: float, max_angle_deg: float = 2
     """The mesh's planar regions (within ``tol``, normals within ``max_angle_deg``, each at least
     ``min_area_fraction`` of the area) with their vertices moved exactly onto their planes, the edges'
     onto the intersections. Returns (vertices, planes, max_move)."""
-    from .planes import find_planes, flatten
+    from .planes import _face_geometry, find_planes, flatten
 
     v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
-    area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
-    planes = find_planes(v, f, tol, max_angle_deg, min_area_fraction * area)
+    planes = find_planes(v, f, tol, max_angle_deg, min_area_fraction * float(_face_geometry(v, f)[1].sum()))
     v2, _ = flatten(v, f, planes, tol)
     return v2, planes, float(np.linalg.norm(v2 - v, axis=1).max()) if len(v) else 0.0
 
