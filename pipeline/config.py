@@ -433,6 +433,11 @@ class MeshConfig:
     kernel refuses an STL with crossing faces (FreeCAD: "not a solid")."""
     solid_cell_voxels: float = 1.0
     """Grid cell of that re-extraction, in fusion voxels (coarser when ``max_faces`` needs it)."""
+    despike_angle_deg: float = 180.0
+    """A vertex whose faces' corner angles there sum to less than this (a needle tip or a pit, sharper than
+    any corner a fused voxel surface resolves: a cube's corner sums 270) is moved to the centroid of its
+    neighbours, after the rest of the cleanup (0: never). Robovision 12_12_50's one such tip, 0.22 mm on
+    0.24 mm edges, was the CAD mesh's whole max deviation."""
     flatten_planes: bool = False
     """Find the mesh's planar regions and snap their vertices onto the fitted planes (where two or three
     meet, onto their edge or corner), before the solid re-extraction; per region the RMS distance from

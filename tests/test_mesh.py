@@ -146,8 +146,11 @@ def test_cleanup_removes_junk_and_closes_small_holes():
     faces = np.concatenate([f_holed, f_holed[:10], speck_f + len(v)])  # with duplicate faces
     assert not mesh_measures(verts, faces)["watertight"]
 
-    class Cfg:
-        min_component_fraction, max_hole_edges, smooth_steps, max_faces = 0.02, 100, 0, 0
+    from dataclasses import replace
+
+    from pipeline.config import MeshConfig
+
+    Cfg = MeshConfig(min_component_fraction=0.02, max_hole_edges=100, smooth_steps=0, max_faces=0)
 
     cv, cf, cc, steps = clean_mesh(verts, faces, np.full_like(verts, 0.5), Cfg)
     m = mesh_measures(cv, cf)
@@ -155,9 +158,7 @@ def test_cleanup_removes_junk_and_closes_small_holes():
     assert steps["faces_added_closing_holes"] > 0
     assert m["volume"] == pytest.approx(4 / 3 * np.pi, rel=0.03)
 
-    class Small(Cfg):
-        max_faces = 500
-
+    Small = replace(Cfg, max_faces=500)
     dv, df, _, steps = clean_mesh(verts, faces, np.full_like(verts, 0.5), Small)
     assert len(df) <= 500 and mesh_measures(dv, df)["watertight"]  # decimation ran after hole closing
 
@@ -512,16 +513,53 @@ def test_cleanup_snaps_again_after_the_re_extraction_and_stays_a_solid():
 
 def test_decimating_a_box_with_a_hole_keeps_it_closed_and_on_its_planes():
     """Twentyfold fewer faces: still closed with its hole (genus 1), every face within half a cell of the
-    true surface (measured 0.46: the bevels), and the reported deviation covers that."""
+    true surface (measured 0.4998: the bevels) and every full vertex on the decimated surface (1e-5).
+    The input repeats vertices where marching cubes met exact grid zeros; unwelded, the collapse cut
+    the edges by 1.6 cells and one sample a face did not see it."""
     from stages.mesh import decimate
 
     v, f, sdf = _box_with_hole()
+    assert len(np.unique(v, axis=0)) < len(v)  # the repeated vertices this test is about
     vd, fd, _, info = decimate(v, f, np.full_like(v, 0.5), len(f) // 20)
     m = mesh_measures(vd, fd)
     assert m["watertight"] and m["genus"] == 1, m
-    w = np.random.default_rng(1).dirichlet([1, 1, 1], size=len(fd))
-    on_faces = np.abs(sdf((vd[fd] * w[..., None]).sum(1)))
-    assert on_faces.max() < 0.5 and on_faces.max() <= info["deviation_max"] + 1e-3
+    w = np.random.default_rng(1).dirichlet([1, 1, 1], size=(20, len(fd)))
+    on_faces = np.abs(sdf((vd[fd][None] * w[..., None]).sum(2)))
+    assert on_faces.max() < 0.5 + 1e-3
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vd.astype(np.float32)), o3d.core.Tensor(fd.astype(np.uint32)))
+    full_to_decimated = scene.compute_distance(o3d.core.Tensor(v.astype(np.float32))).numpy()
+    assert full_to_decimated.max() < 1e-3 and full_to_decimated.max() <= info["deviation_max"] + 1e-4
+
+def test_a_needle_tip_and_a_pit_are_moved_back_and_nothing_else_moves():
+    """Robovision 12_12_50's CAD max deviation was one needle tip (0.22 mm on 0.24 mm edges, its angles
+    summing to 124 deg). On the box with a hole, one vertex pulled out and one pushed in two cells:
+    both back on the face to 0.05 cell, every other vertex bit-identical (the bevelled edges and
+    corners too, and the vertices marching cubes repeats there). A sharp box's corners (270 deg) and an open sheet's rim (90-180 deg) are left alone."""
+    from stages.mesh.cleanup import despike, vertex_angle_sums
+
+    v, f, sdf = _box_with_hole()
+    top = np.nonzero((np.abs(v[:, 2] - 20) < 1e-6) & (np.abs(v[:, 0] - 8) < 0.6) & (np.abs(v[:, 1] - 6) < 0.6))[0][0]
+    side = np.nonzero((np.abs(v[:, 1]) < 1e-6) & (np.abs(v[:, 0] - 50) < 0.6) & (np.abs(v[:, 2] - 10) < 0.6))[0][0]
+    spiky = v.copy()
+    spiky[top, 2] += 2.0
+    spiky[side, 1] += 2.0  # into the box: a pit
+    angles = vertex_angle_sums(spiky, f)
+    assert angles[top] < 180 and angles[side] < 180 and np.sort(angles)[2] > 180
+    out, info = despike(spiky, f, 180.0)
+    assert info["vertices_moved"] == 2 and info["rounds"] == 1 and info["max_move"] == pytest.approx(2.0, abs=0.3)
+    assert abs(sdf(out[[top, side]])).max() < 0.05
+    others = np.setdiff1d(np.arange(len(v)), [top, side])
+    assert np.array_equal(out[others], v[others])
+
+    box = o3d.geometry.TriangleMesh.create_box(30, 20, 10).subdivide_midpoint(3)
+    vb, fb = np.asarray(box.vertices), np.asarray(box.triangles)
+    assert vertex_angle_sums(vb, fb).min() == pytest.approx(270.0)
+    assert despike(vb, fb, 180.0)[1]["vertices_moved"] == 0
+    vp, fp = plane()
+    assert vertex_angle_sums(vp, fp).min() == pytest.approx(90.0)
+    assert despike(vp, fp, 180.0)[1]["vertices_moved"] == 0
+
 
 def test_the_stl_check_reads_the_file_as_a_cad_program_does(tmp_path):
     """Closed and clean: a valid solid. Two spheres that overlap: each closed, but the file's faces cross,
@@ -698,13 +736,11 @@ def test_step_writes_each_planar_region_as_one_face(tmp_path):
 def test_step_of_a_mesh_the_kernel_refuses_says_so_instead_of_failing_the_stage(tmp_path):
     """Marching cubes on a grid whose nodes lie on the box's faces gives coincident vertices, and
     OpenCASCADE refuses their zero-length edges: write_step reports it (not valid, the error) and
-    writes no file, with and without the planar faces."""
-    from stages.mesh import decimate
-
-    v, f, _ = _box_with_hole()
-    vd, fd, _, _ = decimate(v, f, np.full_like(v, 0.5), len(f) // 20)
+    writes no file, with and without the planar faces (the pipeline's decimation welds them first)."""
+    v, f, _ = _box_with_hole(cell=5.0)
+    assert len(np.unique(v, axis=0)) < len(v)
     for tol in (0.0, 0.01):
-        info = step_export.write_step(tmp_path / "mesh.step", vd, fd, "mm", plane_tol=tol)
+        info = step_export.write_step(tmp_path / "mesh.step", v, f, "mm", plane_tol=tol)
         assert info["valid"] is False and "error" in info and not (tmp_path / "mesh.step").exists(), info
 
 

@@ -31,7 +31,7 @@ from .ground import (_join_pinched, boundary_loops, close_to_ground, ground_outl
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 19
+VERSION = 20
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -182,6 +182,8 @@ def run(ctx: StageContext) -> dict:
     v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground,
                                   poisson_voxel=voxel if closing == "poisson" else None, voxel=voxel, points=points)
     steps["closing"] = {"method": closing, "why": why}
+    if "despike" in steps:
+        steps["despike"]["max_move"] *= unit_scale
     if "planes" in steps:  # into the exported mesh's units
         planes = steps["planes"]
         planes["max_move"] *= unit_scale

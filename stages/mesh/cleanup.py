@@ -153,7 +153,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         v, f, col, added = fill_small_loops(v, f, col, int(cfg.max_hole_edges))
         steps["faces_added_fan_fill"] = added
     if voxel and cfg.flatten_planes and len(f):
-        from .planes import flatten_mesh, plane_residuals
+        from .planes import flatten_mesh
 
         area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
         plane_points = points if cfg.planes_from_points else None
@@ -201,11 +201,75 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
             if log:
                 log(f"[mesh] after the re-extraction, {len(again['planes'])} planar region(s) snapped again"
                     + ("" if check["valid_solid"] else ": not kept, the result would not be a valid solid"))
-            # the planes as the exported surface has them (edges bevelled at one cell)
-            for p, rms in zip(steps["planes"]["planes"], plane_residuals(v, f, steps["planes"]["planes"],
-                                                                          cfg.plane_tolerance_voxels * voxel)):
-                p["rms_after"] = rms
+    if cfg.despike_angle_deg > 0 and len(f):
+        v, steps["despike"] = despike(v, f, cfg.despike_angle_deg)
+        if log and steps["despike"]["vertices_moved"]:
+            log(f"[mesh] {steps['despike']['vertices_moved']} needle tip(s) or pit(s) moved onto their neighbours")
+    if "planes" in steps and "solid_remesh" in steps:
+        from .planes import plane_residuals
+
+        # the planes as the exported surface has them (edges bevelled at one cell)
+        for p, rms in zip(steps["planes"]["planes"], plane_residuals(v, f, steps["planes"]["planes"],
+                                                                      cfg.plane_tolerance_voxels * voxel)):
+            p["rms_after"] = rms
     return v, f, col, steps
+
+
+def vertex_angle_sums(vertices, triangles) -> np.ndarray:
+    """Per vertex, the sum of its faces' corner angles there, in degrees, pooled over the vertices at
+    the same position (marching cubes repeats a vertex where the surface passes through a grid point):
+    360 on a flat or folded sheet, less at a cone's tip (270 at a cube's corner); 0 on no face."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    _, position = np.unique(v, axis=0, return_inverse=True)
+    position = position.ravel()
+    angles = np.zeros(len(v))
+    for k in range(3):
+        a, b, c = f[:, k], f[:, (k + 1) % 3], f[:, (k + 2) % 3]
+        u, w = v[b] - v[a], v[c] - v[a]
+        # atan2 of |u x w| and u.w: exact for the near-flat corners a plain arccos of the cosine rounds off
+        np.add.at(angles, position[a], np.arctan2(np.linalg.norm(np.cross(u, w), axis=1), np.einsum("ij,ij->i", u, w)))
+    return np.degrees(angles[position])
+
+
+def despike(vertices, triangles, max_angle_sum_deg: float, rounds: int = 5):
+    """Move each vertex off the rim whose corner angles sum under ``max_angle_sum_deg`` (a needle tip or
+    a pit one vertex wide) to the centroid of its edge neighbours, and again for the tips that move
+    uncovers, up to ``rounds`` times; vertices at one position move together, to their neighbours'
+    centroid. Returns (vertices, {"vertices_moved", "rounds", "max_move"})."""
+    import scipy.sparse as sp
+
+    v = np.array(vertices, np.float64)
+    f = np.asarray(triangles, np.int64)
+    positions, position = np.unique(v, axis=0, return_inverse=True)
+    position = position.ravel()
+    n = len(positions)
+    fp = position[f]
+    edges = np.concatenate([fp[:, [0, 1]], fp[:, [1, 2]], fp[:, [2, 0]]])
+    edges = edges[edges[:, 0] != edges[:, 1]]
+    adjacency = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    adjacency = ((adjacency + adjacency.T) > 0).astype(np.float64).tocsr()
+    valence = np.asarray(adjacency.sum(axis=1)).ravel()
+    candidate = np.zeros(n, bool)
+    candidate[fp.ravel()] = True
+    # a rim's vertices sum to 180 or less where the surface is open: not tips
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    key, count = np.unique(e[:, 0] * len(v) + e[:, 1], return_counts=True)
+    candidate[position[np.concatenate([key[count == 1] // len(v), key[count == 1] % len(v)])]] = False
+    moved, max_move, done = set(), 0.0, 0
+    for done in range(1, rounds + 1):
+        sharp = np.nonzero(candidate & (vertex_angle_sums(positions[position], f)[np.unique(position, return_index=True)[1]]
+                                        < max_angle_sum_deg))[0]
+        if not len(sharp):
+            done -= 1
+            break
+        target = (adjacency[sharp] @ positions) / valence[sharp, None]
+        max_move = max(max_move, float(np.linalg.norm(target - positions[sharp], axis=1).max()))
+        positions[sharp] = target
+        moved.update(sharp.tolist())
+    out = positions[position]
+    unmoved = ~np.isin(position, list(moved))
+    out[unmoved] = v[unmoved]  # bit for bit
+    return out, {"vertices_moved": int(np.isin(position, list(moved)).sum()), "rounds": done, "max_move": max_move}
 
 
 def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200_000):
@@ -221,6 +285,13 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
     full = ml.Mesh(vertex_matrix=np.asarray(vertices, np.float64), face_matrix=np.asarray(triangles, np.int32),
                    v_color_matrix=rgba)
     ms.add_mesh(full)
+    # vertices at one position and the zero-area faces between them (marching cubes through exact grid
+    # zeros) read to the collapse as seams: a box with a hole lost 1.6 cells off its edges, 0.0 welded
+    ms.meshing_remove_duplicate_vertices()
+    ms.meshing_remove_null_faces()
+    ms.meshing_remove_unreferenced_vertices()
+    m = ms.current_mesh()
+    full = ml.Mesh(vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix(), v_color_matrix=m.vertex_color_matrix())
     variant, repaired, attempts = None, None, []
     if len(triangles) > target_faces:
         from .export import solid_check
