@@ -448,6 +448,10 @@ class MeshConfig:
     """... and its normal within this angle of the plane's."""
     plane_min_area_fraction: float = 0.01
     """Planar regions smaller than this fraction of the mesh's area are left alone."""
+    plane_square_deg: float = 1.0
+    """With ``flatten_planes``, when the cleanup's frame is levelled by a ground (the marker plane or a
+    flat open rim): a plane within this angle of upright is made exactly upright, of level exactly level
+    (0: never). The sample's box sides and hole walls leaned 0.26-0.87 deg, each its own way."""
     planes_from_points: bool = True
     """With ``flatten_planes``: each region's plane is refitted to the SfM points on it (within
     ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 20 points

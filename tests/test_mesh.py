@@ -442,6 +442,40 @@ def test_planes_of_a_noisy_box_with_a_hole_come_back_and_flattening_puts_it_on_t
     assert mesh_measures(fv, ff)["watertight"]
 
 
+def test_near_upright_planes_are_squared_to_the_ground_and_a_real_draft_is_left():
+    """The box with a hole sheared so that its x faces lean 0.6 deg and its y faces 0.4 deg (about
+    mid-height, z = 10), as the sample's fused box sides leaned 0.26-0.87 deg: with square_deg = 1 every
+    plane comes back upright or level (turned 0.6 / 0.4 deg), and the flattened vertices sit on the
+    unsheared box (RMS measured 0.001, bound 0.01; without squaring the lean leaves 0.039, bound 0.03). Sheared 3 deg,
+    a draft beyond the threshold, the x faces keep their lean."""
+    from stages.mesh.planes import flatten_mesh
+
+    v, f, sdf = _box_with_hole()
+    area = mesh_measures(v, f)["area"]
+
+    def sheared(deg_x, deg_y):
+        w = v.copy()
+        w[:, 0] += np.tan(np.radians(deg_x)) * (v[:, 2] - 10)
+        w[:, 1] += np.tan(np.radians(deg_y)) * (v[:, 2] - 10)
+        return w
+
+    lean = sheared(0.6, -0.4)
+    fv, ff, _, info = flatten_mesh(lean, f, np.full_like(v, 0.5), 1.0, 30.0, 0.01 * area, square_deg=1.0)
+    assert len(info["planes"]) == 10
+    for p in info["planes"]:
+        n = np.abs(np.asarray(p["normal"]))
+        axis = int(np.argmax(n))
+        assert np.sort(n)[:2].max() == 0.0, p["normal"]
+        assert p["squared_deg"] == pytest.approx({0: 0.6, 1: 0.4, 2: 0.0}[axis], abs=0.05), (axis, p["squared_deg"])
+    assert np.sqrt(np.mean(sdf(fv) ** 2)) < 0.01
+    fv0, _, _, info0 = flatten_mesh(lean, f, np.full_like(v, 0.5), 1.0, 30.0, 0.01 * area)
+    assert np.sqrt(np.mean(sdf(fv0) ** 2)) > 0.03 and all(p["squared_deg"] == 0.0 for p in info0["planes"])
+
+    _, _, _, draft = flatten_mesh(sheared(3.0, 0.0), f, np.full_like(v, 0.5), 1.0, 30.0, 0.01 * area, square_deg=1.0)
+    x_faces = [p for p in draft["planes"] if abs(p["normal"][0]) > 0.9]
+    assert len(x_faces) == 4 and all(p["squared_deg"] == 0.0 and abs(p["normal"][2]) > 0.04 for p in x_faces)
+
+
 def test_planes_refitted_to_the_points_on_them_undo_the_fused_surfaces_inward_offset():
     """The box with a hole as a fused surface gives it, 0.3 inside the true one (sdf = -0.3), and
     points on its outer faces only (noise 0.05; none in the hole): each outer face's plane moves onto

@@ -180,7 +180,8 @@ def run(ctx: StageContext) -> dict:
     ctx.log(f"[mesh] closing: {closing} ({why})")
     points = apply_transform(R_T, sfm_points()) if cfg.flatten_planes and cfg.planes_from_points else None
     v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground,
-                                  poisson_voxel=voxel if closing == "poisson" else None, voxel=voxel, points=points)
+                                  poisson_voxel=voxel if closing == "poisson" else None, voxel=voxel, points=points,
+                                  levelled=levelled_by in ("marker plane", "rim plane"))
     steps["closing"] = {"method": closing, "why": why}
     if "despike" in steps:
         steps["despike"]["max_move"] *= unit_scale

@@ -52,7 +52,7 @@ def poisson_surface(ms, depth: int, log=None, trim_distance: float = 0.0) -> dic
 
 
 def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson_voxel: float | None = None,
-               voxel: float | None = None, points=None):
+               voxel: float | None = None, points=None, levelled: bool = False):
     """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
     optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps).
 
@@ -63,7 +63,9 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     ``voxel``: the fusion's voxel; with mesh.solid_remesh a closed result is re-extracted on a grid of
     mesh.solid_cell_voxels of it (remesh_solid), so that no face crosses another.
     ``points``: the SfM points in this frame; with mesh.planes_from_points the snapped planes are
-    refitted to those on them (planes_from_points)."""
+    refitted to those on them (planes_from_points).
+    ``levelled``: z is up from a known ground; with mesh.plane_square_deg near-upright and near-level
+    planes are squared to it (square_planes)."""
     import pymeshlab as ml
 
     ms = ml.MeshSet()
@@ -158,9 +160,10 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
         plane_points = points if cfg.planes_from_points else None
         band = cfg.ground_band_voxels * voxel
+        square_deg = cfg.plane_square_deg if levelled else 0.0
         v, f, col, steps["planes"] = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel,
                                                   cfg.plane_max_angle_deg, cfg.plane_min_area_fraction * area,
-                                                  plane_points, band)
+                                                  plane_points, band, square_deg)
         if log:
             log(f"[mesh] {len(steps['planes']['planes'])} planar region(s) flattened, "
                 f"{steps['planes']['vertices_moved']} vertices moved")
@@ -187,7 +190,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
 
             area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
             v2, f2, c2, again = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel, cfg.plane_max_angle_deg,
-                                             cfg.plane_min_area_fraction * area, plane_points, band)
+                                             cfg.plane_min_area_fraction * area, plane_points, band, square_deg)
             v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction)
             check = solid_check(v2, f2)
             steps["planes"]["second_pass"] = {"planes": len(again["planes"]), "vertices_moved": again["vertices_moved"],

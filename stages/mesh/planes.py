@@ -90,15 +90,19 @@ def find_planes(vertices, triangles, tol: float, max_angle_deg: float = 15.0, mi
             if areas[region].sum() < min_area:
                 continue
             n_r, d_r = _plane_fit(v[f[region]].reshape(-1, 3), np.repeat(areas[region], 3))
+            fitted = region
             for _ in range(2):  # refit on the region's core: its rim's faces (an edge's bevel) pull the plane
                 res = np.abs(v[f[region]] @ n_r - d_r).max(1)
                 core = region[(res < 2.5 * np.sqrt(np.mean(res ** 2))) & (np.abs(normals[region] @ n_r) > np.cos(np.radians(15)))]
                 if len(core) < 3:
                     break
                 n_r, d_r = _plane_fit(v[f[core]].reshape(-1, 3), np.repeat(areas[core], 3))
+                fitted = core
             dist = np.abs(v[np.unique(f[region])] @ n_r - d_r)
+            w = np.repeat(areas[fitted], 3)
             planes.append({"normal": n_r, "offset": d_r, "faces": region, "area": float(areas[region].sum()),
-                           "rms": float(np.sqrt(np.mean(dist ** 2))), "max": float(dist.max())})
+                           "rms": float(np.sqrt(np.mean(dist ** 2))), "max": float(dist.max()),
+                           "centre": (v[f[fitted]].reshape(-1, 3) * w[:, None]).sum(0) / w.sum()})
             free[region] = False
             found = True
         if not found:
@@ -248,14 +252,36 @@ def planes_from_points(planes: list[dict], vertices, triangles, points, band: fl
     return out
 
 
+def square_planes(planes: list[dict], max_deg: float) -> list[float]:
+    """In a frame whose z is up from the ground: a plane within ``max_deg`` of upright is made exactly
+    upright (its normal's z dropped), within ``max_deg`` of level exactly level, each about the centre
+    of the faces it was fitted to; the others are left. The azimuth is kept: the sample's box sides
+    lean 0.26-0.87 deg from upright, each its own way, while their azimuths are off by 0.1 deg. Updates
+    the planes in place; returns per plane the angle it turned, in degrees (0 for those left)."""
+    turned = []
+    for p in planes:
+        n = np.asarray(p["normal"], np.float64)
+        if abs(n[2]) <= np.sin(np.radians(max_deg)) and np.hypot(n[0], n[1]) > 0:
+            m = np.array([n[0], n[1], 0.0]) / np.hypot(n[0], n[1])
+        elif abs(n[2]) >= np.cos(np.radians(max_deg)):
+            m = np.array([0.0, 0.0, np.sign(n[2])])
+        else:
+            turned.append(0.0)
+            continue
+        turned.append(float(np.degrees(np.arccos(np.clip(m @ n, -1.0, 1.0)))))
+        p["normal"], p["offset"] = m, float(m @ p["centre"])
+    return turned
+
+
 def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float,
-                 points=None, points_band: float = 0.0):
-    """find_planes, (with ``points``) planes_from_points, flatten, and a cleanup of what the snapping
-    collapsed (faces along a sharpened edge can become slivers of zero area). Returns (vertices,
-    triangles, colours, info)."""
+                 points=None, points_band: float = 0.0, square_deg: float = 0.0):
+    """find_planes, (with ``square_deg``, in a levelled frame) square_planes, (with ``points``)
+    planes_from_points, flatten, and a cleanup of what the snapping collapsed (faces along a sharpened
+    edge can become slivers of zero area). Returns (vertices, triangles, colours, info)."""
     import pymeshlab as ml
 
     planes = find_planes(vertices, triangles, tol, max_angle_deg, min_area)
+    turned = square_planes(planes, square_deg) if square_deg > 0 else [0.0] * len(planes)
     mesh_fit = [(p["normal"].copy(), p["offset"]) for p in planes]
     from_points = (planes_from_points(planes, vertices, triangles, points, points_band)
                    if points is not None and len(points) and points_band > 0 else [None] * len(planes))
@@ -273,10 +299,10 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
     f0 = np.asarray(triangles)
     info = {"planes": [{"normal": np.round(p["normal"], 6).tolist(), "offset": p["offset"], "area": p["area"],
                         "faces": int(len(p["faces"])), "rms_before": p["rms"], "max_before": p["max"],
-                        "rms_after_snap": a, "from_points": fp,
+                        "rms_after_snap": a, "from_points": fp, "squared_deg": t,
                         "mesh_fit_offset": float(mf[1] * np.sign(mf[0] @ p["normal"])), "box": [np.asarray(vertices)[np.unique(f0[p["faces"]])].min(0).tolist(),
                                                 np.asarray(vertices)[np.unique(f0[p["faces"]])].max(0).tolist()]}
-                       for p, a, fp, mf in zip(planes, after, from_points, mesh_fit)],
+                       for p, a, fp, mf, t in zip(planes, after, from_points, mesh_fit, turned)],
             "vertices_moved": int(moved.sum()),
             "max_move": float(np.linalg.norm(v2 - np.asarray(vertices), axis=1).max()) if len(v2) else 0.0,
             "faces_removed": int(len(triangles) - m.face_number())}
