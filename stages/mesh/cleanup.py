@@ -9,6 +9,11 @@ from .ground import boundary_loops, close_to_ground
 from .solid import crossing_faces, remesh_solid, remove_crossing_faces
 
 
+def surface_area(vertices, triangles) -> float:
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    return 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+
+
 def poisson_depth(extent: float, voxel: float, lo: int = 5, hi: int = 10) -> int:
     """Octree depth whose cells are about 1.5 fusion voxels across ``extent``: finer adds no detail the
     fused surface has (measured on a walnut: depth 8 and 9 give the same Chamfer, 9 takes 60 % longer)."""
@@ -157,7 +162,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     if voxel and cfg.flatten_planes and len(f):
         from .planes import flatten_mesh
 
-        area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+        area = surface_area(v, f)
         plane_points = points if cfg.planes_from_points else None
         band = cfg.ground_band_voxels * voxel
         square_deg = cfg.plane_square_deg if levelled else 0.0
@@ -169,7 +174,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                 f"{steps['planes']['vertices_moved']} vertices moved")
     if voxel and cfg.solid_remesh and len(f) and not boundary_loops(len(v), f):
         # cells no finer than max_faces allows: marching cubes gives about 2 faces per cell of area
-        area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+        area = surface_area(v, f)
         cell = cfg.solid_cell_voxels * voxel
         if cfg.max_faces:  # about 3 faces per cell of area (measured on robovision's bumpy surfaces)
             cell = max(cell, float(np.sqrt(3.0 * area / cfg.max_faces)))
@@ -188,7 +193,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
             # faces at the creases: 713 crossing faces on the sample), kept only while it is a solid
             from .export import solid_check
 
-            area = 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+            area = surface_area(v, f)
             v2, f2, c2, again = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel, cfg.plane_max_angle_deg,
                                              cfg.plane_min_area_fraction * area, plane_points, band, square_deg)
             v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction)
