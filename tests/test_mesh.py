@@ -595,6 +595,28 @@ def test_a_needle_tip_and_a_pit_are_moved_back_and_nothing_else_moves():
     assert despike(vp, fp, 180.0)[1]["vertices_moved"] == 0
 
 
+def test_a_crossing_repair_that_ruins_the_decimated_mesh_is_rejected_and_the_deviation_says_so():
+    """Unwelded (weld=False), the box with a hole and a one-cell tip decimates with crossing faces both
+    ways, and cutting them out left 1 face of the 1 014 asked. That repair is refused: the collapse with
+    the fewest crossings is kept, and its reported max deviation covers how far its faces really are
+    from the full mesh (7.3, sampled; pymeshlab's default maxdist had dropped such samples)."""
+    from stages.mesh import decimate
+
+    v, f, _ = _box_with_hole()
+    top = np.nonzero((np.abs(v[:, 2] - 20) < 1e-6) & (np.abs(v[:, 0] - 8) < 0.6) & (np.abs(v[:, 1] - 6) < 0.6))[0][0]
+    v = v.copy()
+    v[top, 2] += 1.0
+    vd, fd, _, info = decimate(v, f, np.full_like(v, 0.5), len(f) // 20, weld=False)
+    assert "rejected" in info["crossing_faces_repaired"] and len(fd) > 0.5 * (len(f) // 20)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    w = np.random.default_rng(0).dirichlet([1, 1, 1], size=(20, len(fd)))
+    off = scene.compute_distance(o3d.core.Tensor((vd[fd][None] * w[..., None]).sum(2).reshape(-1, 3).astype(np.float32))).numpy()
+    assert off.max() > 3.0 and info["deviation_max"] >= off.max() - 0.05
+    _, fw, _, welded = decimate(v, f, np.full_like(v, 0.5), len(f) // 20)
+    assert welded["crossing_faces_repaired"] is None and welded["deviation_max"] < 0.05
+
+
 def test_the_stl_check_reads_the_file_as_a_cad_program_does(tmp_path):
     """Closed and clean: a valid solid. Two spheres that overlap: each closed, but the file's faces cross,
     which the in-memory measures do not see."""

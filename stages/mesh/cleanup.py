@@ -280,12 +280,13 @@ def despike(vertices, triangles, max_angle_sum_deg: float, rounds: int = 5):
     return out, {"vertices_moved": int(np.isin(position, list(moved)).sum()), "rounds": done, "max_move": max_move}
 
 
-def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200_000):
+def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200_000, weld: bool = True):
     """A copy of the mesh with about ``target_faces`` faces (quadric edge collapse keeping the boundary,
     the normals' orientation and the topology; with pymeshlab's planar quadric only where the collapse
     without it leaves crossing faces), and how far it
     deviates from the full mesh: Hausdorff distance sampled both ways (max of the two, mean of the
-    two), in the mesh's units and as a fraction of its diagonal."""
+    two), in the mesh's units and as a fraction of its diagonal. ``weld``: merge the vertices at one
+    position first (off only to reproduce what an unwelded input does)."""
     import pymeshlab as ml
 
     ms = ml.MeshSet()
@@ -295,9 +296,10 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
     ms.add_mesh(full)
     # vertices at one position and the zero-area faces between them (marching cubes through exact grid
     # zeros) read to the collapse as seams: a box with a hole lost 1.6 cells off its edges, 0.0 welded
-    ms.meshing_remove_duplicate_vertices()
-    ms.meshing_remove_null_faces()
-    ms.meshing_remove_unreferenced_vertices()
+    if weld:
+        ms.meshing_remove_duplicate_vertices()
+        ms.meshing_remove_null_faces()
+        ms.meshing_remove_unreferenced_vertices()
     m = ms.current_mesh()
     full = ml.Mesh(vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix(), v_color_matrix=m.vertex_color_matrix())
     variant, repaired, attempts = None, None, []
@@ -332,12 +334,26 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
             variant = True
             collapse(target_faces, variant)
             repaired = remove_crossing_faces(ms)
+            left = ms.current_mesh().face_number()
+            if left < 0.5 * target_faces or (closed_in and ms.get_topological_measures()["boundary_edges"] > 0):
+                # the repair cut out more than it could refill (an unwelded box with a hole came back as
+                # one face): the collapse with the fewest crossings, which the STL check then reports
+                variant = min(attempts, key=lambda a: a["self_intersecting_faces"])["planar_quadric"]
+                collapse(target_faces, variant)
+                repaired = {**repaired, "rejected": f"the repair left {left} faces"
+                            + ("" if left >= 0.5 * target_faces else f" of the {target_faces} asked")
+                            + ("" if left < 0.5 * target_faces else " and holes in a closed mesh")}
     m = ms.current_mesh()
     v, f, c = m.vertex_matrix().copy(), m.face_matrix().copy(), m.vertex_color_matrix()[:, :3].copy()
     cur = ms.current_mesh_id()
-    there = ms.get_hausdorff_distance(sampledmesh=cur, targetmesh=0, samplevert=True, sampleface=True, samplenum=samples)
-    back = ms.get_hausdorff_distance(sampledmesh=0, targetmesh=cur, samplevert=True, sampleface=True, samplenum=samples)
     diag = float(np.linalg.norm(np.ptp(np.asarray(vertices, np.float64), axis=0)))
+    # pymeshlab drops the samples farther than maxdist (by default half the diagonal): at the whole
+    # diagonal none can be
+    reach = ml.PercentageValue(100)
+    there = ms.get_hausdorff_distance(sampledmesh=cur, targetmesh=0, samplevert=True, sampleface=True, samplenum=samples,
+                                      maxdist=reach)
+    back = ms.get_hausdorff_distance(sampledmesh=0, targetmesh=cur, samplevert=True, sampleface=True, samplenum=samples,
+                                     maxdist=reach)
     info = {"faces": int(len(f)), "faces_full": int(len(triangles)), "planar_quadric": variant,
             "crossing_faces_repaired": repaired, "attempts": attempts,
             "deviation_max": float(max(there["max"], back["max"])),
