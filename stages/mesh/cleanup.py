@@ -223,20 +223,25 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     return v, f, col, steps
 
 
-def vertex_angle_sums(vertices, triangles) -> np.ndarray:
-    """Per vertex, the sum of its faces' corner angles there, in degrees, pooled over the vertices at
-    the same position (marching cubes repeats a vertex where the surface passes through a grid point):
-    360 on a flat or folded sheet, less at a cone's tip (270 at a cube's corner); 0 on no face."""
-    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
-    _, position = np.unique(v, axis=0, return_inverse=True)
-    position = position.ravel()
+def _corner_angle_sums(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Per vertex of (v, f), the sum of its faces' corner angles there, in radians (a zero-area
+    corner adds 0)."""
     angles = np.zeros(len(v))
     for k in range(3):
         a, b, c = f[:, k], f[:, (k + 1) % 3], f[:, (k + 2) % 3]
         u, w = v[b] - v[a], v[c] - v[a]
         # atan2 of |u x w| and u.w: exact for the near-flat corners a plain arccos of the cosine rounds off
-        np.add.at(angles, position[a], np.arctan2(np.linalg.norm(np.cross(u, w), axis=1), np.einsum("ij,ij->i", u, w)))
-    return np.degrees(angles[position])
+        np.add.at(angles, a, np.arctan2(np.linalg.norm(np.cross(u, w), axis=1), np.einsum("ij,ij->i", u, w)))
+    return angles
+
+
+def vertex_angle_sums(vertices, triangles) -> np.ndarray:
+    """Per vertex, the sum of its faces' corner angles there, in degrees, pooled over the vertices at
+    the same position (marching cubes repeats a vertex where the surface passes through a grid point):
+    360 on a flat or folded sheet, less at a cone's tip (270 at a cube's corner); 0 on no face."""
+    positions, position = np.unique(np.asarray(vertices, np.float64), axis=0, return_inverse=True)
+    position = position.ravel()
+    return np.degrees(_corner_angle_sums(positions, position[np.asarray(triangles, np.int64)]))[position]
 
 
 def despike(vertices, triangles, max_angle_sum_deg: float, rounds: int = 5):
@@ -247,12 +252,11 @@ def despike(vertices, triangles, max_angle_sum_deg: float, rounds: int = 5):
     import scipy.sparse as sp
 
     v = np.array(vertices, np.float64)
-    f = np.asarray(triangles, np.int64)
     positions, position = np.unique(v, axis=0, return_inverse=True)
     position = position.ravel()
     n = len(positions)
-    fp = position[f]
-    edges = np.concatenate([fp[:, [0, 1]], fp[:, [1, 2]], fp[:, [2, 0]]])
+    fp = position[np.asarray(triangles, np.int64)]  # the mesh welded by position
+    edges = np.sort(np.concatenate([fp[:, [0, 1]], fp[:, [1, 2]], fp[:, [2, 0]]]), axis=1)
     edges = edges[edges[:, 0] != edges[:, 1]]
     adjacency = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
     adjacency = ((adjacency + adjacency.T) > 0).astype(np.float64).tocsr()
@@ -260,24 +264,23 @@ def despike(vertices, triangles, max_angle_sum_deg: float, rounds: int = 5):
     candidate = np.zeros(n, bool)
     candidate[fp.ravel()] = True
     # a rim's vertices sum to 180 or less where the surface is open: not tips
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    key, count = np.unique(e[:, 0] * len(v) + e[:, 1], return_counts=True)
-    candidate[position[np.concatenate([key[count == 1] // len(v), key[count == 1] % len(v)])]] = False
-    moved, max_move, done = set(), 0.0, 0
+    key, count = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
+    candidate[np.concatenate([key[count == 1] // n, key[count == 1] % n])] = False
+    moved = np.zeros(n, bool)
+    max_move, done = 0.0, 0
     for done in range(1, rounds + 1):
-        sharp = np.nonzero(candidate & (vertex_angle_sums(positions[position], f)[np.unique(position, return_index=True)[1]]
-                                        < max_angle_sum_deg))[0]
+        sharp = np.nonzero(candidate & (np.degrees(_corner_angle_sums(positions, fp)) < max_angle_sum_deg))[0]
         if not len(sharp):
             done -= 1
             break
         target = (adjacency[sharp] @ positions) / valence[sharp, None]
         max_move = max(max_move, float(np.linalg.norm(target - positions[sharp], axis=1).max()))
         positions[sharp] = target
-        moved.update(sharp.tolist())
-    out = positions[position]
-    unmoved = ~np.isin(position, list(moved))
-    out[unmoved] = v[unmoved]  # bit for bit
-    return out, {"vertices_moved": int(np.isin(position, list(moved)).sum()), "rounds": done, "max_move": max_move}
+        moved[sharp] = True
+    out = v.copy()  # the others bit for bit
+    moved_vertices = moved[position]
+    out[moved_vertices] = positions[position[moved_vertices]]
+    return out, {"vertices_moved": int(moved_vertices.sum()), "rounds": done, "max_move": max_move}
 
 
 def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200_000, weld: bool = True):
@@ -335,14 +338,14 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
             collapse(target_faces, variant)
             repaired = remove_crossing_faces(ms)
             left = ms.current_mesh().face_number()
-            if left < 0.5 * target_faces or (closed_in and ms.get_topological_measures()["boundary_edges"] > 0):
+            opened = closed_in and ms.get_topological_measures()["boundary_edges"] > 0
+            if left < 0.5 * target_faces or opened:
                 # the repair cut out more than it could refill (an unwelded box with a hole came back as
                 # one face): the collapse with the fewest crossings, which the STL check then reports
                 variant = min(attempts, key=lambda a: a["self_intersecting_faces"])["planar_quadric"]
                 collapse(target_faces, variant)
-                repaired = {**repaired, "rejected": f"the repair left {left} faces"
-                            + ("" if left >= 0.5 * target_faces else f" of the {target_faces} asked")
-                            + ("" if left < 0.5 * target_faces else " and holes in a closed mesh")}
+                repaired = {**repaired, "rejected": f"the repair left {left} faces of the {target_faces} asked"
+                                                    + (", with holes in a closed mesh" if opened else "")}
     m = ms.current_mesh()
     v, f, c = m.vertex_matrix().copy(), m.face_matrix().copy(), m.vertex_color_matrix()[:, :3].copy()
     cur = ms.current_mesh_id()
