@@ -73,8 +73,11 @@ def test_depth_maps_and_previews_are_written(posed_full_run):
     assert (ws / "depth" / "preview" / f"{views[0]['name']}.png").is_file()
 
 
-def test_a_changed_fusion_setting_reruns_only_fuse_and_mesh(posed_full_run):
-    ws, run, _ = posed_full_run
+def test_a_changed_fusion_setting_reruns_only_fuse_and_mesh(posed_full_run, tmp_path):
+    # a copy: the shared workspace stays as the fixture made it for the tests that read it
+    ws = tmp_path / "ws"
+    shutil.copytree(posed_full_run[0], ws)
+    run = posed_full_run[1]
     cfg = load_config("tiny", overrides=["mesh.marker_size_mm=50", "fuse.truncation_voxels=5"])
     report = reconstruct(run, ws, cfg, log=lambda s: None)
     cached = {k: v["cached"] for k, v in report["stages"].items()}
