@@ -11,7 +11,9 @@ Methods
   ours      the grid field, capacity sized from the scene (the product)
   ours-sfm  the same with poses recovered by SfM instead of given (pose error measured)
   ours-tv   the same tuned for held-out PSNR (total variation over the first half of 3000 steps)
-  ours-tv-dist  ours-tv over 5000 steps with the distortion loss and finer voxels: the best measured inside 600 s of training
+  ours-tv-dist  ours-tv over 5000 steps with the distortion loss and finer voxels
+  ours-tv-dist-px4  ours-tv-dist with each pixel the mean of 4 rays over its area, 4096 pixels a step, 8000 steps
+            (no convergence stop): the best measured inside 600 s of training
   outside   without masks: the field forced, a small object grid with the outside grid behind it
   fixed     the same field with capacity not sized by the scene: the whole box at nerf.max_resolution
   vanilla   the seed's positional-encoding MLP NeRF, same pipeline otherwise
@@ -118,6 +120,12 @@ TV_DIST_FOR_PSNR = [o for o in TV_FOR_PSNR if not o.startswith("nerf.max_steps="
 """The most held-out PSNR measured on the chair inside 600 s of training: ours-tv over 5000 steps with the
 distortion loss (in the fused kernel) and voxels 1/1.3 of the pixel footprint (110 M parameters, ~290 s).
 It costs the sample's mesh as TV does (F 0.977 -> 0.953 with the distortion loss alone, bench/NOTES.md)."""
+TV_DIST_PX4_FOR_PSNR = [o for o in TV_DIST_FOR_PSNR if not o.startswith("nerf.max_steps=")] + [
+    "nerf.pixel_samples=4", "nerf.batch_rays=16384", "nerf.max_steps=8000", "nerf.early_stop_after=1.0"]
+"""The most held-out PSNR measured on the chair inside 600 s of training: ours-tv-dist with every training pixel
+the mean of four rays, one in each quarter of its area (the photos' pixels are area averages), as many pixels
+a step as before (so 4x the rays), and 8000 steps with no convergence stop: the held-out checks level off
+by step ~6000 while the last of the learning-rate decay still adds ~0.1 dB (bench/NOTES.md)."""
 OUTSIDE_FIELD = ["nerf.model=grid", "nerf.background=grid", "nerf.max_resolution=96"]
 """Without masks, a field forced with the outside grid behind a small object grid (bench/NOTES.md: the
 fountain at 20.06 dB held-out with 2.7 M parameters)."""
@@ -153,7 +161,7 @@ LISTS = {
         J("sample", "ours-sfm", 0),
         J("chair", "ours", 30), J("chair", "ours", 120), J("chair", "ours", 0),
         J("chair", "ours-tv", 0), J("chair", "ours-tv", 120), J("chair", "ours-tv", 600),
-        J("chair", "ours-tv-dist", 0),
+        J("chair", "ours-tv-dist", 0), J("chair", "ours-tv-dist-px4", 0),
         J("dtu65", "ours", 0), J("dtu65", "ours", 120), J("dtu65", "ours-tv", 0),
         J("synthetic", "ours", 15), J("synthetic", "ours", 30), J("synthetic", "ours", 60), J("synthetic", "ours", 120),
         J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
@@ -391,7 +399,7 @@ def run_pipeline_job(scene: Scene, prep: dict, job: dict) -> dict:
         extra = SUITE_METHODS[method]
     else:
         extra = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY, "ours-tv": TV_FOR_PSNR,
-                 "ours-tv-dist": TV_DIST_FOR_PSNR,
+                 "ours-tv-dist": TV_DIST_FOR_PSNR, "ours-tv-dist-px4": TV_DIST_PX4_FOR_PSNR,
                  "outside": OUTSIDE_FIELD,
                  "vanilla": ["nerf.model=vanilla", "nerf.eval_max_views=1",
                              "nerf.train_probe_views=0"]}[method]
