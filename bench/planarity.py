@@ -34,7 +34,7 @@ diag=np.linalg.norm(np.ptp(tv,0))
 sc=o3d.t.geometry.RaycastingScene(); sc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(T))
 q=sc.compute_closest_points(o3d.core.Tensor(vt.astype(np.float32)))
 pid=q["primitive_ids"].numpy(); dist=np.linalg.norm(q["points"].numpy()-vt,axis=1)
-tot=[]; tot_own=[]; rows=[]; per=[]
+tot=[]; tot_own=[]; tot_flat=[]; tot_offset=[]; rows=[]; per=[]
 for k,ids in planes.items():
     ids=np.array(ids); a=area[ids].sum()/2
     if a < 1e-4: continue   # planes under 1 cm^2
@@ -46,10 +46,12 @@ for k,ids in planes.items():
     # offset from the true plane at the face's centroid, and its tilt)
     c=vt[sel].mean(0); nf=np.linalg.svd(vt[sel]-c, full_matrices=False)[2][2]; nf=nf if nf@nn>0 else -nf
     own=(vt[sel]-c)@nf
+    # the same vertices dropped onto the face's own plane: what flattening alone could still reach
+    flat=(vt[sel]-own[:,None]*nf)@nn-dd
     rows.append((k, int(sel.sum()), a*1e4, np.sqrt(np.mean(r**2))/diag*100, np.sqrt(np.mean(own**2))/diag*100,
                  (c@nn-dd)/diag*100, np.degrees(np.arccos(min(1.0, abs(nf@nn))))))
-    tot.append(r); tot_own.append(own); per.append(r)
-tot=np.concatenate(tot); tot_own=np.concatenate(tot_own)
+    tot.append(r); tot_own.append(own); tot_flat.append(flat); tot_offset.append(np.full(len(r), c@nn-dd)); per.append(r)
+tot=np.concatenate(tot); tot_own=np.concatenate(tot_own); tot_flat=np.concatenate(tot_flat); tot_offset=np.concatenate(tot_offset)
 for r in sorted(rows, key=lambda r:-r[2]):
     print("plane n=%s d=%.1f mm: %d verts, %.1f cm2, RMS %.3f %% diag (about its own fitted plane %.3f %%; that plane %+.3f %% off the true one, tilted %.2f deg)" % (np.round(r[0][:3],2), r[0][3], r[1], r[2], r[3], r[4], r[5], r[6]))
 big=sorted(range(len(rows)), key=lambda i:-rows[i][2])[:6]
@@ -57,4 +59,6 @@ six=np.concatenate([per[i] for i in big])
 print("the six largest faces: RMS %.3f %% of the diagonal; the others: RMS %.3f %%" % (
     np.sqrt(np.mean(six**2))/diag*100, np.sqrt(np.mean(np.concatenate([per[i] for i in range(len(rows)) if i not in big] or [np.zeros(1)])**2))/diag*100))
 print("about their own fitted planes: RMS %.3f %% of the diagonal" % (np.sqrt(np.mean(tot_own**2))/diag*100))
+print("every face perfectly flat on its own fitted plane (its offset and tilt kept): RMS %.3f %%; offsets alone: %.3f %%" % (
+    np.sqrt(np.mean(tot_flat**2))/diag*100, np.sqrt(np.mean(tot_offset**2))/diag*100))
 print("all planar faces: RMS %.3f %% of the diagonal (%.2f mm), %d vertices; diag %.1f mm" % (np.sqrt(np.mean(tot**2))/diag*100, np.sqrt(np.mean(tot**2))*1000, len(tot), diag*1000))
