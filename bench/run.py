@@ -117,15 +117,15 @@ schedule. It lifts the chair by ~0.9 dB and costs the sample's mesh (F 0.977 -> 
 bench/NOTES.md), so `ours` keeps it off."""
 TV_DIST_FOR_PSNR = [o for o in TV_FOR_PSNR if not o.startswith("nerf.max_steps=")] + [
     "nerf.max_steps=5000", "nerf.distortion_weight=0.01", "nerf.voxels_per_pixel=1.3"]
-"""The most held-out PSNR measured on the chair inside 600 s of training: ours-tv over 5000 steps with the
-distortion loss (in the fused kernel) and voxels 1/1.3 of the pixel footprint (110 M parameters, ~290 s).
+"""ours-tv over 5000 steps with the distortion loss (in the fused kernel) and voxels 1/1.3 of the pixel
+footprint (110 M parameters, ~230 s of training: 34.81 dB on the chair).
 It costs the sample's mesh as TV does (F 0.977 -> 0.953 with the distortion loss alone, bench/NOTES.md)."""
 TV_DIST_PX4_FOR_PSNR = [o for o in TV_DIST_FOR_PSNR if not o.startswith("nerf.max_steps=")] + [
     "nerf.pixel_samples=4", "nerf.batch_rays=16384", "nerf.max_steps=8000", "nerf.early_stop_after=1.0"]
 """The most held-out PSNR measured on the chair inside 600 s of training: ours-tv-dist with every training pixel
 the mean of four rays, one in each quarter of its area (the photos' pixels are area averages), as many pixels
 a step as before (so 4x the rays), and 8000 steps with no convergence stop: the held-out checks level off
-by step ~6000 while the last of the learning-rate decay still adds ~0.1 dB (bench/NOTES.md)."""
+by step ~6600 while the last of the learning-rate decay still adds ~0.1 dB (bench/NOTES.md)."""
 OUTSIDE_FIELD = ["nerf.model=grid", "nerf.background=grid", "nerf.max_resolution=96"]
 """Without masks, a field forced with the outside grid behind a small object grid (bench/NOTES.md: the
 fountain at 20.06 dB held-out with 2.7 M parameters)."""
