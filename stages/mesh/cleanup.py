@@ -6,12 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from .ground import boundary_loops, close_to_ground
+from .planes import surface_area
 from .solid import crossing_faces, remesh_solid, remove_crossing_faces
-
-
-def surface_area(vertices, triangles) -> float:
-    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
-    return 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
 
 
 def poisson_depth(extent: float, voxel: float, lo: int = 5, hi: int = 10) -> int:

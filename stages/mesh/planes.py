@@ -17,6 +17,10 @@ def _face_geometry(v: np.ndarray, f: np.ndarray):
     return n / np.maximum(area2, 1e-300)[:, None], 0.5 * area2, v[f].mean(1)
 
 
+def surface_area(vertices, triangles) -> float:
+    return float(_face_geometry(np.asarray(vertices, np.float64), np.asarray(triangles, np.int64))[1].sum())
+
+
 def _face_adjacency(f: np.ndarray):
     """Sparse (F, F) matrix of faces sharing an edge."""
     from scipy import sparse

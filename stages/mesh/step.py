@@ -62,13 +62,13 @@ def mesh_to_solid(vertices, triangles):
     from OCP.ShapeFix import ShapeFix_Solid
     from OCP.TopoDS import TopoDS_Face, TopoDS_Shell, TopoDS_Wire
 
+    from .planes import _face_geometry
+
     v = np.asarray(vertices, np.float64)
     f = np.asarray(triangles, np.int64)
-    normals = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    length = np.linalg.norm(normals, axis=1)
-    if len(f) and not (length > 0).all():
-        raise ValueError(f"{int((length <= 0).sum())} triangle(s) of zero area (coincident or collinear corners)")
-    normals = normals / length[:, None] if len(f) else normals
+    normals, areas, _ = _face_geometry(v, f)
+    if not (areas > 0).all():
+        raise ValueError(f"{int((areas <= 0).sum())} triangle(s) of zero area (coincident or collinear corners)")
     points = [BRepBuilderAPI_MakeVertex(gp_Pnt(*p)).Vertex() for p in v.tolist()]
     edges: dict = {}
 
@@ -116,10 +116,10 @@ def planar_faces_exact(vertices, triangles, tol: float, max_angle_deg: float = 2
     """The mesh's planar regions (within ``tol``, normals within ``max_angle_deg``, each at least
     ``min_area_fraction`` of the area) with their vertices moved exactly onto their planes, the edges'
     onto the intersections. Returns (vertices, planes, max_move)."""
-    from .planes import _face_geometry, find_planes, flatten
+    from .planes import find_planes, flatten, surface_area
 
     v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
-    planes = find_planes(v, f, tol, max_angle_deg, min_area_fraction * float(_face_geometry(v, f)[1].sum()))
+    planes = find_planes(v, f, tol, max_angle_deg, min_area_fraction * surface_area(v, f))
     v2, _ = flatten(v, f, planes, tol)
     return v2, planes, float(np.linalg.norm(v2 - v, axis=1).max()) if len(v) else 0.0
 
