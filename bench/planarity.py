@@ -3,7 +3,10 @@ the truth frame (its stored transform, then the Sim(3) of the camera centres), e
 the true plane of its nearest truth triangle (within 1 % of the diagonal), and the RMS of its distance
 to that plane, per plane of 1 cm^2 or more and over all of them, in % of the truth's diagonal.
 
-    python bench/planarity.py WORKSPACE TRUTH_TRANSFORMS.json TRUTH_MESH.ply
+    python bench/planarity.py WORKSPACE TRUTH_TRANSFORMS.json TRUTH_MESH.ply [WORLD_MESH.ply]
+
+WORLD_MESH.ply: measure that mesh (in the workspace's SfM frame, as fuse/tsdf_mesh.ply is) instead of the
+exported mesh/mesh.ply.
 """
 import json
 import sys
@@ -17,9 +20,12 @@ from pipeline.cameras import load_transforms_json  # noqa: E402
 from pipeline.geometry import apply_transform, umeyama_sim3  # noqa: E402
 
 ws=Path(sys.argv[1]); truth_cams=Path(sys.argv[2]); truth_mesh=sys.argv[3]
-info=json.loads((ws/"mesh"/"mesh.json").read_text())
-m=o3d.io.read_triangle_mesh(str(ws/"mesh"/"mesh.ply")); v=np.asarray(m.vertices)
-vw=apply_transform(np.linalg.inv(np.asarray(info["output_from_world"])), v)
+if len(sys.argv) > 4:
+    vw=np.asarray(o3d.io.read_triangle_mesh(sys.argv[4]).vertices)
+else:
+    info=json.loads((ws/"mesh"/"mesh.json").read_text())
+    m=o3d.io.read_triangle_mesh(str(ws/"mesh"/"mesh.ply")); v=np.asarray(m.vertices)
+    vw=apply_transform(np.linalg.inv(np.asarray(info["output_from_world"])), v)
 cams={Path(c["name"]).name: np.asarray(c["c2w_world"])[:3,3] for c in json.loads((ws/"rays"/"cameras.json").read_text())}
 tr={Path(f.name).name: f.c2w[:3,3] for f in load_transforms_json(truth_cams)}
 common=sorted(set(cams)&set(tr)); s,R,t=umeyama_sim3(np.stack([cams[n] for n in common]), np.stack([tr[n] for n in common]))
