@@ -457,6 +457,17 @@ class MeshConfig:
     ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 20 points
     at least), along the mesh's own normal: the fused surface of a flat face sits a fraction of a voxel
     inside the true one (the sample's box faces: 0.08-0.24 mm)."""
+    planes_photometric: bool = True
+    """With ``flatten_planes``: each region's plane is then moved and turned to where the photos agree on
+    it best (every view pair that sees it carried through the plane and compared, stages/mesh/
+    photo_planes.py); a region the photos cannot judge keeps its plane. It places faces the radiance
+    field saw badly (the sample's hole walls, 0.1-0.2 % of the diagonal off and tilted by degrees)."""
+    plane_photo_span_voxels: float = 3.0
+    """The offsets that photometric placement tries: up to this many fusion voxels either side."""
+    plane_photo_tilt_deg: float = 8.0
+    """The turns it tries: up to this either side, in whole degrees and then quarters (about the vertical
+    for a squared upright plane; a squared level one is not turned). The sample's x = -40 mm hole wall
+    came out of the fusion turned 6 deg."""
     target_faces: int = 0
     """Beside the full mesh, a decimated one for CAD with about this many faces (mesh_cad.stl / .ply;
     quadric edge collapse keeping boundaries, normals and topology), and its deviation from the full mesh

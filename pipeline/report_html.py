@@ -250,7 +250,11 @@ def cad_rows(mesh: dict) -> list[tuple]:
         rows += [(f"plane {i}: RMS before → after snapping, {units}",
                   f"{_fmt(p.get('rms_before'))} → {_fmt(p.get('rms_after', p.get('rms_after_snap')))}"
                   + (f" (moved {_fmt(p['from_points']['shift'])} onto {p['from_points']['points']} SfM points)"
-                     if p.get("from_points") else ""))
+                     if p.get("from_points") else "")
+                  + (f" (placed by the photos: moved {_fmt(p['from_photos']['shift'])}, turned "
+                     f"{p['from_photos']['turned_deg']:.2f} deg, NCC {p['from_photos']['ncc_before']:.3f} → "
+                     f"{p['from_photos']['ncc_after']:.3f} over {p['from_photos']['pairs']} view pairs)"
+                     if p.get("from_photos") and "shift" in p["from_photos"] else ""))
                  for i, p in enumerate(planes.get("planes", []))]
     return rows
 

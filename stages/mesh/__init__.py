@@ -31,7 +31,7 @@ from .ground import (_join_pinched, boundary_loops, close_to_ground, ground_outl
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 20
+VERSION = 21
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 
@@ -59,6 +59,8 @@ def _plane_in_units(p: dict, unit_scale: float) -> None:
     p["area"] *= unit_scale ** 2
     if p.get("from_points"):
         p["from_points"] = {**p["from_points"], **{k: p["from_points"][k] * unit_scale for k in ("shift", "band", "rms")}}
+    if p.get("from_photos") and "shift" in p["from_photos"]:
+        p["from_photos"] = {**p["from_photos"], "shift": p["from_photos"]["shift"] * unit_scale}
     if "box" in p:
         p["box"] = (np.asarray(p["box"]) * unit_scale).tolist()
 
@@ -179,9 +181,14 @@ def run(ctx: StageContext) -> dict:
     closing, why = choose_closing(cfg.closing, levelled_by if ground is not None else None, centres, v)
     ctx.log(f"[mesh] closing: {closing} ({why})")
     points = apply_transform(R_T, sfm_points()) if cfg.flatten_planes and cfg.planes_from_points else None
+    views = None
+    if cfg.flatten_planes and cfg.planes_photometric:
+        from .photo_planes import load_views
+
+        views = load_views(cams, rays_dir / "images", R_T)
     v, f, col, steps = clean_mesh(apply_transform(R_T, v), f, col, cfg, ctx.log, ground,
                                   poisson_voxel=voxel if closing == "poisson" else None, voxel=voxel, points=points,
-                                  levelled=levelled_by in ("marker plane", "rim plane"))
+                                  levelled=levelled_by in ("marker plane", "rim plane"), views=views)
     steps["closing"] = {"method": closing, "why": why}
     if "despike" in steps:
         steps["despike"]["max_move"] *= unit_scale

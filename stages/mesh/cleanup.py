@@ -53,7 +53,7 @@ def poisson_surface(ms, depth: int, log=None, trim_distance: float = 0.0) -> dic
 
 
 def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson_voxel: float | None = None,
-               voxel: float | None = None, points=None, levelled: bool = False):
+               voxel: float | None = None, points=None, levelled: bool = False, views=None):
     """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
     optional Taubin smoothing, decimation. Returns (vertices, triangles, colours, steps).
 
@@ -66,7 +66,9 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     ``points``: the SfM points in this frame; with mesh.planes_from_points the snapped planes are
     refitted to those on them (planes_from_points).
     ``levelled``: z is up from a known ground; with mesh.plane_square_deg near-upright and near-level
-    planes are squared to it (square_planes)."""
+    planes are squared to it (square_planes).
+    ``views``: the photos with their cameras in this frame (photo_planes.View); with
+    mesh.planes_photometric the snapped planes are placed where the photos agree (refine_planes)."""
     import pymeshlab as ml
 
     ms = ml.MeshSet()
@@ -162,9 +164,11 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         plane_points = points if cfg.planes_from_points else None
         band = cfg.ground_band_voxels * voxel
         square_deg = cfg.plane_square_deg if levelled else 0.0
+        photo = ((views, cfg.plane_photo_span_voxels * voxel, cfg.plane_photo_tilt_deg)
+                 if views and cfg.planes_photometric else None)
         v, f, col, steps["planes"] = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel,
                                                   cfg.plane_max_angle_deg, cfg.plane_min_area_fraction * area,
-                                                  plane_points, band, square_deg)
+                                                  plane_points, band, square_deg, photo)
         if log:
             log(f"[mesh] {len(steps['planes']['planes'])} planar region(s) flattened, "
                 f"{steps['planes']['vertices_moved']} vertices moved")
@@ -188,16 +192,18 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
             # sample's through-hole walls): find and snap once more, and re-extract again (the snap folds
             # faces at the creases: 713 crossing faces on the sample), kept only while it is a solid
             from .export import solid_check
+            from .photo_planes import placed
 
             area = surface_area(v, f)
             v2, f2, c2, again = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel, cfg.plane_max_angle_deg,
-                                             cfg.plane_min_area_fraction * area, plane_points, band, square_deg)
+                                             cfg.plane_min_area_fraction * area, plane_points, band, square_deg, photo)
             v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction)
             check = solid_check(v2, f2)
             steps["planes"]["second_pass"] = {"planes": len(again["planes"]), "vertices_moved": again["vertices_moved"],
                                               "from_points": sum(p["from_points"] is not None for p in again["planes"]),
+                                              "from_photos": sum(placed(p["from_photos"]) for p in again["planes"]),
                                               "regions": [{k: p[k] for k in ("normal", "offset", "area", "faces", "rms_before",
-                                                                             "from_points")} for p in again["planes"]],
+                                                                             "from_points", "from_photos")} for p in again["planes"]],
                                               "max_move": again["max_move"], "valid_solid": check["valid_solid"],
                                               "kept": bool(check["valid_solid"])}
             if check["valid_solid"]:

@@ -131,8 +131,65 @@ def _grow(v, f, normals, areas, adj, region, free, tol, cos_max, rounds: int = 5
     return np.nonzero(inside)[0]
 
 
+def regrow(vertices, triangles, planes: list[dict], moved: list, tol: float, max_angle_deg: float,
+           rounds: int = 50) -> list[int]:
+    """The regions whose plane was ``moved`` (a truthy entry) grown over the adjacent faces that fit the
+    plane where it is now (corners within ``tol``, normal within ``max_angle_deg``), faces of other
+    regions excepted; the plane is not refitted. Updates ``faces`` and ``area`` in place; returns the
+    faces each gained. Why: a region found by fitting a rough surface is the part that fitted its
+    first plane; placed by other evidence, its plane fits more of the face."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    gained = [0] * len(planes)
+    if not any(moved):
+        return gained
+    normals, areas, _ = _face_geometry(v, f)
+    adj = _face_adjacency(f)
+    free = np.ones(len(f), bool)
+    for p in planes:
+        free[np.asarray(p["faces"])] = False
+    cos_max = np.cos(np.radians(max_angle_deg))
+    for i, p in enumerate(planes):
+        if not moved[i]:
+            continue
+        n, d = np.asarray(p["normal"], np.float64), float(p["offset"])
+        fits = free & (np.abs(normals @ n) > cos_max) & (np.abs(v[f] @ n - d).max(1) < tol)
+        inside = np.zeros(len(f), bool)
+        inside[np.asarray(p["faces"])] = True
+        for _ in range(rounds):
+            ring = (adj @ inside.astype(np.float64) > 0) & ~inside & fits
+            if not ring.any():
+                break
+            inside |= ring
+        new = inside & free
+        free &= ~new
+        gained[i] = int(new.sum())
+        p["faces"] = np.nonzero(inside)[0]
+        p["area"] = float(areas[inside].sum())
+    return gained
+
+
+def reach(vertices, triangles, plane: dict, tol: float) -> np.ndarray:
+    """(V,) mask: the vertices within ``tol`` of a region's plane, inside the box of its faces grown by
+    ``tol``, and joined to the region's own vertices through such vertices. For a plane placed by other
+    evidence than the faces (the photos): a rough face has many triangles turned too far to join the
+    region, and their vertices would keep their scatter."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import connected_components
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    own = np.unique(f[np.asarray(plane["faces"])])
+    lo, hi = v[own].min(0) - tol, v[own].max(0) + tol
+    near = (np.abs(v @ np.asarray(plane["normal"]) - plane["offset"]) < tol) & np.all((v >= lo) & (v <= hi), 1)
+    near[own] = True
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = e[near[e[:, 0]] & near[e[:, 1]]]
+    graph = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v)))
+    _, comp = connected_components(graph, directed=False)
+    return near & np.isin(comp, np.unique(comp[own]))
+
+
 def flatten(vertices, triangles, planes: list[dict], tol: float, stiffness: float = 1e6,
-            min_edge_angle_deg: float = 30.0):
+            min_edge_angle_deg: float = 30.0, extra=None):
     """Vertices of each region, and those within ``tol`` of a region plane that touches them within two
     rings, moved onto the plane(s): one plane, its projection; two, the nearest point of their
     intersection line; three, their corner (least squares with a small pull to the original position,
@@ -157,6 +214,8 @@ def flatten(vertices, triangles, planes: list[dict], tol: float, stiffness: floa
     offsets = np.array([p["offset"] for p in planes])
     dist = np.abs(v @ normals.T - offsets[None])
     use = ring1 | (ring2 & (dist < tol))
+    if extra is not None:  # (V, P) more vertices that belong to a plane (reach)
+        use |= extra
     # two planes meet in a line only where they are far from parallel: for the others the vertex keeps
     # the nearest of them (an intersection of nearly parallel planes can lie far off)
     cos_edge = np.cos(np.radians(min_edge_angle_deg))
@@ -278,18 +337,37 @@ def square_planes(planes: list[dict], max_deg: float) -> list[float]:
 
 
 def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float,
-                 points=None, points_band: float = 0.0, square_deg: float = 0.0):
+                 points=None, points_band: float = 0.0, square_deg: float = 0.0, photo=None):
     """find_planes, (with ``square_deg``, in a levelled frame) square_planes, (with ``points``)
-    planes_from_points, flatten, and a cleanup of what the snapping collapsed (faces along a sharpened
+    planes_from_points, (with ``photo``: (views, span, max_tilt_deg)) photo_planes.refine_planes, flatten,
+    and a cleanup of what the snapping collapsed (faces along a sharpened
     edge can become slivers of zero area). Returns (vertices, triangles, colours, info)."""
     import pymeshlab as ml
+
+    from .photo_planes import placed, refine_planes
 
     planes = find_planes(vertices, triangles, tol, max_angle_deg, min_area)
     turned = square_planes(planes, square_deg) if square_deg > 0 else [0.0] * len(planes)
     mesh_fit = [(p["normal"].copy(), p["offset"]) for p in planes]
     from_points = (planes_from_points(planes, vertices, triangles, points, points_band)
                    if points is not None and len(points) and points_band > 0 else [None] * len(planes))
-    v2, moved = flatten(vertices, triangles, planes, tol)
+    from_photos = [None] * len(planes)
+    if photo is not None and planes:
+
+        views, span, max_tilt = photo
+        from_photos = refine_planes(planes, vertices, triangles, views, span, max_tilt, square_deg > 0, tol)
+        moved_by_photos = [placed(ph) for ph in from_photos]
+        for ph, more in zip(from_photos, regrow(vertices, triangles, planes, moved_by_photos, tol, max_angle_deg)):
+            if placed(ph):
+                ph["faces_gained"] = more
+    extra = None
+    if any(placed(ph) for ph in from_photos):
+        extra = np.stack([reach(vertices, triangles, p, tol) if placed(ph) else np.zeros(len(vertices), bool)
+                          for p, ph in zip(planes, from_photos)], 1)
+        for ph, col in zip(from_photos, extra.T):
+            if placed(ph):
+                ph["vertices_reached"] = int(col.sum())
+    v2, moved = flatten(vertices, triangles, planes, tol, extra=extra)
     after = []
     for p in planes:
         ids = np.unique(np.asarray(triangles)[p["faces"]])
@@ -303,10 +381,10 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
     f0 = np.asarray(triangles)
     info = {"planes": [{"normal": np.round(p["normal"], 6).tolist(), "offset": p["offset"], "area": p["area"],
                         "faces": int(len(p["faces"])), "rms_before": p["rms"], "max_before": p["max"],
-                        "rms_after_snap": a, "from_points": fp, "squared_deg": t,
+                        "rms_after_snap": a, "from_points": fp, "from_photos": ph, "squared_deg": t,
                         "mesh_fit_offset": float(mf[1] * np.sign(mf[0] @ p["normal"])), "box": [np.asarray(vertices)[np.unique(f0[p["faces"]])].min(0).tolist(),
                                                 np.asarray(vertices)[np.unique(f0[p["faces"]])].max(0).tolist()]}
-                       for p, a, fp, mf, t in zip(planes, after, from_points, mesh_fit, turned)],
+                       for p, a, fp, ph, mf, t in zip(planes, after, from_points, from_photos, mesh_fit, turned)],
             "vertices_moved": int(moved.sum()),
             "max_move": float(np.linalg.norm(v2 - np.asarray(vertices), axis=1).max()) if len(v2) else 0.0,
             "faces_removed": int(len(triangles) - m.face_number())}

@@ -1,0 +1,392 @@
+"""Planes placed by the photos: each planar region's plane moved (and turned) to where the photos agree
+on it best.
+
+Why: the fused surface of a face inherits the depth maps' bias, and a region the radiance field saw
+badly (the sample's through-hole walls, behind a soft density layer) comes out 0.1-0.2 % of the
+diagonal off and tilted by degrees; a face with few triangulated points cannot be placed by them
+either. A plane is a strong hypothesis: every pixel that sees the face carries its texture to every
+other view through one homography, so thousands of pixels vote on three numbers. On the sample with
+its true cameras this puts every face within 0.02 % of the diagonal of the truth.
+
+Score of a plane hypothesis: for pairs of views that both see the region (a reference and the sources
+nearest to it in direction), the source image is carried onto the reference through the plane
+(plane_to_pixels) and compared in small windows (windowed_ncc); the mean NCC over a fixed set of
+reference pixels (those whose windows lie on the region in both views for every hypothesis of the
+sweep: a set that changed with the hypothesis would favour the hypotheses that keep more pixels),
+averaged over the pairs. Visibility comes from the current mesh, ray cast in every view.
+
+Conventions: pixel centres at +0.5; ``K`` pinhole; ``c2w`` OpenCV camera-to-world, in the frame the
+planes are in (n . x = offset).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class View:
+    K: np.ndarray
+    c2w: np.ndarray
+    gray: np.ndarray
+    """(H, W) float32 in 0..1."""
+
+
+def load_views(cams: list, images_dir, frame_from_world: np.ndarray) -> list[View]:
+    """The rays stage's undistorted images as grey, with their cameras moved by the rigid
+    ``frame_from_world`` (the cleanup's levelled frame)."""
+    import cv2
+
+    from pipeline.runner import StageError
+
+    T = np.asarray(frame_from_world, np.float64)
+    views = []
+    for c in cams:
+        path = images_dir / (c["name"] + ".png")
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise StageError(f"{path}: cannot be read as an image; rerun the `rays` stage (--from rays)")
+        views.append(View(np.asarray(c["K"], np.float64), T @ np.asarray(c["c2w_world"], np.float64),
+                          img.astype(np.float32) / 255.0))
+    return views
+
+
+def plane_to_pixels(K_ref, c2w_ref, K_src, c2w_src, normal, offset, u, v):
+    """Reference pixel coordinates (u, v) (continuous, centres at +0.5) carried through the plane
+    n . x = offset into the source view: (u_src, v_src, ok), ok where the point is in front of both
+    cameras."""
+    K_inv = np.linalg.inv(K_ref)
+    d = np.stack([u, v, np.ones_like(u)], -1) @ (np.asarray(c2w_ref)[:3, :3] @ K_inv).T
+    C = np.asarray(c2w_ref)[:3, 3]
+    n = np.asarray(normal, np.float64)
+    denom = d @ n
+    lam = (offset - n @ C) / np.where(np.abs(denom) > 1e-12, denom, 1e-12)
+    X = C + lam[..., None] * d
+    w2c = np.linalg.inv(np.asarray(c2w_src, np.float64))
+    p = (X @ w2c[:3, :3].T + w2c[:3, 3]) @ np.asarray(K_src).T
+    z = p[..., 2]
+    ok = (lam > 0) & (z > 1e-12)
+    z = np.where(ok, z, 1.0)
+    return p[..., 0] / z, p[..., 1] / z, ok
+
+
+def plane_homography(K_ref, c2w_ref, K_src, c2w_src, normal, offset: float):
+    """(H, a): the 3x3 homography carrying reference pixels (homogeneous, centres at +0.5) to the source
+    through the plane n . x = offset, and a = offset - n . C_ref. Derivation: X = C_ref + lam D with
+    D = R_ref K_ref^-1 p and lam = a / (n . D); times n . D, K_src R_src^T (X - C_src) becomes
+    H p with H = K_src R_src^T ((C_ref - C_src) n^T + a I) R_ref K_ref^-1. The third coordinate of H p
+    is (n . D) times the source depth, so a point is in front of both cameras where n . D and (H p)_z
+    both have the sign of a."""
+    n = np.asarray(normal, np.float64)
+    R_ref, C_ref = np.asarray(c2w_ref, np.float64)[:3, :3], np.asarray(c2w_ref, np.float64)[:3, 3]
+    R_src, C_src = np.asarray(c2w_src, np.float64)[:3, :3], np.asarray(c2w_src, np.float64)[:3, 3]
+    a = float(offset - n @ C_ref)
+    H = np.asarray(K_src) @ R_src.T @ (np.outer(C_ref - C_src, n) + a * np.eye(3)) @ R_ref @ np.linalg.inv(K_ref)
+    return H, a
+
+
+def windowed_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray, win: int, min_std: float,
+                 min_fill: float = 2.0 / 3.0):
+    """NCC of images ``a`` and ``b`` over the ``mask`` pixels of the ``win`` x ``win`` window about
+    each pixel. Returns (ncc, ok): ok where the pixel is in ``mask``, at least ``min_fill`` of its
+    window is, and ``a`` is textured there (standard deviation above ``min_std``); ncc is 0 where ``b``
+    is flat (under a quarter of that: it cannot agree). A face seen at a grazing angle is a strip a few
+    pixels wide: whole windows alone would leave little of it."""
+    import cv2
+
+    m = mask.astype(np.float32)
+
+    def box(x):
+        return cv2.boxFilter(x, -1, (win, win), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    count = box(m)
+    full = (count >= min_fill * win * win - 0.5) & mask
+    a, b = a.astype(np.float32) * m, b.astype(np.float32) * m
+    inv = 1.0 / np.maximum(count, 1.0)
+    ma, mb = box(a) * inv, box(b) * inv
+    va = box(a * a) * inv - ma * ma
+    vb = box(b * b) * inv - mb * mb
+    cab = box(a * b) * inv - ma * mb
+    # float32 moments leave about 1e-7 of variance on a flat window: a quarter of min_std is flat
+    ncc = np.where(vb > (0.25 * min_std) ** 2, cab / np.sqrt(np.maximum(va * vb, 1e-20)), 0.0)
+    return ncc, full & (va > min_std ** 2)
+
+
+def region_labels(views: list[View], vertices, triangles, planes: list[dict], tol: float,
+                  max_angle_deg: float = 45.0, box_grow: float = 4.0) -> list[np.ndarray]:
+    """Per view, (H, W) int32: the region each pixel sees, -1 for none. The mesh is ray cast; a pixel
+    sees a region when the point it hits lies within ``tol`` of the region's plane and inside the box
+    of the region's faces (grown by ``box_grow`` tol: the faces found are often only the face's
+    smoother part), on a face turned within ``max_angle_deg`` of the plane
+    (the nearest plane where two qualify). By position and not by face: a rough face the plane finder
+    left out still shows the region's texture."""
+    import open3d as o3d
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    grow = box_grow * tol
+    boxes = [(v[np.unique(f[p["faces"]])].min(0) - grow, v[np.unique(f[p["faces"]])].max(0) + grow) for p in planes]
+    cos_max = np.cos(np.radians(max_angle_deg))
+    out = []
+    for view in views:
+        H, W = view.gray.shape
+        u, w = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        d = np.stack([u, w, np.ones_like(u)], -1).reshape(-1, 3) @ (view.c2w[:3, :3] @ np.linalg.inv(view.K)).T
+        rays = np.concatenate([np.broadcast_to(view.c2w[:3, 3], d.shape), d], 1).astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        t = hit["t_hit"].numpy()
+        ok = np.nonzero(np.isfinite(t))[0]
+        X = view.c2w[:3, 3] + d[ok] * t[ok, None].astype(np.float64)
+        fn = hit["primitive_normals"].numpy()[ok].astype(np.float64)
+        best = np.full(len(ok), np.inf)
+        lab_hit = np.full(len(ok), -1, np.int32)
+        for i, (p, (lo, hi)) in enumerate(zip(planes, boxes)):
+            n = np.asarray(p["normal"], np.float64)
+            dist = np.abs(X @ n - p["offset"])
+            sel = (dist < tol) & (dist < best)
+            sel[sel] &= np.all((X[sel] >= lo) & (X[sel] <= hi), 1) & (np.abs(fn[sel] @ n) > cos_max)
+            lab_hit[sel], best[sel] = i, dist[sel]
+        lab = np.full(len(t), -1, np.int32)
+        lab[ok] = lab_hit
+        out.append(lab.reshape(H, W))
+    return out
+
+
+def view_pairs(views: list[View], labels: list[np.ndarray], region: int, centre: np.ndarray, min_pixels: int,
+               max_refs: int, sources: int, min_angle_deg: float = 3.0, max_angle_deg: float = 60.0):
+    """(ref, src) pairs for a region: the ``max_refs`` views that see most of it, each with the
+    ``sources`` views seeing it whose direction to ``centre`` is nearest its own (in that order, round
+    the references)."""
+    counts = np.array([(lab == region).sum() for lab in labels])
+    seeing = [i for i in np.argsort(-counts, kind="stable") if counts[i] >= min_pixels]
+
+    def direction(i):
+        d = views[i].c2w[:3, 3] - centre
+        return d / np.linalg.norm(d)
+
+    per_ref = []
+    for r in seeing[:max_refs]:
+        near = []
+        for s in seeing:
+            ang = float(np.degrees(np.arccos(np.clip(direction(s) @ direction(r), -1, 1))))
+            if s != r and min_angle_deg <= ang <= max_angle_deg:
+                near.append((ang, s))
+        per_ref.append([(r, s) for _, s in sorted(near)[:sources]])
+    # each reference's nearest source first, then the second nearest...: a budget of pixels that stops
+    # early still spans many views
+    return [pr[k] for k in range(sources) for pr in per_ref if k < len(pr)]
+
+
+@dataclass
+class PairPixels:
+    """What one (reference, source) pair judges a region's hypotheses on: the reference crop and its
+    pixel centres, and the fixed pixels (see score_hypotheses)."""
+    ref: View
+    src: View
+    gray: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    mask: np.ndarray
+    fixed: np.ndarray
+
+
+def pair_pixels(views, labels, pairs, region: int, start, win: int, min_std: float, min_pixels: int,
+                max_pixels: int) -> list[PairPixels]:
+    """The pairs' fixed pixels, set by the ``start`` plane: the reference's pixels on the region whose
+    windows it carries onto the region in the source, textured; pairs with fewer than ``min_pixels``
+    dropped, and no more pairs taken once ``max_pixels`` are reached (a large face has plenty)."""
+    import cv2
+
+    out, total = [], 0
+    for r, s in pairs:
+        if total >= max_pixels:
+            break
+        ref, src = views[r], views[s]
+        on = labels[r] == region
+        ys, xs = np.nonzero(on)
+        H, W = on.shape
+        y0, y1 = max(ys.min() - win, 0), min(ys.max() + win + 1, H)
+        x0, x1 = max(xs.min() - win, 0), min(xs.max() + win + 1, W)
+        u, v = np.meshgrid(np.arange(x0, x1) + 0.5, np.arange(y0, y1) + 0.5)
+        mx, my, front = _carried(ref, src, start, u, v)
+        seen = cv2.remap((labels[s] == region).astype(np.float32), mx, my, cv2.INTER_NEAREST,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        mask = on[y0:y1, x0:x1] & front & (seen > 0.5)
+        gray = ref.gray[y0:y1, x0:x1]
+        _, fixed = windowed_ncc(gray, gray, mask, win, min_std)
+        if fixed.sum() < min_pixels:
+            continue
+        out.append(PairPixels(ref, src, gray, u, v, mask, fixed))
+        total += int(fixed.sum())
+    return out
+
+
+def _carried(ref: View, src: View, plane, u, v):
+    us, vs, front = plane_to_pixels(ref.K, ref.c2w, src.K, src.c2w, plane[0], plane[1], u, v)
+    # cv2 puts pixel centres at integers
+    return (us - 0.5).astype(np.float32), (vs - 0.5).astype(np.float32), front
+
+
+def _warped(pp: "PairPixels", plane) -> np.ndarray:
+    """The source carried onto the reference crop through the plane; -1 where it has nothing (off its
+    image, or the plane behind a camera)."""
+    import cv2
+
+    H, a = plane_homography(pp.ref.K, pp.ref.c2w, pp.src.K, pp.src.c2w, plane[0], plane[1])
+    h, w = pp.u.shape
+    x0, y0 = pp.u[0, 0], pp.v[0, 0]  # the crop's first pixel centre
+    corners = np.array([[x0, y0, 1], [x0 + w, y0, 1], [x0, y0 + h, 1], [x0 + w, y0 + h, 1]], np.float64)
+    ray = corners @ (pp.ref.c2w[:3, :3] @ np.linalg.inv(pp.ref.K)).T @ np.asarray(plane[0], np.float64)
+    z = corners @ H[2]
+    if not (np.all(np.sign(ray) == np.sign(a)) and np.all(np.sign(z) == np.sign(a))):
+        # part of the crop sees the plane behind a camera: per pixel (both signs are linear in the
+        # pixel, so the corners decide when they agree)
+        mx, my, front = _carried(pp.ref, pp.src, plane, pp.u, pp.v)
+        out = cv2.remap(pp.src.gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        return np.where(front, out, -1.0).astype(np.float32)
+    # crop index (x, y) -> pixel centre (x0 + x, y0 + y) -> source pixel -> cv2's integer centres
+    T_ref = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1]])
+    T_src = np.array([[1.0, 0, -0.5], [0, 1.0, -0.5], [0, 0, 1]])
+    return cv2.warpPerspective(pp.src.gray, T_src @ H @ T_ref, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+
+
+def score_hypotheses(prepared: list[PairPixels], hypotheses: list, win: int, min_std: float) -> np.ndarray:
+    """Mean NCC of each (normal, offset) hypothesis: per pair the mean over its fixed pixels of the NCC
+    of the reference's window with the source carried onto it through the plane, then the mean over the
+    pairs. (N,) scores; zeros without pairs."""
+    import cv2
+
+    total = np.zeros(len(hypotheses))
+    kernel = np.ones((win, win), np.uint8)
+    for pp in prepared:
+        scores = []
+        for plane in hypotheses:
+            warped = _warped(pp, plane)
+            inside = warped >= 0
+            ncc, _ = windowed_ncc(pp.gray, np.where(inside, warped, 0.0), pp.mask, win, min_std)
+            # a window the source cannot show (off its image, behind it) does not agree
+            whole = cv2.erode(inside.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+            scores.append(np.where(whole, ncc, 0.0)[pp.fixed].mean())
+        total += np.array(scores)
+    return total / max(len(prepared), 1)
+
+
+def _peak(values: np.ndarray, scores: np.ndarray):
+    """Arg-max of sampled scores with a parabola through the best three (an interior maximum), or
+    None at the ends of the sweep (the optimum lies outside it)."""
+    i = int(np.argmax(scores))
+    if i == 0 or i == len(scores) - 1:
+        return None
+    a, b, c = scores[i - 1], scores[i], scores[i + 1]
+    den = a - 2 * b + c
+    frac = 0.5 * (a - c) / den if den < 0 else 0.0
+    return float(values[i] + np.clip(frac, -0.5, 0.5) * (values[i + 1] - values[i]))
+
+
+def refine_plane(views, labels, region: int, normal, offset: float, centre, span: float, upright: bool,
+                 level: bool, max_tilt_deg: float, win: int = 5, min_std: float = 0.02, min_pixels: int = 60,
+                 max_refs: int = 12, sources: int = 3, coarse_steps: int = 21, max_pixels: int = 60000,
+                 min_ncc: float = 0.5):
+    """One region's plane placed by the photos: its offset swept over +-``span``; then its tilt about
+    ``centre`` over +-``max_tilt_deg`` (an ``upright`` plane only about the vertical, a ``level`` one not
+    at all, any other about two axes); then the offset once more, finer, over three coarse steps. A
+    region whose best coarse score stays under ``min_ncc`` is left (on robovision's dim, shiny objects
+    the best planes score 0.1-0.4, against 0.85-0.98 on the sample's textured faces).
+    Returns (normal, offset, info), or (None, None, {"skipped": why}) when too few views see it or an
+    optimum lies at the end of a sweep (outside it)."""
+    n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+    c = np.asarray(centre, np.float64)
+    pairs = view_pairs(views, labels, region, c, min_pixels, max_refs, sources)
+
+    def skipped(why):
+        return None, None, {"skipped": why}
+
+    if not pairs:
+        return skipped(f"no two views see {min_pixels} pixels of it")
+
+    prepared = pair_pixels(views, labels, pairs, region, (n, float(offset)), win, min_std, min_pixels, max_pixels)
+    if not prepared:
+        return skipped(f"no view pair shares {min_pixels} textured pixels of it")
+    pixels = sum(int(pp.fixed.sum()) for pp in prepared)
+
+    def sweep(hyps):
+        return score_hypotheses(prepared, hyps, win, min_std)
+
+    def sweep_offset(n, d, half, steps):
+        shifts = np.linspace(-half, half, steps)
+        scores = sweep([(n, d + s) for s in shifts])
+        best = _peak(shifts, scores)
+        return (None if best is None else d + best), scores
+
+    d0 = float(offset)
+    start = sweep([(n, d0)])
+    d, coarse = sweep_offset(n, d0, span, coarse_steps)
+    if coarse.max() < min_ncc:
+        # weak texture or a surface that is not this plane: the photos cannot place it
+        return skipped(f"the photos agree too little on it (NCC {coarse.max():.2f} at best, under {min_ncc})")
+    if d is None:
+        return skipped("the photos agree best at the end of the offsets tried")
+    step = 2 * span / (coarse_steps - 1)
+    axes = []
+    if upright:
+        axes = [np.cross([0.0, 0.0, 1.0], n)]
+    elif not level:
+        t1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+        axes = [t1, np.cross(n, t1)]
+    for axis in axes:
+        axis = axis / np.linalg.norm(axis)
+        turn = 0.0
+        # whole degrees first, then quarters about the best
+        for half, steps in ((max_tilt_deg, 2 * int(np.ceil(max_tilt_deg)) + 1), (1.0, 9)):
+            tilts = turn + np.radians(np.linspace(-half, half, steps))
+            cands = [n * np.cos(a) + axis * np.sin(a) for a in tilts]
+            # turned about the region's centre: the plane keeps its place there
+            at_centre = d - n @ c
+            scores = sweep([(m, float(m @ c) + at_centre) for m in cands])
+            best = _peak(tilts, scores)
+            if best is None:
+                return skipped("the photos agree best at the end of the turns tried")
+            turn = best
+        m = n * np.cos(turn) + axis * np.sin(turn)
+        m /= np.linalg.norm(m)
+        d = float(m @ c) + (d - n @ c)
+        n = m  # the second axis (normal x first) stays orthogonal to the turned normal
+    # the turn can move the best offset by more than a coarse step away from the centre
+    d_fine, fine = sweep_offset(n, d, 3 * step, 25)
+    if d_fine is None:
+        return skipped("the photos agree best at the end of the fine offsets tried")
+    end = sweep([(n, d_fine)])
+    n0 = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+    turned = float(np.degrees(np.arccos(np.clip(n @ n0, -1, 1))))
+    # how far the plane moved along its normal at the region's centre
+    shift = float((n0 @ c - d0) - (n @ c - d_fine))
+    return n, d_fine, {"pairs": len(prepared), "pixels": pixels, "shift": shift, "turned_deg": turned,
+                       "ncc_before": float(start[0]), "ncc_after": float(end[0])}
+
+
+def placed(info) -> bool:
+    """Whether refine_planes moved the plane (its info is not a skip)."""
+    return bool(info) and "skipped" not in info
+
+
+def refine_planes(planes: list[dict], vertices, triangles, views: list[View], span: float, max_tilt_deg: float,
+                  levelled: bool, tol: float) -> list[dict]:
+    """refine_plane for each region (find_planes's dicts, updated in place: normal, offset). In a
+    ``levelled`` frame a plane already exactly upright or level (square_planes) stays so. Returns per
+    plane its info ({"skipped": why} where it was left as it was). ``tol``: how near its plane a surface point belongs to a
+    region (region_labels)."""
+    labels = region_labels(views, vertices, triangles, planes, tol)
+    out: list[dict] = []
+    for i, p in enumerate(planes):
+        n = np.asarray(p["normal"], np.float64)
+        upright = levelled and abs(n[2]) < 1e-9
+        level = levelled and abs(abs(n[2]) - 1.0) < 1e-9
+        normal, offset, info = refine_plane(views, labels, i, n, float(p["offset"]), p["centre"], span, upright,
+                                            level, max_tilt_deg)
+        if normal is not None:
+            p["normal"], p["offset"] = normal, offset
+        out.append(info)
+    return out

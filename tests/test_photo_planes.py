@@ -1,0 +1,180 @@
+"""Planes placed by the photos (stages/mesh/photo_planes.py), on images rendered here in closed form: a
+textured plane seen by pinhole cameras, pixel centres at +0.5; and the snapping's reach (planes.py)."""
+import numpy as np
+import pytest
+
+from stages.mesh import photo_planes as pp
+from stages.mesh.planes import find_planes, reach, regrow
+
+W, H, F = 96, 72, 80.0
+K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+RNG = np.random.default_rng(5)
+WAVES = [(RNG.uniform(0, 2 * np.pi), RNG.uniform(0.06, 0.14), RNG.uniform(0, 2 * np.pi)) for _ in range(6)]
+NORMAL = np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])
+OFFSET = 0.05
+E1 = np.cross(NORMAL, [1.0, 0, 0])
+E1 /= np.linalg.norm(E1)
+E2 = np.cross(NORMAL, E1)
+
+
+def texture(X):
+    """A band-limited pattern in the plane's own coordinates, 5 to 12 pixels a period."""
+    a, b = X @ E1, X @ E2
+    out = np.full(a.shape, 0.5)
+    for angle, wavelength, phase in WAVES:
+        out += 0.07 * np.sin(2 * np.pi * (np.cos(angle) * a + np.sin(angle) * b) / wavelength + phase)
+    return out
+
+
+def look_at(centre, target):
+    centre = np.asarray(centre, float)
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    c2w[:3, 3] = centre
+    return c2w
+
+
+def render(c2w, textured=True, ss=4):
+    """The plane n . x = OFFSET as a grey image (4x4 supersampled); the background (misses) is 0."""
+    img = np.zeros((H, W))
+    vv, uu = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    for a in (np.arange(ss) + 0.5) / ss:
+        for b in (np.arange(ss) + 0.5) / ss:
+            d = np.stack([uu + a, vv + b, np.ones_like(uu, float)], -1) @ np.linalg.inv(K).T @ c2w[:3, :3].T
+            t = (OFFSET - NORMAL @ c2w[:3, 3]) / (d @ NORMAL)
+            X = c2w[:3, 3] + t[..., None] * d
+            img += np.where(t > 0, texture(X) if textured else 0.5, 0.0) / ss ** 2
+    return img.astype(np.float32)
+
+
+CENTRE = OFFSET * NORMAL
+CAMERAS = [look_at(CENTRE + 1.0 * NORMAL + 0.35 * (np.cos(a) * E1 + np.sin(a) * E2), CENTRE)
+           for a in np.radians([0, 60, 120, 180, 240, 300])]
+
+
+def plane_mesh(normal, offset, half=0.4, n=24):
+    """A grid of triangles on the plane n . x = offset about its point nearest CENTRE."""
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    e1 = np.cross(normal, [1.0, 0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
+    origin = CENTRE - (normal @ CENTRE - offset) * normal
+    s = np.linspace(-half, half, n + 1)
+    a, b = np.meshgrid(s, s, indexing="ij")
+    v = origin + a.reshape(-1, 1) * e1 + b.reshape(-1, 1) * e2
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    q = np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1)
+    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    return v, f
+
+
+def test_the_plane_homography_carries_pixels_as_the_ray_plane_intersection_does():
+    rng = np.random.default_rng(0)
+    ref, src = CAMERAS[0], CAMERAS[2]
+    u, v = rng.uniform(0, W, 50), rng.uniform(0, H, 50)
+    us, vs, ok = pp.plane_to_pixels(K, ref, K, src, NORMAL, OFFSET, u, v)
+    Hm, a = pp.plane_homography(K, ref, K, src, NORMAL, OFFSET)
+    p = np.stack([u, v, np.ones_like(u)], -1) @ Hm.T
+    assert ok.all() and (np.sign(p[:, 2]) == np.sign(a)).all()
+    np.testing.assert_allclose(p[:, 0] / p[:, 2], us, atol=1e-9)
+    np.testing.assert_allclose(p[:, 1] / p[:, 2], vs, atol=1e-9)
+    # and the point they both name is on the plane, where the source camera projects it
+    X = ref[:3, 3] + ((OFFSET - NORMAL @ ref[:3, 3]) / (np.c_[u, v, np.ones(50)] @ np.linalg.inv(K).T @ ref[:3, :3].T @ NORMAL))[:, None] \
+        * (np.c_[u, v, np.ones(50)] @ np.linalg.inv(K).T @ ref[:3, :3].T)
+    xc = (X - src[:3, 3]) @ src[:3, :3]
+    np.testing.assert_allclose(K[0, 0] * xc[:, 0] / xc[:, 2] + K[0, 2], us, atol=1e-9)
+
+
+def test_windowed_ncc_is_one_for_an_affine_copy_minus_one_for_a_negative_and_zero_on_flat():
+    rng = np.random.default_rng(1)
+    a = rng.uniform(0, 1, (20, 30)).astype(np.float32)
+    mask = np.ones(a.shape, bool)
+    for b, want in ((2 * a + 0.3, 1.0), (1 - a, -1.0)):
+        ncc, ok = pp.windowed_ncc(a, b, mask, 5, 0.01)
+        np.testing.assert_allclose(ncc[ok], want, atol=1e-4)
+    ncc, ok = pp.windowed_ncc(a, np.full_like(a, 0.4), mask, 5, 0.01)
+    assert ok.sum() > 300 and np.abs(ncc[ok]).max() == 0.0
+    # a window more than a third outside the mask is not judged
+    mask[:, 15:] = False
+    _, ok = pp.windowed_ncc(a, a, mask, 5, 0.01)
+    assert not ok[:, 15:].any() and ok[2:-2, 2:13].all() and not ok[:, 14].any()
+
+
+def _views(textured=True):
+    return [pp.View(K, c2w, render(c2w, textured)) for c2w in CAMERAS]
+
+
+def test_a_plane_placed_off_and_turned_is_put_back_where_the_photos_agree():
+    views = _views()
+    # the fused face: 0.02 off (about a pixel footprint at this distance) and turned 2 deg
+    turned = NORMAL * np.cos(np.radians(2)) + E1 * np.sin(np.radians(2))
+    v, f = plane_mesh(turned, turned @ CENTRE + 0.02)
+    planes = find_planes(v, f, 0.01, 15.0, 0.0)
+    assert len(planes) == 1
+    info = pp.refine_planes(planes, v, f, views, span=0.06, max_tilt_deg=5.0, levelled=False, tol=0.01)[0]
+    assert pp.placed(info), info
+    n = planes[0]["normal"] * np.sign(planes[0]["normal"] @ NORMAL)
+    d = planes[0]["offset"] * np.sign(planes[0]["normal"] @ NORMAL)
+    # measured: 0.035 deg and 6e-5 (a two-hundredth of the 0.0125 footprint); left where it was: 2 deg, 0.02 off
+    assert np.degrees(np.arccos(min(1.0, n @ NORMAL))) < 0.2
+    assert abs(n @ CENTRE - d) < 1e-3
+    assert info["ncc_after"] > info["ncc_before"] and info["ncc_after"] > 0.95
+    assert 1.5 < info["turned_deg"] < 2.5 and info["pairs"] >= 6
+
+
+def test_an_upright_plane_only_turns_about_the_vertical():
+    # in a levelled frame a plane squared upright (n_z = 0) stays so
+    views = _views()
+    n0 = np.array([1.0, 0.0, 0.0])
+    v, f = plane_mesh(NORMAL, OFFSET)
+    planes = [{"normal": n0, "offset": float(n0 @ CENTRE), "faces": np.arange(len(f)), "centre": CENTRE}]
+    pp.refine_planes(planes, v, f, views, span=0.06, max_tilt_deg=5.0, levelled=True, tol=0.05)
+    assert planes[0]["normal"][2] == 0.0
+
+
+def test_a_plane_the_photos_cannot_judge_is_left_where_it_was():
+    views = _views(textured=False)
+    v, f = plane_mesh(NORMAL, OFFSET + 0.02)
+    planes = find_planes(v, f, 0.01, 15.0, 0.0)
+    before = (planes[0]["normal"].copy(), planes[0]["offset"])
+    info = pp.refine_planes(planes, v, f, views, span=0.06, max_tilt_deg=5.0, levelled=False, tol=0.01)[0]
+    assert not pp.placed(info) and "skipped" in info
+    np.testing.assert_array_equal(planes[0]["normal"], before[0])
+    assert planes[0]["offset"] == before[1]
+
+
+@pytest.mark.parametrize("bump", [0.5, 3.0])
+def test_the_snap_reaches_the_vertices_near_the_plane_joined_to_its_region_and_no_others(bump):
+    v, f = plane_mesh([0, 0, 1.0], 0.0, half=1.0, n=20)
+    v = v - CENTRE * [1, 1, 0]  # the grid about the origin, z = 0
+    rng = np.random.default_rng(2)
+    v[:, 2] += rng.uniform(-0.02, 0.02, len(v))
+    lifted = np.linalg.norm(v[:, :2] - [0.5, 0.5], axis=1) < 0.15
+    v[lifted, 2] += bump * 0.1
+    # the region: the faces outside a band 0.2 < x < 0.7 (the rough part the plane finder missed), so
+    # the region's box spans the grid
+    cx = v[f][:, :, 0]
+    region = np.nonzero((cx < 0.2).all(1) | (cx > 0.7).all(1))[0]
+    # a coplanar patch inside the box, not joined to the grid
+    pv, pf = plane_mesh([0, 0, 1.0], 0.0, half=0.05, n=2)
+    pv = pv - CENTRE * [1, 1, 0] + [-0.5, 0.5, 0.0]
+    v_all, f_all = np.concatenate([v, pv]), np.concatenate([f, pf + len(v)])
+    plane = {"normal": np.array([0, 0, 1.0]), "offset": 0.0, "faces": region}
+    got = reach(v_all, f_all, plane, tol=0.1)
+    grid = np.zeros(len(v_all), bool)
+    grid[:len(v)] = True
+    assert not got[~grid].any()  # the separate patch
+    if bump < 1:
+        assert got[grid].all()
+    else:  # the bump is 0.3 above the plane: outside tol, and the rest of the grid still reached around it
+        assert not got[:len(v)][lifted].any() and got[:len(v)][~lifted].all()
+    # regrow adds the connected faces that fit the plane as it is, and not the bump's
+    planes = [dict(plane)]
+    gained = regrow(v_all, f_all, planes, [True], tol=0.1, max_angle_deg=30.0)
+    assert gained[0] > 0 and len(planes[0]["faces"]) > len(region)
+    assert not np.isin(np.nonzero(np.isin(np.arange(len(f_all)), planes[0]["faces"]))[0], np.arange(len(f), len(f_all))).any()
