@@ -457,6 +457,13 @@ class MeshConfig:
     ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 20 points
     at least), along the mesh's own normal: the fused surface of a flat face sits a fraction of a voxel
     inside the true one (the sample's box faces: 0.08-0.24 mm)."""
+    plane_snap_passes: int = 3
+    """With ``flatten_planes`` and ``solid_remesh``: how many times planes are found and snapped, each
+    pass followed by the re-extraction (1: once, before it). The first pass finds the faces the fused
+    surface shows; the later ones find the rest on a smoother surface (the sample's hole walls) and place
+    them by the photos on cleaner regions: from 2 passes to 3 the sample's flatness went 0.130 -> 0.102 %
+    of the diagonal (Chamfer 0.087 -> 0.071 %). A pass after one where the photos placed no plane is not
+    run: it changes nothing (0.157 -> 0.155 %)."""
     planes_photometric: bool = True
     """With ``flatten_planes``: each region's plane is then moved and turned to where the photos agree on
     it best (every view pair that sees it carried through the plane and compared, stages/mesh/

@@ -178,3 +178,87 @@ def test_the_snap_reaches_the_vertices_near_the_plane_joined_to_its_region_and_n
     gained = regrow(v_all, f_all, planes, [True], tol=0.1, max_angle_deg=30.0)
     assert gained[0] > 0 and len(planes[0]["faces"]) > len(region)
     assert not np.isin(np.nonzero(np.isin(np.arange(len(f_all)), planes[0]["faces"]))[0], np.arange(len(f), len(f_all))).any()
+
+
+def _box_planes(v, f, tol):
+    from stages.mesh.planes import square_planes
+
+    from stages.mesh.planes import surface_area
+
+    planes = find_planes(v, f, tol, 30.0, 0.01 * surface_area(v, f))
+    square_planes(planes, 1.0)
+    return planes
+
+
+def test_a_groove_along_the_foot_goes_onto_the_side_and_the_ground_when_both_are_known():
+    """The fused surface's groove where a box side meets the ground (the sample's: 1-1.7 mm deep over
+    its lowest 4 mm, past the snap's tolerance): with both planes trusted, the band along their edge
+    goes onto the nearer of them, and the box comes back (its exact signed distance 0 there)."""
+    from stages.mesh.planes import edge_bands, flatten
+    from tests.test_mesh import _box_with_hole
+
+    v, f, sdf = _box_with_hole()
+    groove = (v[:, 1] < 0.5) & (v[:, 2] < 3.0) & (v[:, 2] > 0.5) & (v[:, 0] > 5) & (v[:, 0] < 55)
+    v = v.copy()
+    v[groove, 1] += 1.5  # 1.5 in from the side y = 0, over its lowest 3
+    planes = _box_planes(v, f, 1.0)
+    side = next(i for i, p in enumerate(planes) if abs(p["normal"][1]) > 0.99 and abs(p["offset"]) < 0.5)
+    ground = next(i for i, p in enumerate(planes) if abs(p["normal"][2]) > 0.99 and abs(p["offset"]) < 0.5)
+    only_side = edge_bands(v, f, planes, [i == side for i in range(len(planes))], 3.0)
+    assert not only_side.any()  # one trusted plane has no edge
+    bands = edge_bands(v, f, planes, [i in (side, ground) for i in range(len(planes))], 3.0)
+    assert bands[groove].any(1).all() and set(np.nonzero(bands.any(0))[0]) == {side, ground}
+    plain, _ = flatten(v, f, planes, 1.0)
+    snapped, _ = flatten(v, f, planes, 1.0, extra=bands)
+    # measured: the groove 1.5 from the box without the bands, 1.5e-6 with them
+    assert np.abs(sdf(plain[groove])).max() > 1.0
+    assert np.abs(sdf(snapped[groove])).max() < 1e-5  # the snap keeps a 1e-6 pull to where a vertex was
+
+
+def test_a_fill_in_a_hole_corner_goes_onto_the_two_walls_and_a_face_elsewhere_is_not_a_fill():
+    """A 45 deg strip across one of the hole's upright corners (what the fusion leaves there), which
+    the photos would move in beyond their sweep: a fill between the two walls the photos placed, its
+    vertices onto them. The ground, which no view sees, is in front of no two walls: not a fill."""
+    from stages.mesh.planes import corner_fills, flatten
+    from tests.test_mesh import _box_with_hole
+
+    v, f, sdf = _box_with_hole()
+    v = v.copy()
+    # the hole is 20 < x < 40, 12 < y < 28: fill its corner at (20, 12) up to x + y = 38
+    fill = (v[:, 0] - 20 + v[:, 1] - 12 < 6) & (v[:, 0] > 19.5) & (v[:, 1] > 11.5) & (v[:, 0] < 40) & (v[:, 1] < 28)
+    t = 6 - (v[fill, 0] - 20 + v[fill, 1] - 12)
+    v[fill, :2] += 0.5 * t[:, None]
+    planes = _box_planes(v, f, 0.5)
+    wall_x = next(i for i, p in enumerate(planes) if abs(p["normal"][0]) > 0.99 and abs(abs(p["offset"]) - 20) < 0.5)
+    wall_y = next(i for i, p in enumerate(planes) if abs(p["normal"][1]) > 0.99 and abs(abs(p["offset"]) - 12) < 0.5)
+    strip = next(i for i, p in enumerate(planes) if abs(abs(p["normal"][0]) - np.sqrt(0.5)) < 0.05)
+    ground = next(i for i, p in enumerate(planes) if abs(p["normal"][2]) > 0.99 and abs(p["offset"]) < 0.5)
+    info = [{"pairs": 9} if i in (wall_x, wall_y) else {"skipped": "-"} for i in range(len(planes))]
+    # the photos would move the strip in towards the material, against its outward normal (the strip
+    # faces the hole: +x, +y from the corner)
+    outward_sign = float(np.sign(planes[strip]["normal"] @ [1.0, 1.0, 0.0]))
+    info[strip] = {"skipped": "end", "best_shift_beyond": -outward_sign * 3.0}
+    info[ground] = {"skipped": "no two views", "unseen": True}
+    fills = corner_fills(v, f, planes, info, 1.0)  # the strip is 6 deep: within 10 tol
+    assert fills == {strip: (min(wall_x, wall_y), max(wall_x, wall_y))}
+    # moved the other way (out of the material) it is a face the photos put elsewhere: not a fill
+    info[strip] = {"skipped": "end", "best_shift_beyond": outward_sign * 3.0}
+    assert corner_fills(v, f, planes, info, 1.0) == {}
+    # its vertices onto the walls: the box comes back there
+    extra = np.zeros((len(v), len(planes)), bool)
+    ids = np.unique(f[planes[strip]["faces"]])
+    extra[ids, wall_x] = extra[ids, wall_y] = True
+    keep = [i for i in range(len(planes)) if i != strip]
+    snapped, _ = flatten(v, f, [planes[i] for i in keep], 0.5, extra=extra[:, keep])
+    inside = fill & (v[:, 2] > 1) & (v[:, 2] < 19)
+    assert np.abs(sdf(v[inside])).max() > 2.0 and np.abs(sdf(snapped[inside])).max() < 1e-6
+
+
+def test_squaring_a_plane_keeps_its_place_at_the_centre():
+    from stages.mesh.planes import square_planes
+
+    n = np.array([np.sin(np.radians(0.5)), 0.0, 0.0]) + np.array([0.0, 0.0, 1.0]) * np.cos(np.radians(0.5))
+    c = np.array([3.0, -2.0, 7.0])
+    p = {"normal": n, "offset": float(n @ c) + 0.3, "centre": c}  # placed 0.3 off its faces' centre
+    square_planes([p], 1.0)
+    assert np.allclose(p["normal"], [0, 0, 1.0]) and abs((p["offset"] - p["normal"] @ c) - 0.3) < 1e-12

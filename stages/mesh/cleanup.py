@@ -190,27 +190,33 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
             # the re-extraction re-meshes the snapped faces (scatter 0.05-0.16 % of the diagonal on the
             # sample) and only now shows the regions the fused surface was too rough to yield (the
             # sample's through-hole walls): find and snap once more, and re-extract again (the snap folds
-            # faces at the creases: 713 crossing faces on the sample), kept only while it is a solid
+            # faces at the creases: 713 crossing faces on the sample), kept only while it is a solid. Each
+            # pass starts from a smoother surface, so the photos see cleaner regions (mesh.plane_snap_passes)
             from .export import solid_check
             from .photo_planes import placed
 
-            area = surface_area(v, f)
-            v2, f2, c2, again = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel, cfg.plane_max_angle_deg,
-                                             cfg.plane_min_area_fraction * area, plane_points, band, square_deg, photo)
-            v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction)
-            check = solid_check(v2, f2)
-            steps["planes"]["second_pass"] = {"planes": len(again["planes"]), "vertices_moved": again["vertices_moved"],
-                                              "from_points": sum(p["from_points"] is not None for p in again["planes"]),
-                                              "from_photos": sum(placed(p["from_photos"]) for p in again["planes"]),
-                                              "regions": [{k: p[k] for k in ("normal", "offset", "area", "faces", "rms_before",
-                                                                             "from_points", "from_photos")} for p in again["planes"]],
-                                              "max_move": again["max_move"], "valid_solid": check["valid_solid"],
-                                              "kept": bool(check["valid_solid"])}
-            if check["valid_solid"]:
-                v, f, col = v2, f2, c2
-            if log:
-                log(f"[mesh] after the re-extraction, {len(again['planes'])} planar region(s) snapped again"
-                    + ("" if check["valid_solid"] else ": not kept, the result would not be a valid solid"))
+            for k in range(1, max(int(cfg.plane_snap_passes), 1)):
+                if k > 1 and not steps["planes"]["second_pass"]["from_photos"]:
+                    break  # without planes the photos placed a pass more changes nothing (0.157 -> 0.155 %)
+                area = surface_area(v, f)
+                v2, f2, c2, again = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel, cfg.plane_max_angle_deg,
+                                                 cfg.plane_min_area_fraction * area, plane_points, band, square_deg, photo)
+                v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction)
+                check = solid_check(v2, f2)
+                # the last pass's figures (mesh.json keeps the key "second_pass")
+                steps["planes"]["second_pass"] = {
+                    "pass": k + 1, "planes": len(again["planes"]), "vertices_moved": again["vertices_moved"],
+                    "from_points": sum(p["from_points"] is not None for p in again["planes"]),
+                    "from_photos": sum(placed(p["from_photos"]) for p in again["planes"]),
+                    "regions": [{key: p[key] for key in ("normal", "offset", "area", "faces", "rms_before", "from_points",
+                                                         "from_photos")} for p in again["planes"]],
+                    "max_move": again["max_move"], "valid_solid": check["valid_solid"], "kept": bool(check["valid_solid"])}
+                if check["valid_solid"]:
+                    v, f, col = v2, f2, c2
+                if log:
+                    log(f"[mesh] after re-extraction {k}, {len(again['planes'])} planar region(s) snapped again"
+                        + (f" ({steps['planes']['second_pass']['from_photos']} placed by the photos)" if photo else "")
+                        + ("" if check["valid_solid"] else ": not kept, the result would not be a valid solid"))
     if cfg.despike_angle_deg > 0 and len(f):
         v, steps["despike"] = despike(v, f, cfg.despike_angle_deg)
         if log and steps["despike"]["vertices_moved"]:

@@ -192,11 +192,14 @@ class PairPixels:
     fixed: np.ndarray
 
 
-def pair_pixels(views, labels, pairs, region: int, start, win: int, min_std: float, min_pixels: int,
-                max_pixels: int) -> list[PairPixels]:
-    """The pairs' fixed pixels, set by the ``start`` plane: the reference's pixels on the region whose
-    windows it carries onto the region in the source, textured; pairs with fewer than ``min_pixels``
-    dropped, and no more pairs taken once ``max_pixels`` are reached (a large face has plenty)."""
+def pair_pixels(views, labels, pairs, region: int, visibility: list, win: int, min_std: float, min_pixels: int,
+                max_pixels: int, edge_px: int = 2) -> list[PairPixels]:
+    """The pairs' fixed pixels: the reference's pixels on the region, textured, that every plane in
+    ``visibility`` carries onto the region in the source; pairs with fewer than ``min_pixels`` dropped,
+    and no more pairs taken once ``max_pixels`` are reached (a large face has plenty). Why every plane
+    of a sweep: a pixel that one hypothesis carries onto an occluder in the source (the rim in front of
+    a hole's wall) scores low there and nowhere else, and pulls the sweep away from that side (0.2 %
+    of the diagonal on the sample's walls with visibility from one plane only)."""
     import cv2
 
     out, total = [], 0
@@ -204,16 +207,21 @@ def pair_pixels(views, labels, pairs, region: int, start, win: int, min_std: flo
         if total >= max_pixels:
             break
         ref, src = views[r], views[s]
-        on = labels[r] == region
+        on = _closed(labels[r] == region, edge_px) > 0
         ys, xs = np.nonzero(on)
         H, W = on.shape
         y0, y1 = max(ys.min() - win, 0), min(ys.max() + win + 1, H)
         x0, x1 = max(xs.min() - win, 0), min(xs.max() + win + 1, W)
         u, v = np.meshgrid(np.arange(x0, x1) + 0.5, np.arange(y0, y1) + 0.5)
-        mx, my, front = _carried(ref, src, start, u, v)
-        seen = cv2.remap((labels[s] == region).astype(np.float32), mx, my, cv2.INTER_NEAREST,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-        mask = on[y0:y1, x0:x1] & front & (seen > 0.5)
+        # two pixels in from the region's edge in the source: a pixel there mixes the region with what is
+        # next to it (an occluding rim: the sample's hole walls read 0.1 % of the diagonal into the hole)
+        src_on = cv2.erode(_closed(labels[s] == region, edge_px), np.ones((2 * edge_px + 1,) * 2, np.uint8),
+                           borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
+        mask = on[y0:y1, x0:x1].copy()
+        for plane in visibility:
+            mx, my, front = _carried(ref, src, plane, u, v)
+            seen = cv2.remap(src_on, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+            mask &= front & (seen > 0.5)
         gray = ref.gray[y0:y1, x0:x1]
         _, fixed = windowed_ncc(gray, gray, mask, win, min_std)
         if fixed.sum() < min_pixels:
@@ -221,6 +229,15 @@ def pair_pixels(views, labels, pairs, region: int, start, win: int, min_std: flo
         out.append(PairPixels(ref, src, gray, u, v, mask, fixed))
         total += int(fixed.sum())
     return out
+
+
+def _closed(mask: np.ndarray, px: int) -> np.ndarray:
+    """A region's pixels with its gaps up to 2 ``px`` wide closed (uint8): the rough surface a region was
+    found on leaves holes in it where its faces turn too far or stray from the plane."""
+    import cv2
+
+    k = np.ones((2 * px + 1,) * 2, np.uint8)
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, k, borderType=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def _carried(ref: View, src: View, plane, u, v):
@@ -301,23 +318,31 @@ def refine_plane(views, labels, region: int, normal, offset: float, centre, span
     c = np.asarray(centre, np.float64)
     pairs = view_pairs(views, labels, region, c, min_pixels, max_refs, sources)
 
-    def skipped(why):
-        return None, None, {"skipped": why}
+    def skipped(why, **more):
+        return None, None, {"skipped": why, **more}
 
     if not pairs:
-        return skipped(f"no two views see {min_pixels} pixels of it")
+        return skipped(f"no two views see {min_pixels} pixels of it", unseen=True)
 
-    prepared = pair_pixels(views, labels, pairs, region, (n, float(offset)), win, min_std, min_pixels, max_pixels)
+    prepared = pair_pixels(views, labels, pairs, region, [(n, float(offset))], win, min_std, min_pixels, max_pixels)
     if not prepared:
-        return skipped(f"no view pair shares {min_pixels} textured pixels of it")
+        return skipped(f"no view pair shares {min_pixels} textured pixels of it", unseen=True)
     pixels = sum(int(pp.fixed.sum()) for pp in prepared)
+    used = [prepared]
 
-    def sweep(hyps):
+    def sweep(hyps, every=False):
+        """Scores of the hypotheses; ``every``: on the pixels all of them carry onto the region (a
+        narrow sweep), else on those the start plane does (a wide one, which would leave few)."""
+        if every:
+            fixed = pair_pixels(views, labels, pairs, region, hyps, win, min_std, min_pixels, max_pixels)
+            if fixed:
+                used[0] = fixed
+                return score_hypotheses(fixed, hyps, win, min_std)
         return score_hypotheses(prepared, hyps, win, min_std)
 
-    def sweep_offset(n, d, half, steps):
+    def sweep_offset(n, d, half, steps, every=False):
         shifts = np.linspace(-half, half, steps)
-        scores = sweep([(n, d + s) for s in shifts])
+        scores = sweep([(n, d + s) for s in shifts], every)
         best = _peak(shifts, scores)
         return (None if best is None else d + best), scores
 
@@ -328,7 +353,8 @@ def refine_plane(views, labels, region: int, normal, offset: float, centre, span
         # weak texture or a surface that is not this plane: the photos cannot place it
         return skipped(f"the photos agree too little on it (NCC {coarse.max():.2f} at best, under {min_ncc})")
     if d is None:
-        return skipped("the photos agree best at the end of the offsets tried")
+        end = float(np.sign(np.argmax(coarse) - (coarse_steps - 1) / 2)) * span
+        return skipped("the photos agree best at the end of the offsets tried", best_shift_beyond=end)
     step = 2 * span / (coarse_steps - 1)
     axes = []
     if upright:
@@ -340,12 +366,12 @@ def refine_plane(views, labels, region: int, normal, offset: float, centre, span
         axis = axis / np.linalg.norm(axis)
         turn = 0.0
         # whole degrees first, then quarters about the best
-        for half, steps in ((max_tilt_deg, 2 * int(np.ceil(max_tilt_deg)) + 1), (1.0, 9)):
+        for half, steps, every in ((max_tilt_deg, 2 * int(np.ceil(max_tilt_deg)) + 1, False), (1.0, 9, True)):
             tilts = turn + np.radians(np.linspace(-half, half, steps))
             cands = [n * np.cos(a) + axis * np.sin(a) for a in tilts]
             # turned about the region's centre: the plane keeps its place there
             at_centre = d - n @ c
-            scores = sweep([(m, float(m @ c) + at_centre) for m in cands])
+            scores = sweep([(m, float(m @ c) + at_centre) for m in cands], every)
             best = _peak(tilts, scores)
             if best is None:
                 return skipped("the photos agree best at the end of the turns tried")
@@ -355,15 +381,16 @@ def refine_plane(views, labels, region: int, normal, offset: float, centre, span
         d = float(m @ c) + (d - n @ c)
         n = m  # the second axis (normal x first) stays orthogonal to the turned normal
     # the turn can move the best offset by more than a coarse step away from the centre
-    d_fine, fine = sweep_offset(n, d, 3 * step, 25)
+    d_fine, fine = sweep_offset(n, d, 3 * step, 25, every=True)
     if d_fine is None:
         return skipped("the photos agree best at the end of the fine offsets tried")
     end = sweep([(n, d_fine)])
+    pixels = sum(int(pp.fixed.sum()) for pp in used[0])
     n0 = np.asarray(normal, np.float64) / np.linalg.norm(normal)
     turned = float(np.degrees(np.arccos(np.clip(n @ n0, -1, 1))))
     # how far the plane moved along its normal at the region's centre
     shift = float((n0 @ c - d0) - (n @ c - d_fine))
-    return n, d_fine, {"pairs": len(prepared), "pixels": pixels, "shift": shift, "turned_deg": turned,
+    return n, d_fine, {"pairs": len(used[0]), "pixels": pixels, "shift": shift, "turned_deg": turned,
                        "ncc_before": float(start[0]), "ncc_after": float(end[0])}
 
 

@@ -65,8 +65,11 @@ def find_planes(vertices, triangles, tol: float, max_angle_deg: float = 15.0, mi
         # area: small planes are found as readily as large ones; the proposal covering the most area
         # within tol wins
         best, best_area = None, 0.0
+        if not (areas[idx] > 0).any():
+            break
         p_area = areas[idx] / areas[idx].sum()
-        for seed_face in rng.choice(idx, min(64, len(idx)), replace=False, p=p_area):
+        # no more seeds than faces with area (a sliver left over cannot seed)
+        for seed_face in rng.choice(idx, min(64, int((p_area > 0).sum())), replace=False, p=p_area):
             hood = np.zeros(len(f))
             hood[seed_face] = 1.0
             hood = adj @ (adj @ hood + hood) + hood > 0
@@ -186,6 +189,84 @@ def reach(vertices, triangles, plane: dict, tol: float) -> np.ndarray:
     graph = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v)))
     _, comp = connected_components(graph, directed=False)
     return near & np.isin(comp, np.unique(comp[own]))
+
+
+def corner_fills(vertices, triangles, planes: list[dict], from_photos: list, tol: float,
+                 min_angle_deg: float = 30.0, max_depth_tol: float = 10.0) -> dict:
+    """Regions that fill a concave corner between two planes the photos placed: {fill: (a, b)}. A fill
+    is a region the photos would move beyond the offsets they tried, in towards the material (its
+    plane is not where the surface is), or one no two views see enough of, whose vertices lie in front of (outside) both a and b, two
+    placed planes at least ``min_angle_deg`` apart, the pair it is nearest (its vertices' mean distance
+    from the two planes together, under ``max_depth_tol`` tol). Why: a radiance field fills a deep
+    concave corner (the sample's through-hole corners: a 45 deg strip 11 mm wide), and the plane finder
+    finds the fill as a plane of its own; the photos agree on the two walls, and on the fill nowhere."""
+    from .photo_planes import placed
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    normals, areas, _ = _face_geometry(v, f)
+    outward = []  # the plane's normal turned out of the material (faces wound outwards)
+    for p in planes:
+        fa = np.asarray(p["faces"])
+        s = float(np.sign((normals[fa] @ np.asarray(p["normal"]) * areas[fa]).sum()) or 1.0)
+        outward.append((s * np.asarray(p["normal"], np.float64), s * float(p["offset"])))
+    good = [i for i, ph in enumerate(from_photos) if placed(ph)]
+    max_depth = max_depth_tol * tol
+    cos_max = np.cos(np.radians(min_angle_deg))
+    fills = {}
+    for i, ph in enumerate(from_photos):
+        if not ph or placed(ph):
+            continue
+        # the photos would move it beyond the sweep on the material's side, or no two views see it (deep
+        # in the corner); not a face they see and agree little on (weak texture)
+        if "best_shift_beyond" in ph:
+            if np.sign(ph["best_shift_beyond"]) != -np.sign(outward[i][0] @ np.asarray(planes[i]["normal"])):
+                continue
+        elif not ph.get("unseen"):
+            continue
+        x = v[np.unique(f[np.asarray(planes[i]["faces"])])]
+        best = None
+        for ai, a in enumerate(good):
+            for b in good[ai + 1:]:
+                if abs(outward[a][0] @ outward[b][0]) > cos_max:
+                    continue
+                da, db = x @ outward[a][0] - outward[a][1], x @ outward[b][0] - outward[b][1]
+                # in front of both, and near them: the corner the fill sits in, not one across the hole
+                depth = float(np.mean(da + db))
+                if np.mean(np.minimum(da, db) > -tol) >= 0.8 and depth < max_depth and (best is None or depth < best[0]):
+                    best = (depth, a, b)
+        if best is not None:
+            fills[i] = best[1:]
+    return fills
+
+
+def edge_bands(vertices, triangles, planes: list[dict], trusted: list[bool], width: float,
+               min_angle_deg: float = 30.0) -> np.ndarray:
+    """(V, P) mask: for each pair of ``trusted`` planes at least ``min_angle_deg`` apart, the vertices
+    within ``width`` of both (inside both regions' boxes grown by ``width``), each for the nearer of
+    the two. Why: along a concave edge the fused surface strays further than the snap's tolerance,
+    inwards as a groove (the sample's box sides, 1-1.7 mm deep over their lowest 4 mm, where they meet
+    the ground) or outwards as a fill (its through-hole corners); where both planes are known, the
+    surface there is one of them."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    out = np.zeros((len(v), len(planes)), bool)
+    ids = [i for i, t in enumerate(trusted) if t]
+    boxes = {}
+    for i in ids:
+        x = v[np.unique(f[np.asarray(planes[i]["faces"])])]
+        boxes[i] = (x.min(0) - width, x.max(0) + width)
+    dist = {i: v @ np.asarray(planes[i]["normal"], np.float64) - float(planes[i]["offset"]) for i in ids}
+    cos_max = np.cos(np.radians(min_angle_deg))
+    for k, a in enumerate(ids):
+        for b in ids[k + 1:]:
+            if abs(np.asarray(planes[a]["normal"]) @ np.asarray(planes[b]["normal"])) > cos_max:
+                continue
+            band = (np.abs(dist[a]) < width) & (np.abs(dist[b]) < width)
+            for i in (a, b):
+                band &= np.all((v >= boxes[i][0]) & (v <= boxes[i][1]), 1)
+            nearer_a = np.abs(dist[a]) <= np.abs(dist[b])
+            out[band & nearer_a, a] = True
+            out[band & ~nearer_a, b] = True
+    return out
 
 
 def flatten(vertices, triangles, planes: list[dict], tol: float, stiffness: float = 1e6,
@@ -332,12 +413,14 @@ def square_planes(planes: list[dict], max_deg: float) -> list[float]:
             turned.append(0.0)
             continue
         turned.append(float(np.degrees(np.arccos(np.clip(m @ n, -1.0, 1.0)))))
-        p["normal"], p["offset"] = m, float(m @ p["centre"])
+        c = np.asarray(p["centre"], np.float64)
+        # turned about the centre: the plane keeps its place there (a fresh fit passes through it)
+        p["normal"], p["offset"] = m, float(m @ c + (p["offset"] - n @ c))
     return turned
 
 
 def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float,
-                 points=None, points_band: float = 0.0, square_deg: float = 0.0, photo=None):
+                 points=None, points_band: float = 0.0, square_deg: float = 0.0, photo=None, edge_band: float = 3.0):
     """find_planes, (with ``square_deg``, in a levelled frame) square_planes, (with ``points``)
     planes_from_points, (with ``photo``: (views, span, max_tilt_deg)) photo_planes.refine_planes, flatten,
     and a cleanup of what the snapping collapsed (faces along a sharpened
@@ -357,17 +440,38 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
         views, span, max_tilt = photo
         from_photos = refine_planes(planes, vertices, triangles, views, span, max_tilt, square_deg > 0, tol)
         moved_by_photos = [placed(ph) for ph in from_photos]
+        if square_deg > 0:  # a plane the photos turned to within square_deg of upright or level is squared
+            for p, ph, t in zip(planes, from_photos, square_planes(planes, square_deg)):
+                if placed(ph):
+                    ph["squared_after_deg"] = t
         for ph, more in zip(from_photos, regrow(vertices, triangles, planes, moved_by_photos, tol, max_angle_deg)):
             if placed(ph):
                 ph["faces_gained"] = more
     extra = None
+    snap = list(range(len(planes)))
     if any(placed(ph) for ph in from_photos):
         extra = np.stack([reach(vertices, triangles, p, tol) if placed(ph) else np.zeros(len(vertices), bool)
                           for p, ph in zip(planes, from_photos)], 1)
         for ph, col in zip(from_photos, extra.T):
             if placed(ph):
                 ph["vertices_reached"] = int(col.sum())
-    v2, moved = flatten(vertices, triangles, planes, tol, extra=extra)
+        if edge_band > 0:
+            # the ground the underside was closed onto is known too
+            trusted = [placed(ph) or (square_deg > 0 and abs(abs(p["normal"][2]) - 1) < 1e-9 and abs(p["offset"]) < tol)
+                       for p, ph in zip(planes, from_photos)]
+            bands = edge_bands(vertices, triangles, planes, trusted, edge_band * tol)
+            extra |= bands
+            for ph, col in zip(from_photos, bands.T):
+                if placed(ph):
+                    ph["vertices_in_edge_bands"] = int(col.sum())
+        fills = corner_fills(vertices, triangles, planes, from_photos, tol)
+        for i, (a, b) in fills.items():  # the fill's vertices go onto the two walls, not onto its own plane
+            ids = np.unique(np.asarray(triangles)[np.asarray(planes[i]["faces"])])
+            extra[ids, a] = extra[ids, b] = True
+            from_photos[i]["corner_fill_between"] = [a, b]
+        snap = [i for i in snap if i not in fills]
+        extra = extra[:, snap]
+    v2, moved = flatten(vertices, triangles, [planes[i] for i in snap], tol, extra=extra)
     after = []
     for p in planes:
         ids = np.unique(np.asarray(triangles)[p["faces"]])
