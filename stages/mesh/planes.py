@@ -4,7 +4,11 @@ their intersection line or corner, so that edges stay sharp.
 
 Regions: a plane is proposed from the neighbourhood of seed faces drawn by area; the faces within
 ``tol`` of it whose normals are within ``max_angle_deg`` of its normal are split into connected pieces; each piece large enough is
-refitted (area-weighted) and grown over adjacent faces that fit it too. Repeated on the faces left."""
+refitted (area-weighted) and grown over adjacent faces that fit it too. Repeated on the faces left.
+
+Where the photos placed a plane (photo_planes.py) its region is trusted further: grown over what fits
+the plane where it now is, and along its edges with other known planes the surface is put onto them
+(a fused groove or a corner fill is not the object's)."""
 from __future__ import annotations
 
 import numpy as np
@@ -422,9 +426,10 @@ def square_planes(planes: list[dict], max_deg: float) -> list[float]:
 def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float,
                  points=None, points_band: float = 0.0, square_deg: float = 0.0, photo=None, edge_band: float = 3.0):
     """find_planes, (with ``square_deg``, in a levelled frame) square_planes, (with ``points``)
-    planes_from_points, (with ``photo``: (views, span, max_tilt_deg)) photo_planes.refine_planes, flatten,
-    and a cleanup of what the snapping collapsed (faces along a sharpened
-    edge can become slivers of zero area). Returns (vertices, triangles, colours, info)."""
+    planes_from_points, (with ``photo``: (views, span, max_tilt_deg)) photo_planes.refine_planes, then for
+    the planes the photos placed regrow, reach, the ``edge_band`` (in tol) along the edges between known
+    planes (edge_bands) and corner_fills, flatten, and a cleanup of what the snapping collapsed (faces
+    along a sharpened edge can become slivers of zero area). Returns (vertices, triangles, colours, info)."""
     import pymeshlab as ml
 
     from .photo_planes import placed, refine_planes
