@@ -57,7 +57,7 @@ def planarity(ws: Path, prep: dict) -> str | None:
 
 
 def planes_found(mesh_report: dict) -> str:
-    """Planar regions snapped: the first pass, and the second after the re-extraction ("6 / 10")."""
+    """Planar regions snapped: the first pass, and the last after a re-extraction ("6 / 10")."""
     planes = mesh_report.get("cleanup", {}).get("planes", {})
     second = planes.get("second_pass")
     first = str(len(planes.get("planes", [])))

@@ -337,7 +337,7 @@ def cad_table(path: Path | None = None) -> list[str]:
          "the mesh stage rerun; FreeCAD 0.20 (`freecadcmd`, bench/freecad_check.py) turns `mesh_cad.stl` into a "
          "solid (Part.makeShapeFromMesh, makeSolid, isValid) and reads `mesh.step`. Targets: deviation mean <= 0.1 %, "
          "max <= 0.3 % of the diagonal; FreeCAD <= 30 s each.", "",
-         "| scene | overrides | planes (first / second pass) | full faces | mesh.stl solid | CAD max % | CAD mean % | mesh_cad.stl solid | STEP valid | "
+         "| scene | overrides | planes (first / last pass) | full faces | mesh.stl solid | CAD max % | CAD mean % | mesh_cad.stl solid | STEP valid | "
          "STEP faces (planar regions) | STEP s (write) | FreeCAD STL->solid | s | FreeCAD STEP read | s | Chamfer % | flatness |",
          "|---|---|---:|---:|---|---:|---:|---|---|---:|---:|---|---:|---|---:|---:|---|"]
     for r in e.get("rows", []):

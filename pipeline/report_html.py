@@ -245,7 +245,7 @@ def cad_rows(mesh: dict) -> list[tuple]:
     planes = mesh.get("cleanup", {}).get("planes")
     if planes:
         second = planes.get("second_pass", {})
-        rows.append(("planar regions snapped (first / second pass)",
+        rows.append(("planar regions snapped (first / last pass)",
                      f"{len(planes.get('planes', []))} / {second.get('planes', '-')}"))
         rows += [(f"plane {i}: RMS before → after snapping, {units}",
                   f"{_fmt(p.get('rms_before'))} → {_fmt(p.get('rms_after', p.get('rms_after_snap')))}"
