@@ -469,6 +469,12 @@ class MeshConfig:
     it best (every view pair that sees it carried through the plane and compared, stages/mesh/
     photo_planes.py); a region the photos cannot judge keeps its plane. It places faces the radiance
     field saw badly (the sample's hole walls, 0.1-0.2 % of the diagonal off and tilted by degrees)."""
+    plane_photo_reach: float = 2.0
+    """How far the snap of a plane the photos placed reaches: the vertices within this many times the
+    plane tolerance of it, joined to its region. A rough face strays further than the tolerance its plane
+    was found with (the sample's hole walls: patches 1-2 mm off); relief lower than this on such a face
+    is flattened. On the sample 1 / 2 / 3: flatness 0.102 / 0.077 / 0.073 %, Chamfer 0.071 / 0.067 /
+    0.059 %."""
     plane_photo_span_voxels: float = 3.0
     """The offsets that photometric placement tries: up to this many fusion voxels either side."""
     plane_photo_tilt_deg: float = 8.0

@@ -168,7 +168,8 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                  if views and cfg.planes_photometric else None)
         v, f, col, steps["planes"] = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel,
                                                   cfg.plane_max_angle_deg, cfg.plane_min_area_fraction * area,
-                                                  plane_points, band, square_deg, photo)
+                                                  plane_points, band, square_deg, photo,
+                                                  photo_reach=cfg.plane_photo_reach)
         if log:
             log(f"[mesh] {len(steps['planes']['planes'])} planar region(s) flattened, "
                 f"{steps['planes']['vertices_moved']} vertices moved")
@@ -200,7 +201,8 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                     break  # without planes the photos placed a pass more changes nothing (0.157 -> 0.155 %)
                 area = surface_area(v, f)
                 v2, f2, c2, again = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel, cfg.plane_max_angle_deg,
-                                                 cfg.plane_min_area_fraction * area, plane_points, band, square_deg, photo)
+                                                 cfg.plane_min_area_fraction * area, plane_points, band, square_deg, photo,
+                                                 photo_reach=cfg.plane_photo_reach)
                 v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction)
                 check = solid_check(v2, f2)
                 # the last pass's figures (mesh.json keeps the key "second_pass")

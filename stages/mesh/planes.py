@@ -424,11 +424,12 @@ def square_planes(planes: list[dict], max_deg: float) -> list[float]:
 
 
 def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float,
-                 points=None, points_band: float = 0.0, square_deg: float = 0.0, photo=None, edge_band: float = 3.0):
+                 points=None, points_band: float = 0.0, square_deg: float = 0.0, photo=None, edge_band: float = 3.0,
+                 photo_reach: float = 1.0):
     """find_planes, (with ``square_deg``, in a levelled frame) square_planes, (with ``points``)
     planes_from_points, (with ``photo``: (views, span, max_tilt_deg)) photo_planes.refine_planes, then for
-    the planes the photos placed regrow, reach, the ``edge_band`` (in tol) along the edges between known
-    planes (edge_bands) and corner_fills, flatten, and a cleanup of what the snapping collapsed (faces
+    the planes the photos placed regrow, reach (within ``photo_reach`` tol), the ``edge_band`` (in tol)
+    along the edges between known planes (edge_bands) and corner_fills, flatten, and a cleanup of what the snapping collapsed (faces
     along a sharpened edge can become slivers of zero area). Returns (vertices, triangles, colours, info)."""
     import pymeshlab as ml
 
@@ -455,7 +456,7 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
     extra = None
     snap = list(range(len(planes)))
     if any(placed(ph) for ph in from_photos):
-        extra = np.stack([reach(vertices, triangles, p, tol) if placed(ph) else np.zeros(len(vertices), bool)
+        extra = np.stack([reach(vertices, triangles, p, photo_reach * tol) if placed(ph) else np.zeros(len(vertices), bool)
                           for p, ph in zip(planes, from_photos)], 1)
         for ph, col in zip(from_photos, extra.T):
             if placed(ph):
