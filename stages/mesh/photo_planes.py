@@ -10,10 +10,12 @@ its true cameras this puts every face within 0.02 % of the diagonal of the truth
 
 Score of a plane hypothesis: for pairs of views that both see the region (a reference and the sources
 nearest to it in direction), the source image is carried onto the reference through the plane
-(plane_to_pixels) and compared in small windows (windowed_ncc); the mean NCC over a fixed set of
-reference pixels (those whose windows lie on the region in both views for every hypothesis of the
-sweep: a set that changed with the hypothesis would favour the hypotheses that keep more pixels),
-averaged over the pairs. Visibility comes from the current mesh, ray cast in every view.
+(plane_homography) and compared in small windows (windowed_ncc); the mean NCC over a fixed set of
+reference pixels, averaged over the pairs. The set: the reference's pixels on the region that every
+hypothesis of a narrow sweep (the start plane, for a wide one) carries onto the region in the source,
+two pixels in from its edge there. A set that changed with the hypothesis would favour the hypotheses
+that keep more pixels; a pixel carried onto an occluder by some hypotheses pulls the sweep away from
+it (pair_pixels). Visibility comes from the current mesh, ray cast in every view (region_labels).
 
 Conventions: pixel centres at +0.5; ``K`` pinhole; ``c2w`` OpenCV camera-to-world, in the frame the
 planes are in (n . x = offset).
@@ -403,8 +405,8 @@ def refine_planes(planes: list[dict], vertices, triangles, views: list[View], sp
                   levelled: bool, tol: float) -> list[dict]:
     """refine_plane for each region (find_planes's dicts, updated in place: normal, offset). In a
     ``levelled`` frame a plane already exactly upright or level (square_planes) stays so. Returns per
-    plane its info ({"skipped": why} where it was left as it was). ``tol``: how near its plane a surface point belongs to a
-    region (region_labels)."""
+    plane its info ({"skipped": why} where it was left as it was). ``tol``: how near its plane a surface
+    point belongs to a region (region_labels)."""
     labels = region_labels(views, vertices, triangles, planes, tol)
     out: list[dict] = []
     for i, p in enumerate(planes):

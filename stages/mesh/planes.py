@@ -199,11 +199,12 @@ def corner_fills(vertices, triangles, planes: list[dict], from_photos: list, tol
                  min_angle_deg: float = 30.0, max_depth_tol: float = 10.0) -> dict:
     """Regions that fill a concave corner between two planes the photos placed: {fill: (a, b)}. A fill
     is a region the photos would move beyond the offsets they tried, in towards the material (its
-    plane is not where the surface is), or one no two views see enough of, whose vertices lie in front of (outside) both a and b, two
-    placed planes at least ``min_angle_deg`` apart, the pair it is nearest (its vertices' mean distance
-    from the two planes together, under ``max_depth_tol`` tol). Why: a radiance field fills a deep
-    concave corner (the sample's through-hole corners: a 45 deg strip 11 mm wide), and the plane finder
-    finds the fill as a plane of its own; the photos agree on the two walls, and on the fill nowhere."""
+    plane is not where the surface is), or one no two views see enough of, whose vertices lie in front
+    of (outside) both a and b, two placed planes at least ``min_angle_deg`` apart, the pair it is
+    nearest (its vertices' mean distance from the two planes together, under ``max_depth_tol`` tol).
+    Why: a radiance field fills a deep concave corner (the sample's through-hole corners: a 45 deg strip
+    11 mm wide), and the plane finder finds the fill as a plane of its own; the photos agree on the two
+    walls, and on the fill nowhere."""
     from .photo_planes import placed
 
     v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
@@ -236,7 +237,8 @@ def corner_fills(vertices, triangles, planes: list[dict], from_photos: list, tol
                 da, db = x @ outward[a][0] - outward[a][1], x @ outward[b][0] - outward[b][1]
                 # in front of both, and near them: the corner the fill sits in, not one across the hole
                 depth = float(np.mean(da + db))
-                if np.mean(np.minimum(da, db) > -tol) >= 0.8 and depth < max_depth and (best is None or depth < best[0]):
+                in_front = np.mean(np.minimum(da, db) > -tol) >= 0.8
+                if in_front and depth < max_depth and (best is None or depth < best[0]):
                     best = (depth, a, b)
         if best is not None:
             fills[i] = best[1:]
@@ -429,8 +431,9 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
     """find_planes, (with ``square_deg``, in a levelled frame) square_planes, (with ``points``)
     planes_from_points, (with ``photo``: (views, span, max_tilt_deg)) photo_planes.refine_planes, then for
     the planes the photos placed regrow, reach (within ``photo_reach`` tol), the ``edge_band`` (in tol)
-    along the edges between known planes (edge_bands) and corner_fills, flatten, and a cleanup of what the snapping collapsed (faces
-    along a sharpened edge can become slivers of zero area). Returns (vertices, triangles, colours, info)."""
+    along the edges between known planes (edge_bands) and corner_fills; flatten, and a cleanup of what
+    the snapping collapsed (faces along a sharpened edge can become slivers of zero area). Returns
+    (vertices, triangles, colours, info)."""
     import pymeshlab as ml
 
     from .photo_planes import placed, refine_planes
@@ -442,7 +445,6 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                    if points is not None and len(points) and points_band > 0 else [None] * len(planes))
     from_photos = [None] * len(planes)
     if photo is not None and planes:
-
         views, span, max_tilt = photo
         from_photos = refine_planes(planes, vertices, triangles, views, span, max_tilt, square_deg > 0, tol)
         moved_by_photos = [placed(ph) for ph in from_photos]
@@ -456,8 +458,8 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
     extra = None
     snap = list(range(len(planes)))
     if any(placed(ph) for ph in from_photos):
-        extra = np.stack([reach(vertices, triangles, p, photo_reach * tol) if placed(ph) else np.zeros(len(vertices), bool)
-                          for p, ph in zip(planes, from_photos)], 1)
+        extra = np.stack([reach(vertices, triangles, p, photo_reach * tol) if placed(ph)
+                          else np.zeros(len(vertices), bool) for p, ph in zip(planes, from_photos)], 1)
         for ph, col in zip(from_photos, extra.T):
             if placed(ph):
                 ph["vertices_reached"] = int(col.sum())
