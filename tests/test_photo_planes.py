@@ -5,6 +5,7 @@ import pytest
 
 from stages.mesh import photo_planes as pp
 from stages.mesh.planes import find_planes, reach, regrow
+from tests.test_photometric import look_at
 
 W, H, F = 96, 72, 80.0
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
@@ -24,19 +25,6 @@ def texture(X):
     for angle, wavelength, phase in WAVES:
         out += 0.07 * np.sin(2 * np.pi * (np.cos(angle) * a + np.sin(angle) * b) / wavelength + phase)
     return out
-
-
-def look_at(centre, target):
-    centre = np.asarray(centre, float)
-    z = np.asarray(target, float) - centre
-    z /= np.linalg.norm(z)
-    up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = np.cross(up, z)
-    x /= np.linalg.norm(x)
-    c2w = np.eye(4)
-    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    c2w[:3, 3] = centre
-    return c2w
 
 
 def render(c2w, textured=True, ss=4):
