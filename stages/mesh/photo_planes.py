@@ -195,30 +195,40 @@ class PairPixels:
 
 
 def pair_pixels(views, labels, pairs, region: int, visibility: list, win: int, min_std: float, min_pixels: int,
-                max_pixels: int, edge_px: int = 2) -> list[PairPixels]:
+                max_pixels: int, edge_px: int = 2, masks: dict | None = None) -> list[PairPixels]:
     """The pairs' fixed pixels: the reference's pixels on the region, textured, that every plane in
     ``visibility`` carries onto the region in the source; pairs with fewer than ``min_pixels`` dropped,
     and no more pairs taken once ``max_pixels`` are reached (a large face has plenty). Why every plane
     of a sweep: a pixel that one hypothesis carries onto an occluder in the source (the rim in front of
     a hole's wall) scores low there and nowhere else, and pulls the sweep away from that side (0.2 %
-    of the diagonal on the sample's walls with visibility from one plane only)."""
+    of the diagonal on the sample's walls with visibility from one plane only). ``masks``: a dict kept
+    between calls for one region, holding each view's region masks once made."""
     import cv2
+
+    masks = {} if masks is None else masks
+
+    def region_masks(i):
+        if i not in masks:
+            closed = _closed(labels[i] == region, edge_px)
+            # two pixels in from the region's edge, for a source: a pixel there mixes the region with what
+            # is next to it (an occluding rim: the sample's hole walls read 0.1 % of the diagonal into the hole)
+            inner = cv2.erode(closed, np.ones((2 * edge_px + 1,) * 2, np.uint8), borderType=cv2.BORDER_CONSTANT,
+                              borderValue=0).astype(np.float32)
+            masks[i] = (closed > 0, inner)
+        return masks[i]
 
     out, total = [], 0
     for r, s in pairs:
         if total >= max_pixels:
             break
         ref, src = views[r], views[s]
-        on = _closed(labels[r] == region, edge_px) > 0
+        on = region_masks(r)[0]
         ys, xs = np.nonzero(on)
         H, W = on.shape
         y0, y1 = max(ys.min() - win, 0), min(ys.max() + win + 1, H)
         x0, x1 = max(xs.min() - win, 0), min(xs.max() + win + 1, W)
         u, v = np.meshgrid(np.arange(x0, x1) + 0.5, np.arange(y0, y1) + 0.5)
-        # two pixels in from the region's edge in the source: a pixel there mixes the region with what is
-        # next to it (an occluding rim: the sample's hole walls read 0.1 % of the diagonal into the hole)
-        src_on = cv2.erode(_closed(labels[s] == region, edge_px), np.ones((2 * edge_px + 1,) * 2, np.uint8),
-                           borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
+        src_on = region_masks(s)[1]
         mask = on[y0:y1, x0:x1].copy()
         for plane in visibility:
             mx, my, front = _carried(ref, src, plane, u, v)
@@ -316,7 +326,7 @@ def refine_plane(views, labels, region: int, normal, offset: float, centre, span
     the best planes score 0.1-0.4, against 0.85-0.98 on the sample's textured faces).
     Returns (normal, offset, info), or (None, None, {"skipped": why}) when too few views see it or an
     optimum lies at the end of a sweep (outside it)."""
-    n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+    n0 = n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
     c = np.asarray(centre, np.float64)
     pairs = view_pairs(views, labels, region, c, min_pixels, max_refs, sources)
 
@@ -326,17 +336,18 @@ def refine_plane(views, labels, region: int, normal, offset: float, centre, span
     if not pairs:
         return skipped(f"no two views see {min_pixels} pixels of it", unseen=True)
 
-    prepared = pair_pixels(views, labels, pairs, region, [(n, float(offset))], win, min_std, min_pixels, max_pixels)
+    masks: dict = {}
+    prepared = pair_pixels(views, labels, pairs, region, [(n, float(offset))], win, min_std, min_pixels, max_pixels,
+                           masks=masks)
     if not prepared:
         return skipped(f"no view pair shares {min_pixels} textured pixels of it", unseen=True)
-    pixels = sum(int(pp.fixed.sum()) for pp in prepared)
     used = [prepared]
 
     def sweep(hyps, every=False):
         """Scores of the hypotheses; ``every``: on the pixels all of them carry onto the region (a
         narrow sweep), else on those the start plane does (a wide one, which would leave few)."""
         if every:
-            fixed = pair_pixels(views, labels, pairs, region, hyps, win, min_std, min_pixels, max_pixels)
+            fixed = pair_pixels(views, labels, pairs, region, hyps, win, min_std, min_pixels, max_pixels, masks=masks)
             if fixed:
                 used[0] = fixed
                 return score_hypotheses(fixed, hyps, win, min_std)
@@ -383,12 +394,11 @@ def refine_plane(views, labels, region: int, normal, offset: float, centre, span
         d = float(m @ c) + (d - n @ c)
         n = m  # the second axis (normal x first) stays orthogonal to the turned normal
     # the turn can move the best offset by more than a coarse step away from the centre
-    d_fine, fine = sweep_offset(n, d, 3 * step, 25, every=True)
+    d_fine, _ = sweep_offset(n, d, 3 * step, 25, every=True)
     if d_fine is None:
         return skipped("the photos agree best at the end of the fine offsets tried")
     end = sweep([(n, d_fine)])
     pixels = sum(int(pp.fixed.sum()) for pp in used[0])
-    n0 = np.asarray(normal, np.float64) / np.linalg.norm(normal)
     turned = float(np.degrees(np.arccos(np.clip(n @ n0, -1, 1))))
     # how far the plane moved along its normal at the region's centre
     shift = float((n0 @ c - d0) - (n @ c - d_fine))
