@@ -912,3 +912,45 @@ def test_known_distance_between_two_pixel_points_gives_the_metric_scale(turntabl
     assert abs(metres_per_unit / s - 1) < 0.01, metres_per_unit / s
     with pytest.raises(Exception, match="nope.jpg is not among the registered photos"):
         known_distance_points_world([[["nope.jpg", 1, 1], ["0002.jpg", 1, 1]], points[1]], ws / "sfm", cams)
+
+
+def test_flat_faces_on_a_plane_of_grid_points_come_back_in_place_from_the_solid_re_extraction():
+    """The box with a hole re-extracted on a grid whose cell puts its underside on a plane of grid
+    points (the grid starts at the lowest vertex) and its top 0.01 cell below one: the distance floor
+    (0.05 cell) moves them 0.048 and 0.038 cell; with the grid's start moved (grid_phase) they come back
+    to 1e-3 cell (measured: 1e-8). A sphere has no large flat face and keeps the grid where it was."""
+    from stages.mesh.solid import grid_phase, remesh_solid
+
+    v, f, _ = _box_with_hole()
+    cell = 20.0 / 19.99
+    vs, fs, _, info = remesh_solid(v, f, np.full_like(v, 0.5), cell, keep_square_faces=True)
+    assert info["grid_phase"][2] > 0
+    assert abs(vs[:, 2].min()) < 1e-3 * cell and abs(vs[:, 2].max() - 20.0) < 1e-3 * cell
+    assert abs(vs[:, 0].min()) < 1e-3 * cell and abs(vs[:, 0].max() - 60.0) < 1e-3 * cell
+    vs0, _, _, info0 = remesh_solid(v, f, np.full_like(v, 0.5), cell)  # the grid where it was
+    # measured: the underside 0.048 cell up, the top 0.038 cell down
+    assert info0["grid_phase"] == [0.0, 0.0, 0.0] and vs0[:, 2].min() > 0.03 * cell and vs0[:, 2].max() < 20 - 0.03 * cell
+    sv, sf = sphere(20.0, 80)
+    assert grid_phase(sv, sf, 0.5).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_a_level_region_at_the_ground_goes_back_onto_it_when_the_underside_was_closed_there():
+    """The box with a hole standing on z = 0 with its underside lifted 0.3 tolerance (what the grid's
+    floor did to the sample's underside on each re-extraction: 0.14 mm over three passes): with
+    ``on_ground`` the region goes back to z = 0 and nothing lies under it; without, the refit keeps the
+    lift."""
+    from stages.mesh.planes import flatten_mesh
+
+    v, f, _ = _box_with_hole()
+    lifted = v.copy()
+    lifted[v[:, 2] < 1e-6, 2] = 0.3
+    area = mesh_measures(v, f)["area"]
+    kw = dict(tol=1.0, max_angle_deg=30.0, min_area=0.01 * area, square_deg=1.0)
+    fv, _, _, info = flatten_mesh(lifted, f, np.full_like(v, 0.5), **kw, on_ground=True)
+    ground = [p for p in info["planes"] if p["on_ground"]]
+    assert len(ground) == 1 and ground[0]["offset"] == 0.0
+    # to the solve's pull towards where a vertex was (stiffness 1e6: 3e-7)
+    assert fv[:, 2].min() >= 0.0 and np.abs(fv[fv[:, 2] < 0.5, 2]).max() < 1e-5
+    fv0, _, _, info0 = flatten_mesh(lifted, f, np.full_like(v, 0.5), **kw)
+    assert not any(p["on_ground"] for p in info0["planes"])
+    assert fv0[:, 2].min() == pytest.approx(0.3, abs=1e-5)

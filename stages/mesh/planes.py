@@ -278,9 +278,10 @@ def edge_bands(vertices, triangles, planes: list[dict], trusted: list[bool], wid
 def flatten(vertices, triangles, planes: list[dict], tol: float, stiffness: float = 1e6,
             min_edge_angle_deg: float = 30.0, extra=None):
     """Vertices of each region, and those within ``tol`` of a region plane that touches them within two
-    rings, moved onto the plane(s): one plane, its projection; two, the nearest point of their
-    intersection line; three, their corner (least squares with a small pull to the original position,
-    so near-parallel planes stay well posed). Returns (vertices, moved mask)."""
+    rings (and those ``extra``, (V, P), gives a plane), moved onto the plane(s): one plane, its
+    projection; two, the nearest point of their intersection line; three, their corner (least squares
+    with a small pull to the original position, so near-parallel planes stay well posed). Returns
+    (vertices, moved mask)."""
     from scipy import sparse
 
     v = np.asarray(vertices, np.float64)
@@ -427,22 +428,29 @@ def square_planes(planes: list[dict], max_deg: float) -> list[float]:
 
 def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float,
                  points=None, points_band: float = 0.0, square_deg: float = 0.0, photo=None, edge_band: float = 3.0,
-                 photo_reach: float = 1.0):
+                 photo_reach: float = 1.0, on_ground: bool = False):
     """find_planes, (with ``square_deg``, in a levelled frame) square_planes, (with ``points``)
     planes_from_points, (with ``photo``: (views, span, max_tilt_deg)) photo_planes.refine_planes, then for
     the planes the photos placed regrow, reach (within ``photo_reach`` tol), the ``edge_band`` (in tol)
     along the edges between known planes (edge_bands) and corner_fills; flatten, and a cleanup of what
-    the snapping collapsed (faces along a sharpened edge can become slivers of zero area). Returns
-    (vertices, triangles, colours, info)."""
+    the snapping collapsed (faces along a sharpened edge can become slivers of zero area). With
+    ``on_ground`` (the underside was closed onto z = 0 of a levelled frame) a level region within ``tol``
+    of z = 0 goes back onto it. Returns (vertices, triangles, colours, info)."""
     import pymeshlab as ml
 
     from .photo_planes import placed, refine_planes
 
     planes = find_planes(vertices, triangles, tol, max_angle_deg, min_area)
     turned = square_planes(planes, square_deg) if square_deg > 0 else [0.0] * len(planes)
+    ground = [bool(on_ground and abs(abs(p["normal"][2]) - 1) < 1e-9 and abs(p["offset"]) < tol) for p in planes]
     mesh_fit = [(p["normal"].copy(), p["offset"]) for p in planes]
     from_points = (planes_from_points(planes, vertices, triangles, points, points_band)
                    if points is not None and len(points) and points_band > 0 else [None] * len(planes))
+    for i, p in enumerate(planes):
+        if ground[i]:
+            # a refit would keep what the re-extraction's grid did to it (a face on a plane of grid
+            # points is lifted by the distance floor): the sample's underside crept 0.14 mm up in 3 passes
+            p["offset"], from_points[i] = 0.0, None
     from_photos = [None] * len(planes)
     if photo is not None and planes:
         views, span, max_tilt = photo
@@ -465,8 +473,9 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                 ph["vertices_reached"] = int(col.sum())
         if edge_band > 0:
             # the ground the underside was closed onto is known too
-            trusted = [placed(ph) or (square_deg > 0 and abs(abs(p["normal"][2]) - 1) < 1e-9 and abs(p["offset"]) < tol)
-                       for p, ph in zip(planes, from_photos)]
+            trusted = [placed(ph) or g or (square_deg > 0 and abs(abs(p["normal"][2]) - 1) < 1e-9
+                                           and abs(p["offset"]) < tol)
+                       for p, ph, g in zip(planes, from_photos, ground)]
             bands = edge_bands(vertices, triangles, planes, trusted, edge_band * tol)
             extra |= bands
             for ph, col in zip(from_photos, bands.T):
@@ -480,6 +489,10 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
         snap = [i for i in snap if i not in fills]
         extra = extra[:, snap]
     v2, moved = flatten(vertices, triangles, [planes[i] for i in snap], tol, extra=extra)
+    below = v2[:, 2] < 0 if on_ground else np.zeros(len(v2), bool)
+    # nothing of an object closed onto the ground lies under it; the solve can push a vertex beside a
+    # snapped corner a little through it, and a grid point just under the ground then cuts a pit there
+    v2[below, 2] = 0.0
     after = []
     for p in planes:
         ids = np.unique(np.asarray(triangles)[p["faces"]])
@@ -493,11 +506,12 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
     f0 = np.asarray(triangles)
     info = {"planes": [{"normal": np.round(p["normal"], 6).tolist(), "offset": p["offset"], "area": p["area"],
                         "faces": int(len(p["faces"])), "rms_before": p["rms"], "max_before": p["max"],
-                        "rms_after_snap": a, "from_points": fp, "from_photos": ph, "squared_deg": t,
+                        "rms_after_snap": a, "from_points": fp, "from_photos": ph, "squared_deg": t, "on_ground": g,
                         "mesh_fit_offset": float(mf[1] * np.sign(mf[0] @ p["normal"])), "box": [np.asarray(vertices)[np.unique(f0[p["faces"]])].min(0).tolist(),
                                                 np.asarray(vertices)[np.unique(f0[p["faces"]])].max(0).tolist()]}
-                       for p, a, fp, ph, mf, t in zip(planes, after, from_points, from_photos, mesh_fit, turned)],
-            "vertices_moved": int(moved.sum()),
+                       for p, a, fp, ph, mf, t, g in zip(planes, after, from_points, from_photos, mesh_fit, turned,
+                                                         ground)],
+            "vertices_moved": int(moved.sum()), "vertices_lifted_onto_ground": int(below.sum()),
             "max_move": float(np.linalg.norm(v2 - np.asarray(vertices), axis=1).max()) if len(v2) else 0.0,
             "faces_removed": int(len(triangles) - m.face_number())}
     return (m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64),

@@ -85,7 +85,42 @@ PARITY_DIRECTIONS /= np.linalg.norm(PARITY_DIRECTIONS, axis=1, keepdims=True)
 box's walls)."""
 
 
-def remesh_solid(vertices, triangles, colours, cell: float, min_component_fraction: float = 0.01):
+def grid_phase(vertices, triangles, cell: float, floor: float = 0.05, steps: int = 20,
+               max_angle_deg: float = 2.0, min_area_fraction: float = 0.01) -> np.ndarray:
+    """Per axis, where a grid of ``cell`` starting at the lowest vertex should start, in cells
+    (0 <= phase < 1, in steps of 1 / ``steps``): as little as possible of the faces square to that axis
+    within ``floor`` cell plus a step of a plane of grid points. remesh_solid never lets a grid point's
+    distance fall under ``floor`` (against slivers), so such a face would come out moved by up to
+    ``floor`` cell: with the grid starting at the lowest point, a snapped underside always did (0.05
+    cell, the sample's 0.049 mm), and a snapped top where it happened to land near one. The grid moves
+    only where more than ``min_area_fraction`` of the surface would be so moved, to the first phase with
+    the least such area: a surface with no large flat face keeps the grid it had (phase 0)."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    phases = np.arange(steps) / steps
+    out = np.zeros(3)
+    if not len(f):
+        return out
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    area = np.linalg.norm(n, axis=1)
+    keep = area > 0
+    n, area, centre = n[keep] / area[keep, None], area[keep], v[f[keep]].mean(1)
+    near = floor + 1.0 / steps
+    for a in range(3):
+        square = np.abs(n[:, a]) >= np.cos(np.radians(max_angle_deg))
+        if not square.any():
+            continue
+        # t: a face's place in cells above the lowest vertex; with the grid started (3 + phase) cells
+        # below that vertex, the face lies (t + phase) mod 1 cells above a plane of grid points
+        t = (centre[square, a] - v[:, a].min()) / cell
+        off = np.abs(((t[None, :] + phases[:, None]) + 0.5) % 1.0 - 0.5)
+        cost = ((off < near) * area[square][None, :]).sum(1)
+        if cost[0] > min_area_fraction * area.sum():
+            out[a] = phases[int(np.argmin(cost))]
+    return out
+
+
+def remesh_solid(vertices, triangles, colours, cell: float, min_component_fraction: float = 0.01,
+                 keep_square_faces: bool = False):
     """The closed surface re-extracted as the boundary of what it encloses: inside/outside from ray
     parity (a majority of three fixed directions per grid point), the zero crossing placed by
     the distance to the surface, marching cubes on a grid of ``cell``. Whatever the input's folds (the
@@ -94,7 +129,9 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
 
     Distances are computed only where the inside changes within a grid point's 3x3x3 neighbourhood: the
     corners of the cells marching cubes cuts, a thin shell (a distance query costs ten occupancy
-    queries). Colours come from the nearest input vertex. Returns (vertices, triangles, colours, info)."""
+    queries). Colours come from the nearest input vertex. With ``keep_square_faces`` (a levelled frame,
+    where the faces square to an axis are the ground and the planes squared to it) the grid starts
+    where it moves none of them (grid_phase). Returns (vertices, triangles, colours, info)."""
     import time
 
     import open3d as o3d
@@ -104,7 +141,10 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
 
     t0 = time.perf_counter()
     v = np.asarray(vertices, np.float64)
-    lo = v.min(0) - 3 * cell
+    # in any other frame a face square to an axis is chance, and moving the grid for it only reshuffles
+    # the cells (robovision 12_12_50's flat cut: Chamfer 2.225 -> 2.232 %, CAD max 0.199 -> 0.342 %)
+    phase = grid_phase(v, triangles, cell) if keep_square_faces else np.zeros(3)
+    lo = v.min(0) - (3 + phase) * cell
     shape = np.ceil((v.max(0) + 3 * cell - lo) / cell).astype(np.int64) + 1
     # in the grid's own frame (origin at lo) so that float32 keeps sub-cell precision far from the origin
     scene = o3d.t.geometry.RaycastingScene()
@@ -167,7 +207,8 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
     m = ms.current_mesh()
     mv, mf = m.vertex_matrix().astype(np.float64) / k + lo, m.face_matrix().astype(np.int64)
     _, nearest = cKDTree(v).query(mv, workers=-1)
-    info = {"cell": float(cell), "grid": [int(n) for n in shape], "distance_queries": int(np.isfinite(dist_all).sum()),
+    info = {"cell": float(cell), "grid": [int(n) for n in shape], "grid_phase": [round(float(x), 3) for x in phase],
+            "distance_queries": int(np.isfinite(dist_all).sum()),
             "parity_flipped": flipped,
             "faces_marching_cubes": int(faces_mc), "faces": int(len(mf)),
             "faces_in_bubbles_removed": int(faces_mc - len(mf) - repaired["faces_added"] + repaired["faces_removed"]),
