@@ -1,7 +1,8 @@
 """How flat the sample's flat faces came out (issue 16 item 2's baseline): the exported mesh mapped into
 the truth frame (its stored transform, then the Sim(3) of the camera centres), each vertex assigned to
 the true plane of its nearest truth triangle (within 1 % of the diagonal), and the RMS of its distance
-to that plane, per plane of 1 cm^2 or more and over all of them, in % of the truth's diagonal.
+to that plane, per plane of 1 cm^2 or more and over all of them, in % of the truth's diagonal; and the
+same after a rigid best fit of those faces onto the true planes.
 
     python bench/planarity.py WORKSPACE TRUTH_TRANSFORMS.json TRUTH_MESH.ply [WORLD_MESH.ply]
 
@@ -67,4 +68,37 @@ print("the six largest faces: RMS %.3f %% of the diagonal; the others: RMS %.3f 
 print("about their own fitted planes: RMS %.3f %% of the diagonal" % (np.sqrt(np.mean(tot_own**2))/diag*100))
 print("every face perfectly flat on its own fitted plane (its offset and tilt kept): RMS %.3f %%; offsets alone: %.3f %%" % (
     np.sqrt(np.mean(tot_flat**2))/diag*100, np.sqrt(np.mean(tot_offset**2))/diag*100))
+
+# the same faces after a rigid best fit onto the true planes (the camera centres' alignment refined, as
+# Tanks and Temples refines its camera alignment by ICP): what is left is the mesh's shape, without where
+# the SfM cameras' own error (their centres 0.14 mm off at the median) puts the whole of it
+def assigned(p):
+    q = sc.compute_closest_points(o3d.core.Tensor(p.astype(np.float32)))
+    pid, dist = q["primitive_ids"].numpy(), np.linalg.norm(q["points"].numpy() - p, axis=1)
+    out = []
+    for k, ids in planes.items():
+        ids = np.array(ids)
+        if area[ids].sum() / 2 < 1e-4:
+            continue
+        sel = np.isin(pid, ids) & (dist < 0.01 * diag)
+        if sel.sum() >= 50:
+            out.append((sel, np.array(k[:3]), k[3] / 1000))
+    return out
+
+
+fit = vt.copy()
+for _ in range(10):
+    J, r = [], []
+    for sel, nn, dd in assigned(fit):
+        x = fit[sel]
+        J.append(np.c_[np.cross(x, nn), np.tile(nn, (len(x), 1))])
+        r.append(x @ nn - dd)
+    step = np.linalg.lstsq(np.concatenate(J), -np.concatenate(r), rcond=None)[0]
+    fit = fit @ o3d.geometry.get_rotation_matrix_from_axis_angle(step[:3]).T + step[3:]
+    if np.linalg.norm(step[3:]) < 1e-7 and np.linalg.norm(step[:3]) < 1e-7:
+        break
+rigid = np.concatenate([fit[sel] @ nn - dd for sel, nn, dd in assigned(fit)])
+moved = fit.mean(0) - vt.mean(0)
+print("after a rigid best fit onto the true planes (moved %.3f, %.3f, %.3f mm): RMS %.3f %% of the diagonal" % (
+    *(moved * 1000), np.sqrt(np.mean(rigid ** 2)) / diag * 100))
 print("all planar faces: RMS %.3f %% of the diagonal (%.2f mm), %d vertices; diag %.1f mm" % (np.sqrt(np.mean(tot**2))/diag*100, np.sqrt(np.mean(tot**2))*1000, len(tot), diag*1000))
