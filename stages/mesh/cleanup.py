@@ -209,6 +209,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                 # the last pass's figures (mesh.json keeps the key "second_pass")
                 steps["planes"]["second_pass"] = {
                     "pass": k + 1, "planes": len(again["planes"]), "vertices_moved": again["vertices_moved"],
+                    "vertices_lifted_onto_ground": again["vertices_lifted_onto_ground"],
                     "from_points": sum(p["from_points"] is not None for p in again["planes"]),
                     "from_photos": sum(placed(p["from_photos"]) for p in again["planes"]),
                     "regions": [{key: p[key] for key in ("normal", "offset", "area", "faces", "rms_before", "from_points",
