@@ -54,8 +54,8 @@ def planarity(ws: Path, prep: dict) -> str | None:
         return None
     six = [ln for ln in lines if ln.startswith("the six largest faces")]
     rigid = [ln for ln in lines if ln.startswith("after a rigid best fit")]
-    return (lines[-1] + ("; " + six[0].replace("the six largest faces: RMS", "the box's six outer faces") if six else "")
-            + ("; " + rigid[0] if rigid else ""))
+    outer = "; " + six[0].replace("the six largest faces: RMS", "the box's six outer faces") if six else ""
+    return lines[-1] + outer + ("; " + rigid[0] if rigid else "")
 
 
 def planes_found(mesh_report: dict) -> str:

@@ -929,7 +929,8 @@ def test_flat_faces_on_a_plane_of_grid_points_come_back_in_place_from_the_solid_
     assert abs(vs[:, 0].min()) < 1e-3 * cell and abs(vs[:, 0].max() - 60.0) < 1e-3 * cell
     vs0, _, _, info0 = remesh_solid(v, f, np.full_like(v, 0.5), cell)  # the grid where it was
     # measured: the underside 0.048 cell up, the top 0.038 cell down
-    assert info0["grid_phase"] == [0.0, 0.0, 0.0] and vs0[:, 2].min() > 0.03 * cell and vs0[:, 2].max() < 20 - 0.03 * cell
+    assert info0["grid_phase"] == [0.0, 0.0, 0.0]
+    assert vs0[:, 2].min() > 0.03 * cell and vs0[:, 2].max() < 20 - 0.03 * cell
     sv, sf = sphere(20.0, 80)
     assert grid_phase(sv, sf, 0.5).tolist() == [0.0, 0.0, 0.0]
 
