@@ -250,3 +250,40 @@ def test_squaring_a_plane_keeps_its_place_at_the_centre():
     p = {"normal": n, "offset": float(n @ c) + 0.3, "centre": c}  # placed 0.3 off its faces' centre
     square_planes([p], 1.0)
     assert np.allclose(p["normal"], [0, 0, 1.0]) and abs((p["offset"] - p["normal"] @ c) - 0.3) < 1e-12
+
+
+def test_a_strip_across_a_corner_of_two_known_walls_comes_out_of_the_re_extraction_as_the_corner():
+    """A 45 deg strip 3 across one of the hole's upright corners, too small to be a region (the
+    sample's corner at x = +40, y = -17.5 mm kept one 3-4 mm across up its whole height). With the two
+    walls known: the edge bands put its vertices onto the nearer wall, but the faces between them still
+    cut the corner, and the re-extraction follows them (measured 1.0 off the box at the corner). With
+    the corner given to the re-extraction it is sharp again (measured 0.024, bound 0.05). A convex
+    edge (the top and a hole wall) is no corner."""
+    from stages.mesh.planes import corner_zones, edge_bands, flatten
+    from stages.mesh.solid import remesh_solid
+    from tests.test_mesh import _box_with_hole
+
+    v, f, sdf = _box_with_hole()
+    v = v.copy()
+    fill = (v[:, 0] - 20 + v[:, 1] - 12 < 3) & (v[:, 0] > 19.5) & (v[:, 1] > 11.5) & (v[:, 0] < 40) & (v[:, 1] < 28)
+    v[fill, :2] += 0.5 * (3 - (v[fill, 0] - 20 + v[fill, 1] - 12))[:, None]
+    planes = _box_planes(v, f, 0.5)
+    assert not any(abs(abs(p["normal"][0]) - np.sqrt(0.5)) < 0.1 for p in planes)  # no region of its own
+    wall_x = next(i for i, p in enumerate(planes) if abs(p["normal"][0]) > 0.99 and abs(abs(p["offset"]) - 20) < 0.5)
+    wall_y = next(i for i, p in enumerate(planes) if abs(p["normal"][1]) > 0.99 and abs(abs(p["offset"]) - 12) < 0.5)
+    top = next(i for i, p in enumerate(planes) if abs(p["normal"][2]) > 0.99 and abs(abs(p["offset"]) - 20) < 0.5)
+    trusted = [i in (wall_x, wall_y) for i in range(len(planes))]
+    assert corner_zones(v, f, planes, [i in (wall_x, top) for i in range(len(planes))], 3.0) == []
+    corners = corner_zones(v, f, planes, trusted, 3.0)
+    assert len(corners) == 1
+    snapped, _ = flatten(v, f, planes, 0.5, extra=edge_bands(v, f, planes, trusted, 3.0))
+
+    def off_at_corner(vs):
+        near = (vs[:, 0] > 19.5) & (vs[:, 1] > 11.5) & (vs[:, 0] < 23) & (vs[:, 1] < 15) & (vs[:, 2] > 3) \
+            & (vs[:, 2] < 17)
+        return np.abs(sdf(vs[near])).max()
+
+    plain, _, _, _ = remesh_solid(snapped, f, np.full_like(v, 0.5), 0.5)
+    sharp, _, _, info = remesh_solid(snapped, f, np.full_like(v, 0.5), 0.5, corners=corners)
+    assert off_at_corner(plain) > 0.25 and off_at_corner(sharp) < 0.05
+    assert info["corner_cells_flipped"] > 0

@@ -157,6 +157,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     if cfg.max_hole_edges > 0:
         v, f, col, added = fill_small_loops(v, f, col, int(cfg.max_hole_edges))
         steps["faces_added_fan_fill"] = added
+    corners = []  # concave corners of known planes, for the re-extraction
     if voxel and cfg.flatten_planes and len(f):
         from .planes import flatten_mesh
 
@@ -171,6 +172,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                                                   cfg.plane_max_angle_deg, cfg.plane_min_area_fraction * area,
                                                   plane_points, band, square_deg, photo,
                                                   photo_reach=cfg.plane_photo_reach, on_ground=on_ground)
+        corners = steps["planes"].pop("_corners")
         if log:
             log(f"[mesh] {len(steps['planes']['planes'])} planar region(s) flattened, "
                 f"{steps['planes']['vertices_moved']} vertices moved")
@@ -180,10 +182,10 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         cell = cfg.solid_cell_voxels * voxel
         if cfg.max_faces:  # about 3 faces per cell of area (measured on robovision's bumpy surfaces)
             cell = max(cell, float(np.sqrt(3.0 * area / cfg.max_faces)))
-        vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled)
+        vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled, corners)
         if cfg.max_faces and len(fs) > 1.1 * cfg.max_faces:  # the estimate was short: once more, coarser
             cell *= float(np.sqrt(len(fs) / cfg.max_faces))
-            vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled)
+            vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled, corners)
         v, f, col, steps["solid_remesh"] = vs, fs, cs, info
         if log:
             log(f"[mesh] re-extracted as the boundary of the enclosed volume (cell {cell:.4g}): "
@@ -204,12 +206,13 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                 v2, f2, c2, again = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel, cfg.plane_max_angle_deg,
                                                  cfg.plane_min_area_fraction * area, plane_points, band, square_deg, photo,
                                                  photo_reach=cfg.plane_photo_reach, on_ground=on_ground)
-                v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction, levelled)
+                v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction, levelled,
+                                             again.pop("_corners"))
                 check = solid_check(v2, f2)
                 # the last pass's figures (mesh.json keeps the key "second_pass")
                 steps["planes"]["second_pass"] = {
                     "pass": k + 1, "planes": len(again["planes"]), "vertices_moved": again["vertices_moved"],
-                    "vertices_lifted_onto_ground": again["vertices_lifted_onto_ground"],
+                    "vertices_lifted_onto_ground": again["vertices_lifted_onto_ground"], "corners": again["corners"],
                     "from_points": sum(p["from_points"] is not None for p in again["planes"]),
                     "from_photos": sum(placed(p["from_photos"]) for p in again["planes"]),
                     "regions": [{key: p[key] for key in ("normal", "offset", "area", "faces", "rms_before", "from_points",

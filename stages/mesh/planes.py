@@ -11,6 +11,8 @@ the plane where it now is, and along its edges with other known planes the surfa
 (a fused groove or a corner fill is not the object's)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 
@@ -275,6 +277,81 @@ def edge_bands(vertices, triangles, planes: list[dict], trusted: list[bool], wid
     return out
 
 
+@dataclass
+class CornerZone:
+    """A concave corner two known planes make, for the solid re-extraction: each plane as (normal
+    turned out of the material, offset); the box and the span along the corner's edge (``along``) where
+    both regions are; ``width``, how far from either plane the corner is taken as theirs."""
+    planes: tuple
+    lo: np.ndarray
+    hi: np.ndarray
+    along: np.ndarray
+    span: tuple
+    width: float
+
+    def apply(self, points: np.ndarray, sdf: np.ndarray, cell: float, floor: float) -> int:
+        """Updates ``sdf`` (signed distance at ``points``, negative inside) in place with the corner's
+        own: within ``width`` of both planes and not behind both, the distance to the nearer plane in
+        front of both, to the plane it is behind otherwise. Returns how many values changed sign."""
+        t = points @ self.along
+        idx = np.nonzero(np.all((points >= self.lo) & (points <= self.hi), 1) & (t >= self.span[0])
+                         & (t <= self.span[1]))[0]
+        if not len(idx):
+            return 0
+        (na, oa), (nb, ob) = self.planes
+        da, db = points[idx] @ na - oa, points[idx] @ nb - ob
+        zone = (da < self.width) & (db < self.width) & (da > -2 * cell) & (db > -2 * cell) & ((da > 0) | (db > 0))
+        new = sdf[idx].copy()
+        air = zone & (da > 0) & (db > 0)
+        new[air] = np.clip(np.minimum(da[air], db[air]), floor, 2 * cell)
+        for behind, d in ((zone & (da <= 0), da), (zone & (db <= 0), db)):
+            new[behind] = -np.clip(-d[behind], floor, 2 * cell)
+        flipped = int((np.sign(new) != np.sign(sdf[idx])).sum())
+        sdf[idx] = new
+        return flipped
+
+
+def corner_zones(vertices, triangles, planes: list[dict], trusted: list[bool], width: float,
+                 min_angle_deg: float = 30.0) -> list[CornerZone]:
+    """The concave corners of pairs of ``trusted`` planes at least ``min_angle_deg`` apart: each region
+    lies in front of the other plane and reaches within 2 ``width`` of it. Why: flatten puts the
+    vertices of a fill in such a corner onto the nearer plane (edge_bands), but the faces between the
+    two planes' vertices still cut the corner, and the re-extraction follows them: the sample's
+    through-hole corner at x = +40, y = -17.5 mm kept a 45 deg strip 3-4 mm across up its whole height
+    (half the squared flatness error left after a rigid best fit). The corner itself is known."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    ids = [i for i, t in enumerate(trusted) if t]
+    if len(ids) < 2:
+        return []
+    normals, areas, _ = _face_geometry(v, f)
+    side, own = {}, {}
+    for i in ids:
+        n = np.asarray(planes[i]["normal"], np.float64)
+        s = float(np.sign((normals[planes[i]["faces"]] @ n * areas[planes[i]["faces"]]).sum()) or 1.0)
+        side[i] = (s * n, s * float(planes[i]["offset"]))
+        own[i] = v[np.unique(f[planes[i]["faces"]])]
+    cos_max = np.cos(np.radians(min_angle_deg))
+    out = []
+    for k, a in enumerate(ids):
+        for b in ids[k + 1:]:
+            (na, oa), (nb, ob) = side[a], side[b]
+            if abs(na @ nb) > cos_max:
+                continue
+            a_on_b, b_on_a = own[a] @ nb - ob, own[b] @ na - oa
+            # a fill in the corner keeps the regions apart by its width
+            if not (np.median(a_on_b) > 0 and np.median(b_on_a) > 0 and a_on_b.min() < 2 * width
+                    and b_on_a.min() < 2 * width):
+                continue
+            along = np.cross(na, nb) / np.linalg.norm(np.cross(na, nb))
+            span = (max((own[a] @ along).min(), (own[b] @ along).min()) + width,
+                    min((own[a] @ along).max(), (own[b] @ along).max()) - width)
+            if span[1] > span[0]:
+                lo = np.maximum(own[a].min(0), own[b].min(0)) - width
+                hi = np.minimum(own[a].max(0), own[b].max(0)) + width
+                out.append(CornerZone(((na, oa), (nb, ob)), lo, hi, along, span, float(width)))
+    return out
+
+
 def flatten(vertices, triangles, planes: list[dict], tol: float, stiffness: float = 1e6,
             min_edge_angle_deg: float = 30.0, extra=None):
     """Vertices of each region, and those within ``tol`` of a region plane that touches them within two
@@ -464,6 +541,7 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
             if placed(ph):
                 ph["faces_gained"] = more
     extra = None
+    corners = []
     snap = list(range(len(planes)))
     if any(placed(ph) for ph in from_photos):
         extra = np.stack([reach(vertices, triangles, p, photo_reach * tol) if placed(ph)
@@ -477,6 +555,7 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                                            and abs(p["offset"]) < tol)
                        for p, ph, g in zip(planes, from_photos, ground)]
             bands = edge_bands(vertices, triangles, planes, trusted, edge_band * tol)
+            corners = corner_zones(vertices, triangles, planes, trusted, edge_band * tol)
             extra |= bands
             for ph, col in zip(from_photos, bands.T):
                 if placed(ph):
@@ -513,7 +592,8 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                                                          ground)],
             "vertices_moved": int(moved.sum()), "vertices_lifted_onto_ground": int(below.sum()),
             "max_move": float(np.linalg.norm(v2 - np.asarray(vertices), axis=1).max()) if len(v2) else 0.0,
-            "faces_removed": int(len(triangles) - m.face_number())}
+            "faces_removed": int(len(triangles) - m.face_number()), "corners": len(corners),
+            "_corners": corners}  # for the re-extraction (remesh_solid); not written out
     return (m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64),
             m.vertex_color_matrix()[:, :3].copy(), info)
 
