@@ -955,3 +955,18 @@ def test_a_level_region_at_the_ground_goes_back_onto_it_when_the_underside_was_c
     fv0, _, _, info0 = flatten_mesh(lifted, f, np.full_like(v, 0.5), **kw)
     assert not any(p["on_ground"] for p in info0["planes"])
     assert fv0[:, 2].min() == pytest.approx(0.3, abs=1e-5)
+
+
+def test_the_solid_re_extraction_of_an_object_on_the_ground_leaves_nothing_under_it():
+    """The box with a hole standing 0.3 (0.6 cell) through the ground: with ``on_ground`` the volume is
+    cut at z = 0, its underside comes out on it (measured 2e-16) and its top where it was; without, the
+    underside stays under the ground."""
+    from stages.mesh.solid import remesh_solid
+
+    v, f, _ = _box_with_hole()
+    sunk = v - [0.0, 0.0, 0.3]
+    vs, fs, _, _ = remesh_solid(sunk, f, np.full_like(v, 0.5), 0.5, keep_square_faces=True, on_ground=True)
+    assert abs(vs[:, 2].min()) < 1e-3 and abs(vs[:, 2].max() - 19.7) < 1e-3
+    assert mesh_measures(vs, fs)["watertight"]
+    vs0, _, _, _ = remesh_solid(sunk, f, np.full_like(v, 0.5), 0.5, keep_square_faces=True)
+    assert vs0[:, 2].min() == pytest.approx(-0.3, abs=1e-3)

@@ -158,6 +158,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         v, f, col, added = fill_small_loops(v, f, col, int(cfg.max_hole_edges))
         steps["faces_added_fan_fill"] = added
     corners = []  # concave corners of known planes, for the re-extraction
+    on_ground = "ground" in steps and "skipped" not in steps["ground"]  # the underside closed onto z = 0
     if voxel and cfg.flatten_planes and len(f):
         from .planes import flatten_mesh
 
@@ -165,7 +166,6 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         plane_points = points if cfg.planes_from_points else None
         band = cfg.ground_band_voxels * voxel
         square_deg = cfg.plane_square_deg if levelled else 0.0
-        on_ground = "ground" in steps and "skipped" not in steps["ground"]
         photo = ((views, cfg.plane_photo_span_voxels * voxel, cfg.plane_photo_tilt_deg)
                  if views and cfg.planes_photometric else None)
         v, f, col, steps["planes"] = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel,
@@ -182,10 +182,12 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         cell = cfg.solid_cell_voxels * voxel
         if cfg.max_faces:  # about 3 faces per cell of area (measured on robovision's bumpy surfaces)
             cell = max(cell, float(np.sqrt(3.0 * area / cfg.max_faces)))
-        vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled, corners)
+        vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled, corners,
+                                       on_ground)
         if cfg.max_faces and len(fs) > 1.1 * cfg.max_faces:  # the estimate was short: once more, coarser
             cell *= float(np.sqrt(len(fs) / cfg.max_faces))
-            vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled, corners)
+            vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled, corners,
+                                       on_ground)
         v, f, col, steps["solid_remesh"] = vs, fs, cs, info
         if log:
             log(f"[mesh] re-extracted as the boundary of the enclosed volume (cell {cell:.4g}): "
@@ -207,7 +209,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                                                  cfg.plane_min_area_fraction * area, plane_points, band, square_deg, photo,
                                                  photo_reach=cfg.plane_photo_reach, on_ground=on_ground)
                 v2, f2, c2, _ = remesh_solid(v2, f2, c2, cell, cfg.min_component_fraction, levelled,
-                                             again.pop("_corners"))
+                                             again.pop("_corners"), on_ground)
                 check = solid_check(v2, f2)
                 # the last pass's figures (mesh.json keeps the key "second_pass")
                 steps["planes"]["second_pass"] = {

@@ -120,7 +120,7 @@ def grid_phase(vertices, triangles, cell: float, floor: float = 0.05, steps: int
 
 
 def remesh_solid(vertices, triangles, colours, cell: float, min_component_fraction: float = 0.01,
-                 keep_square_faces: bool = False, corners: list | None = None):
+                 keep_square_faces: bool = False, corners: list | None = None, on_ground: bool = False):
     """The closed surface re-extracted as the boundary of what it encloses: inside/outside from ray
     parity (a majority of three fixed directions per grid point), the zero crossing placed by
     the distance to the surface, marching cubes on a grid of ``cell``. Whatever the input's folds (the
@@ -132,8 +132,9 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
     queries). Colours come from the nearest input vertex. With ``keep_square_faces`` (a levelled frame,
     where the faces square to an axis are the ground and the planes squared to it) the grid starts
     where it moves none of them (grid_phase). ``corners``: planes.CornerZone, concave corners of known
-    planes whose own signed distance replaces the surface's there. Returns (vertices, triangles,
-    colours, info)."""
+    planes whose own signed distance replaces the surface's there. ``on_ground``: the object stands on
+    z = 0 and nothing of it lies below (the volume is cut there). Returns (vertices, triangles, colours,
+    info)."""
     import time
 
     import open3d as o3d
@@ -194,6 +195,15 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
         flat = sdf.reshape(-1)  # a view: the corners write into sdf
         for corner in corners:
             cornered += corner.apply(pts.astype(np.float64) + lo, flat, cell, 0.05 * cell)
+    below = 0
+    if on_ground:
+        # the volume less the half-space under the ground: a grid point there whose parity a fold near the
+        # ground flipped cut a pit under it (the sample's hole corners: 0.4 mm deep, one cell wide)
+        z = (grid[..., 2] + lo[2]).astype(np.float32)
+        cut = np.clip(np.maximum(sdf, -z), -2.0 * cell, 2.0 * cell)
+        cut = np.where(np.abs(cut) < 0.05 * cell, np.where(cut < 0, -0.05, 0.05) * cell, cut)
+        below = int(((cut > 0) & (sdf < 0)).sum())
+        sdf = cut.astype(np.float32)
     mv, mf, _, _ = marching_cubes(sdf, 0.0, spacing=(cell,) * 3, allow_degenerate=False)
     mf = mf.astype(np.int64)
     # bubbles where the input's parity flips inside a fold: keep the pieces that carry the surface. In
@@ -216,7 +226,7 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
     _, nearest = cKDTree(v).query(mv, workers=-1)
     info = {"cell": float(cell), "grid": [int(n) for n in shape], "grid_phase": [round(float(x), 3) for x in phase],
             "distance_queries": int(np.isfinite(dist_all).sum()),
-            "parity_flipped": flipped, "corner_cells_flipped": cornered,
+            "parity_flipped": flipped, "corner_cells_flipped": cornered, "cut_under_ground": below,
             "faces_marching_cubes": int(faces_mc), "faces": int(len(mf)),
             "faces_in_bubbles_removed": int(faces_mc - len(mf) - repaired["faces_added"] + repaired["faces_removed"]),
             "crossing_faces_repaired": repaired, "seconds": round(time.perf_counter() - t0, 2)}
