@@ -197,6 +197,18 @@ def reach(vertices, triangles, plane: dict, tol: float) -> np.ndarray:
     return near & np.isin(comp, np.unique(comp[own]))
 
 
+def _outward(v: np.ndarray, f: np.ndarray, planes: list[dict]) -> list[tuple[np.ndarray, float]]:
+    """Per plane (normal, offset) with the normal turned out of the material, the way its region's
+    faces are wound."""
+    normals, areas, _ = _face_geometry(v, f)
+    out = []
+    for p in planes:
+        fa = np.asarray(p["faces"])
+        s = float(np.sign((normals[fa] @ np.asarray(p["normal"]) * areas[fa]).sum()) or 1.0)
+        out.append((s * np.asarray(p["normal"], np.float64), s * float(p["offset"])))
+    return out
+
+
 def corner_fills(vertices, triangles, planes: list[dict], from_photos: list, tol: float,
                  min_angle_deg: float = 30.0, max_depth_tol: float = 10.0) -> dict:
     """Regions that fill a concave corner between two planes the photos placed: {fill: (a, b)}. A fill
@@ -210,12 +222,7 @@ def corner_fills(vertices, triangles, planes: list[dict], from_photos: list, tol
     from .photo_planes import placed
 
     v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
-    normals, areas, _ = _face_geometry(v, f)
-    outward = []  # the plane's normal turned out of the material (faces wound outwards)
-    for p in planes:
-        fa = np.asarray(p["faces"])
-        s = float(np.sign((normals[fa] @ np.asarray(p["normal"]) * areas[fa]).sum()) or 1.0)
-        outward.append((s * np.asarray(p["normal"], np.float64), s * float(p["offset"])))
+    outward = _outward(v, f, planes)
     good = [i for i, ph in enumerate(from_photos) if placed(ph)]
     max_depth = max_depth_tol * tol
     cos_max = np.cos(np.radians(min_angle_deg))
@@ -323,13 +330,8 @@ def corner_zones(vertices, triangles, planes: list[dict], trusted: list[bool], w
     ids = [i for i, t in enumerate(trusted) if t]
     if len(ids) < 2:
         return []
-    normals, areas, _ = _face_geometry(v, f)
-    side, own = {}, {}
-    for i in ids:
-        n = np.asarray(planes[i]["normal"], np.float64)
-        s = float(np.sign((normals[planes[i]["faces"]] @ n * areas[planes[i]["faces"]]).sum()) or 1.0)
-        side[i] = (s * n, s * float(planes[i]["offset"]))
-        own[i] = v[np.unique(f[planes[i]["faces"]])]
+    side = dict(zip(ids, _outward(v, f, [planes[i] for i in ids])))
+    own = {i: v[np.unique(f[planes[i]["faces"]])] for i in ids}
     cos_max = np.cos(np.radians(min_angle_deg))
     out = []
     for k, a in enumerate(ids):
