@@ -70,6 +70,20 @@ class SfmConfig:
     longer side; farther, it is trading off against the poses and is put back. Measured: fountain-P11
     moves 1.1 %, Herz-Jesus 0.75 %; two 8-photo synthetic cameras with the truth at the centre move
     2.9-3.4 % (then 1.1 deg rotation error against 0.13 deg fixed), so 2 % leaves margin on both sides."""
+    refine_keypoints: bool = True
+    """After mapping, align each track's observations to one reference patch (an affine warp from the
+    local plane, photometric gain and bias) and bundle-adjust again (stages/sfm/refine.py)."""
+    keypoint_patch_radius: int = 7
+    """Half-size of the aligned patch, in pixels of the photos SfM saw (7: 15 x 15)."""
+    keypoint_min_ncc: float = 0.8
+    """An aligned observation is kept only where its patch correlates at least this well with the
+    reference's; elsewhere the SIFT keypoint stays."""
+    outlier_sigma: float = 4.0
+    """After mapping, observations further than this many robust standard deviations (1.4826 x the
+    median reprojection error) from their reprojection are dropped, then the model is bundle-adjusted
+    again (COLMAP keeps everything within 4 px)."""
+    outlier_rounds: int = 2
+    """How many times to drop and re-adjust (0: keep COLMAP's model as it is)."""
     min_num_matches: int = 15
     """Fewest verified matches for an image pair to count."""
     guided_matching: bool = False

@@ -64,9 +64,10 @@ def test_known_poses_are_kept_and_points_triangulated(turntable, turntable_posed
 
 
 REAL_SETS = [
-    # name, loader, image folder, median rotation error bound (deg) -- measured 0.32 / 0.19 / 0.76
-    ("strecha_fountain-P11_x4", load_strecha, "images", 0.4),
-    ("strecha_Herz-Jesus-P8_x4", load_strecha, "images", 0.3),
+    # name, loader, image folder, median rotation error bound (deg) -- measured 0.046 / 0.12 / 0.74 with
+    # the keypoints refined (stages/sfm/refine.py), 0.28 / 0.19 / 0.78 without
+    ("strecha_fountain-P11_x4", load_strecha, "images", 0.15),
+    ("strecha_Herz-Jesus-P8_x4", load_strecha, "images", 0.16),
     ("middlebury_templeRing_subset", load_middlebury, ".", 1.0),
 ]
 

@@ -25,6 +25,7 @@ import shutil
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from pipeline.runner import StageContext, StageError
 
@@ -32,10 +33,11 @@ from .features import _camera_groups, _extraction_options, _prior_params, choose
 from .ingest import (IMAGE_EXTENSIONS, MAX_PIXELS, alpha_is_valid_region, content_hash, ingest, ingest_photo,  # noqa: F401
                      key_extra, list_photos)
 from .known_poses import _known_pose_model
-from .mapping import _map, _match, _refine_principal_point, scene_geometry
+from .mapping import _map, _match, _refine_principal_point, deterministic_threads, scene_geometry
+from .refine import refine_model
 
 NAME = "sfm"
-VERSION = 7
+VERSION = 8
 REQUIRES: tuple = ()
 SECTION = "sfm"
 
@@ -68,6 +70,7 @@ def run(ctx: StageContext) -> dict:
     timings["feature_images"] = time.perf_counter() - t
     pose_verification = None
     retrieval: dict = {}
+    refinement = None
     if ctx.run.poses:
         t = time.perf_counter()
         rec, matcher, pose_verification = _known_pose_model(ctx, kept, db_path, image_dir, sparse_dir, feature_dir,
@@ -119,6 +122,10 @@ def run(ctx: StageContext) -> dict:
                 "textured background, or known poses with --poses.")
         best_id = max(models, key=lambda i: models[i].num_reg_images())
         rec = models[best_id]
+        refinement = refine_model(rec, image_dir, cfg, deterministic_threads(cfg),
+                                  progress=lambda it: tqdm(it, desc="[sfm] refining keypoints", unit="photo",
+                                                           leave=False))
+        timings["refinement"] = refinement["seconds"]
         timings["principal_point_ba"] = _refine_principal_point(rec, cfg, notes)
         if models_found > 1:
             sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
@@ -188,6 +195,7 @@ def run(ctx: StageContext) -> dict:
         "cameras": [{"model": c.model_name, "width": c.width, "height": c.height,
                      "params": [float(p) for p in c.params]} for c in cams.values()],
         "models_found": models_found,
+        "refinement": refinement,
         "matcher": matcher,
         "retrieval": retrieval,
         "mapper": cfg.mapper if pose_source == "sfm" else "triangulation of given poses",
