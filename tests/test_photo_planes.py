@@ -287,3 +287,31 @@ def test_a_strip_across_a_corner_of_two_known_walls_comes_out_of_the_re_extracti
     sharp, _, _, info = remesh_solid(snapped, f, np.full_like(v, 0.5), 0.5, corners=corners)
     assert off_at_corner(plain) > 0.25 and off_at_corner(sharp) < 0.05
     assert info["corner_cells_flipped"] > 0
+
+
+def test_upright_planes_near_parallel_or_square_to_the_sides_are_turned_onto_them():
+    """Four box sides whose azimuths the fusion left 0.05-0.1 deg off square, a small wall the photos
+    turned 0.7 deg (the sample's hole wall), and a wall at 30 deg, which is no side's."""
+    from stages.mesh.planes import square_planes
+
+    def wall(deg, area, centre):
+        a = np.radians(deg)
+        n = np.array([np.cos(a), np.sin(a), 0.0])
+        c = np.asarray(centre, np.float64)
+        return {"normal": n, "offset": float(n @ c), "centre": c, "area": area}
+
+    sides = [wall(0.1, 40.0, [60, 0, 20]), wall(90.05, 54.0, [0, 45, 20]), wall(180.08, 40.0, [-60, 0, 20]),
+             wall(270.1, 54.0, [0, -45, 20])]
+    hole = wall(0.7 + 180, 16.0, [-10, 0, 20])
+    slanted = wall(30.0, 10.0, [40, 30, 20])
+    planes = sides + [hole, slanted]
+    turned = square_planes(planes, 1.0)
+    dominant = np.degrees(np.arctan2(planes[0]["normal"][1], planes[0]["normal"][0]))
+    assert abs(dominant - 0.1) < 1e-9  # the area-weighted median, modulo 90 deg (the mean: 0.13)
+    for p, k in zip(planes[:5], [0, 1, 2, 3, 2]):
+        want = np.radians(dominant + 90 * k)
+        assert np.allclose(p["normal"], [np.cos(want), np.sin(want), 0.0], atol=1e-12)
+    assert abs(turned[4] - 0.6) < 1e-6
+    assert turned[5] == 0.0 and np.allclose(planes[5]["normal"][:2], [np.cos(np.radians(30)), np.sin(np.radians(30))])
+    # each keeps its place at the centre of its faces
+    assert abs(planes[4]["normal"] @ planes[4]["centre"] - planes[4]["offset"]) < 1e-12

@@ -316,11 +316,11 @@ def _peak(values: np.ndarray, scores: np.ndarray):
 
 
 def refine_plane(views, labels, region: int, normal, offset: float, centre, span: float, upright: bool,
-                 level: bool, max_tilt_deg: float, win: int = 5, min_std: float = 0.02, min_pixels: int = 60,
+                 fixed: bool, max_tilt_deg: float, win: int = 5, min_std: float = 0.02, min_pixels: int = 60,
                  max_refs: int = 12, sources: int = 3, coarse_steps: int = 21, max_pixels: int = 60000,
                  min_ncc: float = 0.5):
     """One region's plane placed by the photos: its offset swept over +-``span``; then its tilt about
-    ``centre`` over +-``max_tilt_deg`` (an ``upright`` plane only about the vertical, a ``level`` one not
+    ``centre`` over +-``max_tilt_deg`` (an ``upright`` plane only about the vertical, a ``fixed`` one not
     at all, any other about two axes); then the offset once more, finer, over three coarse steps. A
     region whose best coarse score stays under ``min_ncc`` is left (on robovision's dim, shiny objects
     the best planes score 0.1-0.4, against 0.85-0.98 on the sample's textured faces).
@@ -370,9 +370,9 @@ def refine_plane(views, labels, region: int, normal, offset: float, centre, span
         return skipped("the photos agree best at the end of the offsets tried", best_shift_beyond=end)
     step = 2 * span / (coarse_steps - 1)
     axes = []
-    if upright:
+    if upright and not fixed:
         axes = [np.cross([0.0, 0.0, 1.0], n)]
-    elif not level:
+    elif not fixed:
         t1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
         axes = [t1, np.cross(n, t1)]
     for axis in axes:
@@ -414,7 +414,8 @@ def placed(info) -> bool:
 def refine_planes(planes: list[dict], vertices, triangles, views: list[View], span: float, max_tilt_deg: float,
                   levelled: bool, tol: float) -> list[dict]:
     """refine_plane for each region (find_planes's dicts, updated in place: normal, offset). In a
-    ``levelled`` frame a plane already exactly upright or level (square_planes) stays so. Returns per
+    ``levelled`` frame a plane already exactly upright or level (square_planes) stays so, and a level one
+    or one square to the sides is only moved, not turned. Returns per
     plane its info ({"skipped": why} where it was left as it was). ``tol``: how near its plane a surface
     point belongs to a region (region_labels)."""
     labels = region_labels(views, vertices, triangles, planes, tol)
@@ -422,9 +423,10 @@ def refine_planes(planes: list[dict], vertices, triangles, views: list[View], sp
     for i, p in enumerate(planes):
         n = np.asarray(p["normal"], np.float64)
         upright = levelled and abs(n[2]) < 1e-9
-        level = levelled and abs(abs(n[2]) - 1.0) < 1e-9
+        # a level plane, or an upright one square to the sides (square_planes), keeps its orientation
+        fixed = levelled and (abs(abs(n[2]) - 1.0) < 1e-9 or bool(p.get("square_to_sides")))
         normal, offset, info = refine_plane(views, labels, i, n, float(p["offset"]), p["centre"], span, upright,
-                                            level, max_tilt_deg)
+                                            fixed, max_tilt_deg)
         if normal is not None:
             p["normal"], p["offset"] = normal, offset
         out.append(info)

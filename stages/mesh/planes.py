@@ -485,9 +485,12 @@ def planes_from_points(planes: list[dict], vertices, triangles, points, band: fl
 def square_planes(planes: list[dict], max_deg: float) -> list[float]:
     """In a frame whose z is up from the ground: a plane within ``max_deg`` of upright is made exactly
     upright (its normal's z dropped), within ``max_deg`` of level exactly level, each about the centre
-    of the faces it was fitted to; the others are left. The azimuth is kept: the sample's box sides
-    lean 0.26-0.87 deg from upright, each its own way, while their azimuths are off by 0.1 deg. Updates
-    the planes in place; returns per plane the angle it turned, in degrees (0 for those left)."""
+    of the faces it was fitted to; the others are left. Then the upright planes within ``max_deg`` of
+    parallel or square to their dominant direction (the area-weighted median azimuth, modulo 90 deg)
+    are turned onto it: the fused sides' azimuths are off by 0.1 deg, but the photos, judging a small
+    dark wall, turned the sample's hole walls 0.7-1.1 deg from the sides they are parallel to; such a
+    plane is marked ``square_to_sides`` and the photos only move it. Updates the planes in place;
+    returns per plane the angle it turned, in degrees (0 for those left)."""
     turned = []
     for p in planes:
         n = np.asarray(p["normal"], np.float64)
@@ -498,11 +501,35 @@ def square_planes(planes: list[dict], max_deg: float) -> list[float]:
         else:
             turned.append(0.0)
             continue
-        turned.append(float(np.degrees(np.arccos(np.clip(m @ n, -1.0, 1.0)))))
-        c = np.asarray(p["centre"], np.float64)
-        # turned about the centre: the plane keeps its place there (a fresh fit passes through it)
-        p["normal"], p["offset"] = m, float(m @ c + (p["offset"] - n @ c))
+        turned.append(_turn(p, m))
+    upright = [i for i, p in enumerate(planes) if p["normal"][2] == 0.0]
+    if len(upright) >= 2:
+        azimuth = np.array([np.arctan2(planes[i]["normal"][1], planes[i]["normal"][0]) for i in upright])
+        area = np.array([planes[i]["area"] for i in upright], np.float64)
+        # four times the azimuth: directions 90 deg apart agree, so a box's sides vote together
+        dominant = np.angle(np.sum(area * np.exp(4j * azimuth))) / 4
+        off = (azimuth - dominant + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        near = np.abs(off) <= np.radians(max_deg)
+        if near.sum() >= 2:  # the area-weighted median of those near it: a wall turned off does not pull
+            o, w = off[near], area[near]
+            order = np.argsort(o)
+            dominant += o[order][np.searchsorted(np.cumsum(w[order]), 0.5 * w.sum())]
+            off = (azimuth - dominant + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        for i, a, o in zip(upright, azimuth, off):
+            if abs(o) <= np.radians(max_deg):
+                if o != 0:
+                    turned[i] += _turn(planes[i], np.array([np.cos(a - o), np.sin(a - o), 0.0]))
+                planes[i]["square_to_sides"] = True  # the photos may move it, not turn it
     return turned
+
+
+def _turn(p: dict, m: np.ndarray) -> float:
+    """The plane turned to normal ``m`` about the centre of its faces (a fresh fit passes through it,
+    so it keeps its place there); returns the angle in degrees."""
+    n = np.asarray(p["normal"], np.float64)
+    c = np.asarray(p["centre"], np.float64)
+    p["normal"], p["offset"] = m, float(m @ c + (p["offset"] - n @ c))
+    return float(np.degrees(np.arccos(np.clip(m @ n, -1.0, 1.0))))
 
 
 def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float, min_area: float,
