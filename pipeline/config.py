@@ -464,8 +464,11 @@ class MeshConfig:
     """Planar regions smaller than this fraction of the mesh's area are left alone."""
     plane_square_deg: float = 1.0
     """With ``flatten_planes``, when the cleanup's frame is levelled by a ground (the marker plane or a
-    flat open rim): a plane within this angle of upright is made exactly upright, of level exactly level
-    (0: never). The sample's box sides and hole walls leaned 0.26-0.87 deg, each its own way."""
+    flat open rim): a plane within this angle of upright is made exactly upright, of level exactly level,
+    and an upright one within this angle of parallel or square to the sides (their area-weighted median
+    azimuth) is turned onto them, after which the photos only move it (0: never). The sample's box sides
+    and hole walls leaned 0.26-0.87 deg, each its own way; the photos turned its hole walls 0.7-1.1 deg
+    about the vertical."""
     planes_from_points: bool = True
     """With ``flatten_planes``: each region's plane is refitted to the SfM points on it (within
     ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 20 points
