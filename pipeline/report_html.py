@@ -294,7 +294,13 @@ def write_report_html(workspace: Path) -> Path:
             thumbs.append(f'<figure class="rejected"><figcaption>{html.escape(str(s))}</figcaption></figure>')
         parts.append("<h2>Photos</h2><div class=grid>" + "".join(thumbs) + "</div>")
         keys = ("images_registered", "images_total", "reprojection_error_px", "points", "pose_source")
-        parts.append(_table([(k, sfm.get(k)) for k in keys if k in sfm]))
+        rows = [(k, sfm.get(k)) for k in keys if k in sfm]
+        refinement = sfm.get("refinement") or {}
+        if refinement.get("keypoints"):  # stages/sfm/refine.py
+            kp = refinement["keypoints"]
+            rows += [("keypoints refined", f"{kp['refined']} of {kp['observations'] - kp['references']}"),
+                     ("reprojection_error_px before refinement", refinement.get("reprojection_error_px_before"))]
+        parts.append(_table(rows))
         if "pose_error" in sfm:
             parts.append("<h3>Pose error against the truth</h3>" + _table(list(sfm["pose_error"].items())))
 

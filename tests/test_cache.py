@@ -50,6 +50,10 @@ def test_second_run_is_all_cache_hits(turntable, turntable_run, tmp_path):
 
     page = write_report_html(ws).read_text()
     assert "cached (" in page and f"<td>{saved['stages']['rays']['compute_seconds']:.4g}</td>" in page
+    # the keypoint refinement's own figures (stages/sfm/refine.py) are on the page
+    kp = saved["sfm"]["refinement"]["keypoints"]
+    assert 0 < kp["refined"] <= kp["observations"] - kp["references"]
+    assert f"<td>keypoints refined</td><td>{kp['refined']} of {kp['observations'] - kp['references']}</td>" in page
 
 
 def test_changed_rays_option_reruns_rays_only(turntable, turntable_run, tmp_path):
