@@ -15,7 +15,8 @@ Convention choice: we apply EXIF orientation ourselves (PIL ``exif_transpose``) 
 upright pixels; COLMAP itself ignores the orientation tag while cv2.imread would apply it.
 
 The package: ingest.py (the photo folder), features.py (camera groups, SIFT), mapping.py (matching,
-mapping, principal point, geometry checks), known_poses.py (--poses); run() below ties them together.
+mapping, principal point, geometry checks), refine.py (keypoints aligned along each track, outliers
+dropped, bundle adjustment again), known_poses.py (--poses); run() below ties them together.
 """
 from __future__ import annotations
 
