@@ -87,3 +87,15 @@ def test_refinement_brings_a_real_model_closer_to_the_true_cameras(turntable, tu
     # (reprojection error 0.27 -> 0.047 px)
     assert after["rotation_error_deg_median"] < 0.5 * before["rotation_error_deg_median"]
     assert after["center_error_rel_median"] < 0.5 * before["center_error_rel_median"]
+
+
+def test_the_torch_sampler_matches_bilinear():
+    from stages.sfm.refine import _sampler
+
+    image = np.stack([_texture(seed=s) for s in range(3)], -1)
+    rng = np.random.default_rng(2)
+    x, y = rng.uniform(-2, 245, (40, 9)), rng.uniform(-2, 205, (40, 9))  # some past the border: clamped
+    want = bilinear(image, x, y)
+    got = _sampler(image)(x, y)
+    assert got.shape == want.shape == (40, 9, 3)
+    assert np.abs(got - want).max() < 1e-5

@@ -40,6 +40,26 @@ def bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return top * (1 - fy) + bottom * fy
 
 
+def _sampler(image: np.ndarray):
+    """bilinear() on an (H, W, C) image through torch's grid_sample (on the GPU where there is one):
+    the sampling is most of the alignment's time, and grid_sample took a fifth of numpy's on 2 cores.
+    Coordinates are normalised in float64 before the cast, so they keep ~1e-4 px at 2000 px."""
+    import torch
+
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    h, w, c = image.shape
+    tensor = torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32))[None].to(device)
+
+    def sample(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        grid = np.stack([2.0 * x / (w - 1) - 1.0, 2.0 * y / (h - 1) - 1.0], -1).reshape(1, -1, 1, 2)
+        grid = torch.from_numpy(grid.astype(np.float32)).to(device)
+        out = torch.nn.functional.grid_sample(tensor, grid, mode="bilinear", padding_mode="border",
+                                              align_corners=True)
+        return out[0, :, :, 0].T.cpu().numpy().reshape(*x.shape, c)
+
+    return sample
+
+
 def patch_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
     """The patch's pixel offsets (P, 2) and a Gaussian window over them (P,) that favours the centre,
     where the local-plane warp holds best."""
@@ -55,37 +75,45 @@ def align_patches(template: np.ndarray, image: np.ndarray, grad_x: np.ndarray, g
                   iterations: int = 10, tolerance_px: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gauss-Newton alignment of N template patches (N, P) into one image: the patch point at offset g
     lies at centre + shift + A g, with I(x) = gain * template + bias. centre (N, 2) and affine (N, 2, 2)
-    start it, in array coordinates. Stops after ``iterations`` or once no shift moves by more than
-    ``tolerance_px``. Returns the shift (N, 2), the final affine (N, 2, 2) and the windowed normalised
+    start it, in array coordinates. A patch stops after ``iterations``, or once its shift moves by less
+    than ``tolerance_px``. Returns the shift (N, 2), the final affine (N, 2, 2) and the windowed normalised
     cross-correlation (N,) of the template with the warped patch."""
     n = len(template)
-    stacked = np.stack([image, grad_x, grad_y], -1).astype(np.float32)  # sampling is most of the time
+    sample = _sampler(np.stack([image, grad_x, grad_y], -1))
     shift = np.zeros((n, 2))
     A = np.array(affine, dtype=np.float64, copy=True)
     gain, bias = np.ones(n), np.zeros(n)
-    gx, gy = offsets[:, 0], offsets[:, 1]
+    gx, gy = offsets[:, 0].astype(np.float32), offsets[:, 1].astype(np.float32)
+    template32, window32 = template.astype(np.float32), window.astype(np.float32)
     eye = 1e-9 * np.eye(N_PARAMS)
 
-    def warp():
-        return centre[:, None, :] + shift[:, None, :] + np.matmul(offsets[None], A.transpose(0, 2, 1))
+    def warp(k=slice(None)):
+        return centre[k, None, :] + shift[k, None, :] + np.matmul(offsets[None], A[k].transpose(0, 2, 1))
 
+    active = np.arange(n)  # a patch whose shift moved less than tolerance_px is done
     for _ in range(iterations):
-        warped = warp()
-        sampled = bilinear(stacked, warped[..., 0], warped[..., 1])
+        if not len(active):
+            break
+        k = active
+        warped = warp(k)
+        sampled = sample(warped[..., 0], warped[..., 1])
         I, Ix, Iy = sampled[..., 0], sampled[..., 1], sampled[..., 2]
-        residual = I - (gain[:, None] * template + bias[:, None])
-        J = np.stack([Ix, Iy, Ix * gx, Ix * gy, Iy * gx, Iy * gy, -template, -np.ones_like(template)], 1)
-        Jw = J * window
-        H = np.matmul(Jw, J.transpose(0, 2, 1)) + eye
-        b = np.matmul(Jw, residual[..., None])
+        T = template32[k]
+        residual = I - (gain[k, None] * T + bias[k, None]).astype(np.float32)
+        # float32 normal equations: their terms are sums of 225 products of intensities and gradients
+        J = np.empty((len(k), N_PARAMS, len(offsets)), np.float32)
+        J[:, 0], J[:, 1], J[:, 6], J[:, 7] = Ix, Iy, -T, -1.0
+        J[:, 2], J[:, 3], J[:, 4], J[:, 5] = Ix * gx, Ix * gy, Iy * gx, Iy * gy
+        Jw = J * window32
+        H = np.matmul(Jw, J.transpose(0, 2, 1)).astype(np.float64) + eye
+        b = np.matmul(Jw, residual[..., None]).astype(np.float64)
         step = -np.linalg.solve(H, b)[..., 0]
         step[~np.isfinite(step).all(1)] = 0.0
-        shift += step[:, :2]
-        A += step[:, 2:6].reshape(n, 2, 2)
-        gain += step[:, 6]
-        bias += step[:, 7]
-        if np.abs(step[:, :2]).max(initial=0.0) < tolerance_px:
-            break
+        shift[k] += step[:, :2]
+        A[k] += step[:, 2:6].reshape(len(k), 2, 2)
+        gain[k] += step[:, 6]
+        bias[k] += step[:, 7]
+        active = k[np.abs(step[:, :2]).max(1) >= tolerance_px]
     warped = warp()
     I = bilinear(image, warped[..., 0], warped[..., 1])
     Iz = I - (I * window).sum(1, keepdims=True) / window.sum()
