@@ -38,7 +38,7 @@ from .mapping import _map, _match, _refine_principal_point, deterministic_thread
 from .refine import refine_model
 
 NAME = "sfm"
-VERSION = 8
+VERSION = 9
 REQUIRES: tuple = ()
 SECTION = "sfm"
 
