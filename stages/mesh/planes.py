@@ -106,7 +106,9 @@ def find_planes(vertices, triangles, tol: float, max_angle_deg: float = 15.0, mi
             fitted = region
             for _ in range(2):  # refit on the region's core: its rim's faces (an edge's bevel) pull the plane
                 res = np.abs(v[f[region]] @ n_r - d_r).max(1)
-                core = region[(res < 2.5 * np.sqrt(np.mean(res ** 2))) & (np.abs(normals[region] @ n_r) > np.cos(np.radians(15)))]
+                # a robust scale: a lump fused onto the region (the sample's 8 mm block in a hole corner)
+                # inflated the RMS enough to stay in the core, and leaned that wall 1.2 deg
+                core = region[(res < 2.5 * 1.4826 * np.median(res)) & (np.abs(normals[region] @ n_r) > np.cos(np.radians(15)))]
                 if len(core) < 3:
                     break
                 n_r, d_r = _plane_fit(v[f[core]].reshape(-1, 3), np.repeat(areas[core], 3))
