@@ -315,3 +315,22 @@ def test_upright_planes_near_parallel_or_square_to_the_sides_are_turned_onto_the
     assert turned[5] == 0.0 and np.allclose(planes[5]["normal"][:2], [np.cos(np.radians(30)), np.sin(np.radians(30))])
     # each keeps its place at the centre of its faces
     assert abs(planes[4]["normal"] @ planes[4]["centre"] - planes[4]["offset"]) < 1e-12
+
+
+def test_a_lump_fused_onto_a_region_does_not_lean_its_plane():
+    """A flat 60 x 40 grid with 0.03 of noise and a lump 0.5 high over a tenth of it, in one corner:
+    within the tolerance, so in the region (the sample's 8 mm block in a hole corner was). The core
+    refit trims by the median residual, so the plane stays level (measured 0.002 deg; trimmed by the
+    RMS, which the lump itself inflates, it leaned 0.23 deg)."""
+    rng = np.random.default_rng(0)
+    x, y = np.meshgrid(np.arange(61.0), np.arange(41.0))
+    z = rng.normal(0, 0.03, x.shape) + 0.5 * ((x > 60 * (1 - np.sqrt(0.1))) & (y > 40 * (1 - np.sqrt(0.1))))
+    v = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)
+    idx = np.arange(61 * 41).reshape(41, 61)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    planes = find_planes(v, f, 1.0, 30.0)
+    big = max(planes, key=lambda p: p["area"])
+    assert big["area"] > 0.9 * 60 * 40
+    tilt = np.degrees(np.arccos(min(1.0, abs(big["normal"][2]))))
+    assert tilt < 0.05
