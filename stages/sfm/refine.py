@@ -131,7 +131,7 @@ def _grey(path: Path, blur_px: float):
     image = image.astype(np.float64) / 255.0
     if blur_px > 0:
         image = cv2.GaussianBlur(image, (0, 0), blur_px)
-    return image, np.gradient(image, axis=1), np.gradient(image, axis=0)
+    return image
 
 
 def _observations(rec):
@@ -225,7 +225,7 @@ def refine_keypoints(rec, image_dir: Path, radius: int = 7, min_ncc: float = 0.8
         sel = targets[image[targets] == iid]
         uv = _project(rec, iid, corners[point[sel]].reshape(-1, 3)).reshape(len(sel), 3, 2)
         affine[sel] = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], -1)  # columns: d(uv)/du, d(uv)/dv
-    images = {}
+    images = {}  # the grey photos only (13 MB at 1600 x 1067); gradients are taken per target photo
 
     def grey(iid):
         if iid not in images:
@@ -242,7 +242,8 @@ def refine_keypoints(rec, image_dir: Path, radius: int = 7, min_ncc: float = 0.8
     # templates are read per reference image, alignment runs per target image, in chunks
     for iid in (progress(np.unique(image[todo])) if progress else np.unique(image[todo])):
         sel_all = todo[image[todo] == iid]
-        img, gx, gy = grey(iid)
+        img = grey(iid)
+        gx, gy = np.gradient(img, axis=1), np.gradient(img, axis=0)
         h, w = img.shape
         for s in range(0, len(sel_all), chunk):
             sel = sel_all[s:s + chunk]
@@ -251,7 +252,7 @@ def refine_keypoints(rec, image_dir: Path, radius: int = 7, min_ncc: float = 0.8
             inside = np.ones(len(sel), bool)
             for rid in np.unique(image[ro]):
                 m = image[ro] == rid
-                rimg = grey(rid)[0]
+                rimg = grey(rid)
                 c = xy[ro[m]] - 0.5
                 pts = c[:, None, :] + offsets[None]
                 template[m] = bilinear(rimg, pts[..., 0], pts[..., 1])
