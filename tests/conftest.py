@@ -23,7 +23,11 @@ def pytest_configure(config):
     import faulthandler
     import os
 
-    import pycolmap  # noqa: F401
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError as e:
+        raise pytest.UsageError(f"{e}: this Python lacks the pinned packages. Run `make test` (it creates .venv "
+                                "and installs requirements.txt), or .venv/bin/python -m pytest") from None
 
     faulthandler.disable()
     faulthandler.enable(file=os.dup(sys.stderr.fileno()), all_threads=True)
