@@ -63,9 +63,9 @@ def _sampler(image: np.ndarray):
 def patch_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
     """The patch's pixel offsets (P, 2) and a Gaussian window over them (P,) that favours the centre,
     where the local-plane warp holds best."""
-    v = np.arange(-radius, radius + 1, dtype=np.float64)
-    gx, gy = np.meshgrid(v, v)
-    offsets = np.stack([gx.ravel(), gy.ravel()], 1)
+    from pipeline.photometric import patch_offsets as square_patch
+
+    offsets = square_patch(radius, 1)
     window = np.exp(-(offsets ** 2).sum(1) / (2 * (radius / 1.5) ** 2))
     return offsets, window
 
