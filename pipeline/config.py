@@ -469,6 +469,17 @@ class MeshConfig:
     azimuth) is turned onto them, after which the photos only move it (0: never). The sample's box sides
     and hole walls leaned 0.26-0.87 deg, each its own way; the photos turned its hole walls 0.7-1.1 deg
     about the vertical."""
+    plane_square_photo_deg: float = 3.0
+    """... and a plane the photos placed within this wider angle of square (level, or upright and
+    parallel or square to the sides) is squared when they score the square plane no more than
+    ``plane_square_photo_ncc`` under the placed one (0: never). A dark wall's lean is beyond what the
+    photos can judge: with another field seed one of the sample's hole walls came out of the fusion
+    leaning 1.26 deg, the photos turned it 0.2 deg, and the square plane scored 0.0006 over it."""
+    plane_square_photo_ncc: float = 0.001
+    """The NCC (mean over the view pairs, on the same pixels) that squaring a plane may lose. On the
+    sample's well-seen sides a turn of 0.5 / 1 / 1.5 deg off square loses 0.0008 / 0.003 / 0.006-0.009
+    (the top: 0.004 / 0.015 / 0.032); the true square plane scored within 0.0007 of the photos' own
+    optimum. So a draft of 1.5 deg that the photos see as well as those sides keeps its lean."""
     planes_from_points: bool = True
     """With ``flatten_planes``: each region's plane is refitted to the SfM points on it (within
     ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 20 points

@@ -18,25 +18,29 @@ E1 /= np.linalg.norm(E1)
 E2 = np.cross(NORMAL, E1)
 
 
-def texture(X):
+def texture(X, e1=E1, e2=E2):
     """A band-limited pattern in the plane's own coordinates, 5 to 12 pixels a period."""
-    a, b = X @ E1, X @ E2
+    a, b = X @ e1, X @ e2
     out = np.full(a.shape, 0.5)
     for angle, wavelength, phase in WAVES:
         out += 0.07 * np.sin(2 * np.pi * (np.cos(angle) * a + np.sin(angle) * b) / wavelength + phase)
     return out
 
 
-def render(c2w, textured=True, ss=4):
-    """The plane n . x = OFFSET as a grey image (4x4 supersampled); the background (misses) is 0."""
+def render(c2w, textured=True, ss=4, normal=NORMAL, offset=OFFSET):
+    """The plane normal . x = offset as a grey image (4x4 supersampled); the background (misses) is 0."""
+    normal = np.asarray(normal, float)
+    e1 = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(normal, e1)
     img = np.zeros((H, W))
     vv, uu = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     for a in (np.arange(ss) + 0.5) / ss:
         for b in (np.arange(ss) + 0.5) / ss:
             d = np.stack([uu + a, vv + b, np.ones_like(uu, float)], -1) @ np.linalg.inv(K).T @ c2w[:3, :3].T
-            t = (OFFSET - NORMAL @ c2w[:3, 3]) / (d @ NORMAL)
+            t = (offset - normal @ c2w[:3, 3]) / (d @ normal)
             X = c2w[:3, 3] + t[..., None] * d
-            img += np.where(t > 0, texture(X) if textured else 0.5, 0.0) / ss ** 2
+            img += np.where(t > 0, texture(X, e1, e2) if textured else 0.5, 0.0) / ss ** 2
     return img.astype(np.float32)
 
 
@@ -240,6 +244,43 @@ def test_a_fill_in_a_hole_corner_goes_onto_the_two_walls_and_a_face_elsewhere_is
     snapped, _ = flatten(v, f, [planes[i] for i in keep], 0.5, extra=extra[:, keep])
     inside = fill & (v[:, 2] > 1) & (v[:, 2] < 19)
     assert np.abs(sdf(v[inside])).max() > 2.0 and np.abs(sdf(snapped[inside])).max() < 1e-6
+
+
+def _wall(lean_deg):
+    """An upright wall through CENTRE (normal x), turned ``lean_deg`` out of upright about y, seen by
+    six cameras on its +x side; returns (views, normal)."""
+    normal = np.array([np.cos(np.radians(lean_deg)), 0.0, np.sin(np.radians(lean_deg))])
+    c2ws = [look_at(CENTRE + normal + 0.35 * np.array([0.0, np.cos(a), np.sin(a)]), CENTRE)
+            for a in np.radians([0, 60, 120, 180, 240, 300])]
+    return [pp.View(K, c2w, render(c2w, normal=normal, offset=float(normal @ CENTRE))) for c2w in c2ws], normal
+
+
+@pytest.mark.parametrize("true_lean", [0.0, 1.5])
+def test_a_plane_leaning_past_the_squaring_limit_is_squared_only_where_the_photos_agree(true_lean):
+    """The fused wall leans 2 deg: past mesh.plane_square_deg, within mesh.plane_square_photo_deg.
+    An upright wall: the photos place it within 0.01 deg of upright, the square plane scores the same
+    (measured 1e-7 under), and it is squared exactly. A wall that truly leans 1.5 deg (a draft): the
+    square plane scores 0.0097 under the placed one (1 deg: 0.0043, 2 deg: 0.017), ten times the NCC
+    that squaring may lose, and it keeps its lean."""
+    from pipeline.config import MeshConfig
+
+    drop = MeshConfig().plane_square_photo_ncc
+    views, truth = _wall(true_lean)
+    fused = np.array([np.cos(np.radians(2.0)), 0.0, np.sin(np.radians(2.0))])
+    v, f = plane_mesh(fused, float(fused @ CENTRE) + 0.01)
+    planes = find_planes(v, f, 0.01, 15.0, 0.0)
+    info = pp.refine_planes(planes, v, f, views, span=0.06, max_tilt_deg=5.0, levelled=True, tol=0.01,
+                            square_deg=MeshConfig().plane_square_photo_deg, square_ncc_drop=drop)[0]
+    assert pp.placed(info), info
+    test = info["square_by_photos"]
+    n = planes[0]["normal"] * np.sign(planes[0]["normal"][0])
+    if true_lean == 0.0:
+        assert test["taken"] and n[2] == 0.0 and abs(test["ncc_placed"] - test["ncc_square"]) < 0.1 * drop
+    else:
+        assert not test["taken"] and test["ncc_placed"] - test["ncc_square"] > 5 * drop
+        assert np.degrees(np.arccos(min(1.0, n @ truth))) < 0.1
+    # squared or not, the plane passes where the wall is at its centre
+    assert abs(n @ CENTRE - planes[0]["offset"] * np.sign(planes[0]["normal"][0])) < 1e-3
 
 
 def test_squaring_a_plane_keeps_its_place_at_the_centre():

@@ -31,7 +31,7 @@ from .ground import (_join_pinched, boundary_loops, close_to_ground, ground_outl
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
 NAME = "mesh"
-VERSION = 21
+VERSION = 22
 REQUIRES = ("sfm", "rays", "fuse")
 SECTION = "mesh"
 

@@ -166,7 +166,8 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         plane_points = points if cfg.planes_from_points else None
         band = cfg.ground_band_voxels * voxel
         square_deg = cfg.plane_square_deg if levelled else 0.0
-        photo = ((views, cfg.plane_photo_span_voxels * voxel, cfg.plane_photo_tilt_deg)
+        photo = ((views, cfg.plane_photo_span_voxels * voxel, cfg.plane_photo_tilt_deg, cfg.plane_square_photo_deg,
+                  cfg.plane_square_photo_ncc)
                  if views and cfg.planes_photometric else None)
         v, f, col, steps["planes"] = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel,
                                                   cfg.plane_max_angle_deg, cfg.plane_min_area_fraction * area,

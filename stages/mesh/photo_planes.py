@@ -318,12 +318,16 @@ def _peak(values: np.ndarray, scores: np.ndarray):
 def refine_plane(views, labels, region: int, normal, offset: float, centre, span: float, upright: bool,
                  fixed: bool, max_tilt_deg: float, win: int = 5, min_std: float = 0.02, min_pixels: int = 60,
                  max_refs: int = 12, sources: int = 3, coarse_steps: int = 21, max_pixels: int = 60000,
-                 min_ncc: float = 0.5):
+                 min_ncc: float = 0.5, square=None, square_ncc_drop: float = 0.0):
     """One region's plane placed by the photos: its offset swept over +-``span``; then its tilt about
     ``centre`` over +-``max_tilt_deg`` (an ``upright`` plane only about the vertical, a ``fixed`` one not
     at all, any other about two axes); then the offset once more, finer, over three coarse steps. A
     region whose best coarse score stays under ``min_ncc`` is left (on robovision's dim, shiny objects
     the best planes score 0.1-0.4, against 0.85-0.98 on the sample's textured faces).
+    ``square``: a function of the placed plane's normal giving the square one nearest it (or None); that
+    plane, its offset swept as the last, is taken instead when on the same pixels its score is at most
+    ``square_ncc_drop`` under the placed plane's: where the photos cannot tell the two apart (a dark
+    wall), the square one is the better guess.
     Returns (normal, offset, info), or (None, None, {"skipped": why}) when too few views see it or an
     optimum lies at the end of a sweep (outside it)."""
     n0 = n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
@@ -397,13 +401,27 @@ def refine_plane(views, labels, region: int, normal, offset: float, centre, span
     d_fine, _ = sweep_offset(n, d, 3 * step, 25, every=True)
     if d_fine is None:
         return skipped("the photos agree best at the end of the fine offsets tried")
+    squared = {}
+    m = square(n) if square is not None else None
+    if m is not None and not np.array_equal(m, n):
+        d_m, _ = sweep_offset(m, float(m @ c) + (d_fine - n @ c), 3 * step, 25, every=True)
+        if d_m is not None:
+            placed_ncc, square_ncc = sweep([(n, d_fine), (m, d_m)], every=True)
+            squared = {"square_deg": float(np.degrees(np.arccos(np.clip(m @ n, -1, 1)))),
+                       "ncc_placed": float(placed_ncc), "ncc_square": float(square_ncc),
+                       "taken": bool(square_ncc >= placed_ncc - square_ncc_drop)}
+            if squared["taken"]:
+                n, d_fine = m, d_m
     end = sweep([(n, d_fine)])
     pixels = sum(int(pp.fixed.sum()) for pp in used[0])
     turned = float(np.degrees(np.arccos(np.clip(n @ n0, -1, 1))))
     # how far the plane moved along its normal at the region's centre
     shift = float((n0 @ c - d0) - (n @ c - d_fine))
-    return n, d_fine, {"pairs": len(used[0]), "pixels": pixels, "shift": shift, "turned_deg": turned,
-                       "ncc_before": float(start[0]), "ncc_after": float(end[0])}
+    info = {"pairs": len(used[0]), "pixels": pixels, "shift": shift, "turned_deg": turned,
+            "ncc_before": float(start[0]), "ncc_after": float(end[0])}
+    if squared:
+        info["square_by_photos"] = squared
+    return n, d_fine, info
 
 
 def placed(info) -> bool:
@@ -412,13 +430,26 @@ def placed(info) -> bool:
 
 
 def refine_planes(planes: list[dict], vertices, triangles, views: list[View], span: float, max_tilt_deg: float,
-                  levelled: bool, tol: float) -> list[dict]:
+                  levelled: bool, tol: float, square_deg: float = 0.0, square_ncc_drop: float = 0.0) -> list[dict]:
     """refine_plane for each region (find_planes's dicts, updated in place: normal, offset). In a
     ``levelled`` frame a plane already exactly upright or level (square_planes) stays so, and a level one
     or one square to the sides is only moved, not turned. Returns per
     plane its info ({"skipped": why} where it was left as it was). ``tol``: how near its plane a surface
-    point belongs to a region (region_labels)."""
+    point belongs to a region (region_labels). With ``square_deg`` (levelled only) a plane the photos
+    placed within that angle of square (planes.nearest_square: level, or upright and onto the sides) is
+    squared when the photos score the square plane at most ``square_ncc_drop`` under it (refine_plane)."""
+    from .planes import nearest_square, sides_azimuth
+
     labels = region_labels(views, vertices, triangles, planes, tol)
+    square = None
+    if levelled and square_deg > 0:
+        # the sides square_planes turned the walls onto, else their direction as this wider limit sees it
+        onto = [p["normal"] for p in planes if p.get("square_to_sides")]
+        sides = float(np.arctan2(onto[0][1], onto[0][0])) if onto else sides_azimuth(planes, square_deg)
+
+        def square(n):
+            sq = nearest_square(n, sides, square_deg)
+            return None if sq is None else sq[0]
     out: list[dict] = []
     for i, p in enumerate(planes):
         n = np.asarray(p["normal"], np.float64)
@@ -426,7 +457,8 @@ def refine_planes(planes: list[dict], vertices, triangles, views: list[View], sp
         # a level plane, or an upright one square to the sides (square_planes), keeps its orientation
         fixed = levelled and (abs(abs(n[2]) - 1.0) < 1e-9 or bool(p.get("square_to_sides")))
         normal, offset, info = refine_plane(views, labels, i, n, float(p["offset"]), p["centre"], span, upright,
-                                            fixed, max_tilt_deg)
+                                            fixed, max_tilt_deg, square=None if fixed else square,
+                                            square_ncc_drop=square_ncc_drop)
         if normal is not None:
             p["normal"], p["offset"] = normal, offset
         out.append(info)
