@@ -480,6 +480,14 @@ class MeshConfig:
     sample's well-seen sides a turn of 0.5 / 1 / 1.5 deg off square loses 0.0008 / 0.003 / 0.006-0.009
     (the top: 0.004 / 0.015 / 0.032); the true square plane scored within 0.0007 of the photos' own
     optimum. So a draft of 1.5 deg that the photos see as well as those sides keeps its lean."""
+    plane_relief_voxels: float = 6.0
+    """Relief up to this many fusion voxels high that the snap of a plane the photos placed left, and
+    that the plane's region encloses (a lump fused onto a face), is tested by the photos: carried
+    between the views at the mesh's depth and at the plane's (photo_planes.relief_seen), it is snapped
+    onto the plane when the plane scores no more than ``plane_relief_photo_ncc`` under the relief (0:
+    not tested)."""
+    plane_relief_photo_ncc: float = 0.0
+    """The NCC the plane may score under a relief's own surface, and the relief still be snapped."""
     planes_from_points: bool = True
     """With ``flatten_planes``: each region's plane is refitted to the SfM points on it (within
     ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 20 points

@@ -375,3 +375,72 @@ def test_a_lump_fused_onto_a_region_does_not_lean_its_plane():
     assert big["area"] > 0.9 * 60 * 40
     tilt = np.degrees(np.arccos(min(1.0, abs(big["normal"][2]))))
     assert tilt < 0.05
+
+
+def _domed_grid(height, radius=0.12, n=24, half=0.4):
+    """The plane z = 0 as a grid about the origin with a dome of ``height`` (0: none) in its middle."""
+    s = np.linspace(-half, half, n + 1)
+    a, b = np.meshgrid(s, s, indexing="ij")
+    r2 = (a ** 2 + b ** 2).ravel() / radius ** 2
+    v = np.c_[a.ravel(), b.ravel(), height * np.clip(1 - r2, 0, None)]
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    q = np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1)
+    return v, np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+
+
+def _render_mesh(c2w, v, f, ss=2):
+    """A mesh as a grey image, ray cast (2x2 supersampled), its texture a band-limited pattern of the
+    3-D point (the dome shows its own texture, not the plane's under it); misses are 0."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    img = np.zeros((H, W))
+    vv, uu = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    for a in (np.arange(ss) + 0.5) / ss:
+        for b in (np.arange(ss) + 0.5) / ss:
+            d = np.stack([uu + a, vv + b, np.ones_like(uu, float)], -1).reshape(-1, 3) @ np.linalg.inv(K).T @ c2w[:3, :3].T
+            rays = np.concatenate([np.broadcast_to(c2w[:3, 3], d.shape), d], 1).astype(np.float32)
+            t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+            X = c2w[:3, 3] + np.where(np.isfinite(t), t, 0)[:, None] * d
+            tex = texture(X, np.array([1.0, 0, 0]), np.array([0, 1.0, 0])) + 0.05 * np.sin(2 * np.pi * X[:, 2] / 0.05)
+            img += (np.where(np.isfinite(t), tex, 0.0) / ss ** 2).reshape(H, W)
+    return img.astype(np.float32)
+
+
+def test_relief_enclosed_by_a_region_is_found_and_one_rising_past_the_limit_is_not():
+    from stages.mesh.planes import enclosed_relief
+
+    v, f = _domed_grid(0.08)
+    planes = find_planes(v, f, 0.01, 15.0, 0.0)
+    p = max(planes, key=lambda p: p["area"])
+    near = reach(v, f, p, 0.02)
+    found = enclosed_relief(v, f, p, near, 0.12)
+    dome = v[:, 2] > 0.02
+    assert len(found) == 1 and set(found[0]) == set(np.nonzero(dome)[0])
+    # with a lower limit its top rises past it: what is left is joined to that, a wall rising from the face
+    assert enclosed_relief(v, f, p, near, 0.05) == []
+
+
+@pytest.mark.parametrize("real", [True, False])
+def test_relief_the_photos_show_is_kept_and_a_lump_they_do_not_is_not(real):
+    """A dome 0.08 high (2 pixels of parallax between the views) on a textured plane, in the mesh;
+    in the photos only where it is ``real``. The photos agree with the dome where it is there (measured
+    NCC 0.994 at the mesh's depth against 0.689 at the plane's) and with the plane where it is not
+    (0.998 against 0.688)."""
+    from stages.mesh.planes import enclosed_relief
+
+    v, f = _domed_grid(0.08)
+    shown = (v, f) if real else _domed_grid(0.0)
+    c2ws = [look_at(np.array([0.35 * np.cos(a), 0.35 * np.sin(a), 1.0]), (0.0, 0.0, 0.0))
+            for a in np.radians([0, 60, 120, 180, 240, 300])]
+    views = [pp.View(K, c2w, _render_mesh(c2w, *shown)) for c2w in c2ws]
+    planes = find_planes(v, f, 0.01, 15.0, 0.0)
+    p = max(planes, key=lambda p: p["area"])
+    relief = enclosed_relief(v, f, p, reach(v, f, p, 0.02), 0.12)[0]
+    seen = pp.relief_seen(views, v, f, p, relief)
+    assert seen["pairs"] >= 6 and seen["pixels"] > 500, seen
+    if real:
+        assert seen["ncc_surface"] > seen["ncc_plane"] + 0.05
+    else:
+        assert seen["ncc_plane"] > seen["ncc_surface"] + 0.05

@@ -52,6 +52,15 @@ def poisson_surface(ms, depth: int, log=None, trim_distance: float = 0.0) -> dic
     return info
 
 
+def _relief_note(info: dict) -> str:
+    """The log's words for the relief flatten_mesh tested on the placed planes."""
+    snapped, kept = info.get("relief_snapped", 0), info.get("relief_kept", 0)
+    if not snapped and not kept:
+        return ""
+    return (f"; {snapped} lump(s) or pit(s) the photos do not show snapped onto their plane"
+            + (f", {kept} they show kept" if kept else ""))
+
+
 def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson_voxel: float | None = None,
                voxel: float | None = None, points=None, levelled: bool = False, views=None):
     """pymeshlab cleanup: duplicates, degenerate faces, small pieces, non-manifold edges, small holes,
@@ -160,14 +169,16 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     corners = []  # concave corners of known planes, for the re-extraction
     on_ground = "ground" in steps and "skipped" not in steps["ground"]  # the underside closed onto z = 0
     if voxel and cfg.flatten_planes and len(f):
+        from .photo_planes import PhotoPlanes
         from .planes import flatten_mesh
 
         area = surface_area(v, f)
         plane_points = points if cfg.planes_from_points else None
         band = cfg.ground_band_voxels * voxel
         square_deg = cfg.plane_square_deg if levelled else 0.0
-        photo = ((views, cfg.plane_photo_span_voxels * voxel, cfg.plane_photo_tilt_deg, cfg.plane_square_photo_deg,
-                  cfg.plane_square_photo_ncc)
+        photo = (PhotoPlanes(views, cfg.plane_photo_span_voxels * voxel, cfg.plane_photo_tilt_deg,
+                             cfg.plane_square_photo_deg, cfg.plane_square_photo_ncc,
+                             cfg.plane_relief_voxels * voxel, cfg.plane_relief_photo_ncc)
                  if views and cfg.planes_photometric else None)
         v, f, col, steps["planes"] = flatten_mesh(v, f, col, cfg.plane_tolerance_voxels * voxel,
                                                   cfg.plane_max_angle_deg, cfg.plane_min_area_fraction * area,
@@ -176,7 +187,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         corners = steps["planes"].pop("_corners")
         if log:
             log(f"[mesh] {len(steps['planes']['planes'])} planar region(s) flattened, "
-                f"{steps['planes']['vertices_moved']} vertices moved")
+                f"{steps['planes']['vertices_moved']} vertices moved" + _relief_note(steps["planes"]))
     if voxel and cfg.solid_remesh and len(f) and not boundary_loops(len(v), f):
         # cells no finer than max_faces allows: marching cubes gives about 2 faces per cell of area
         area = surface_area(v, f)
@@ -221,11 +232,15 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                     "regions": [{key: p[key] for key in ("normal", "offset", "area", "faces", "rms_before", "from_points",
                                                          "from_photos")} for p in again["planes"]],
                     "max_move": again["max_move"], "valid_solid": check["valid_solid"], "kept": bool(check["valid_solid"])}
+                if check["valid_solid"]:  # over the passes: a lump snapped in one is gone from the next
+                    for key in ("relief_snapped", "relief_kept"):
+                        steps["planes"][key] += again[key]
                 if check["valid_solid"]:
                     v, f, col = v2, f2, c2
                 if log:
                     log(f"[mesh] after re-extraction {k}, {len(again['planes'])} planar region(s) snapped again"
                         + (f" ({steps['planes']['second_pass']['from_photos']} placed by the photos)" if photo else "")
+                        + _relief_note(again)
                         + ("" if check["valid_solid"] else ": not kept, the result would not be a valid solid"))
     if cfg.despike_angle_deg > 0 and len(f):
         v, steps["despike"] = despike(v, f, cfg.despike_angle_deg)

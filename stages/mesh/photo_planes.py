@@ -28,6 +28,22 @@ import numpy as np
 
 
 @dataclass
+class PhotoPlanes:
+    """What placing planes by the photos takes (mesh.planes_photometric and the keys it names)."""
+    views: list
+    span: float
+    """Offsets tried either side, in the frame's units."""
+    max_tilt_deg: float
+    square_deg: float = 0.0
+    """refine_planes's square test: within this of square (0: none)."""
+    square_ncc_drop: float = 0.0
+    relief_height: float = 0.0
+    """Relief up to this high on a placed plane is tested by the photos (relief_seen; 0: none)."""
+    relief_ncc_drop: float = 0.0
+    """The NCC the plane may score under the relief's own surface, and still take it."""
+
+
+@dataclass
 class View:
     K: np.ndarray
     c2w: np.ndarray
@@ -463,3 +479,100 @@ def refine_planes(planes: list[dict], vertices, triangles, views: list[View], sp
             p["normal"], p["offset"] = normal, offset
         out.append(info)
     return out
+
+
+def _depth_warp(ref: View, src: View, t: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The source image carried onto the reference pixels (u, v) (centres at +0.5) at ray depths ``t``
+    (the ray parameter of the reference's direction K^-1 (u, v, 1), turned into the frame): -1 where
+    the depth is not finite, the point is behind the source or off its image."""
+    import cv2
+
+    d = np.stack([u, v, np.ones_like(u)], -1) @ (ref.c2w[:3, :3] @ np.linalg.inv(ref.K)).T
+    ok = np.isfinite(t) & (t > 0)
+    X = ref.c2w[:3, 3] + np.where(ok, t, 0.0)[..., None] * d
+    w2c = np.linalg.inv(src.c2w)
+    p = (X @ w2c[:3, :3].T + w2c[:3, 3]) @ src.K.T
+    ok &= p[..., 2] > 1e-9
+    z = np.where(ok, p[..., 2], 1.0)
+    mx = np.where(ok, p[..., 0] / z - 0.5, -10.0).astype(np.float32)
+    my = np.where(ok, p[..., 1] / z - 0.5, -10.0).astype(np.float32)
+    return cv2.remap(src.gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+
+
+def relief_seen(views: list[View], vertices, triangles, plane: dict, relief: np.ndarray, win: int = 5,
+                min_std: float = 0.02, min_pixels: int = 10, min_total: int = 50, max_refs: int = 6, sources: int = 2,
+                min_angle_deg: float = 3.0, max_angle_deg: float = 45.0) -> dict:
+    """Whether the photos see a relief on a region (planes.enclosed_relief: ``relief``, vertex indices)
+    or only the plane under it. The mesh is ray cast about the relief in every view; the references are
+    the views where most pixels land on its faces, each with the ``sources`` views nearest in direction
+    to it. Each source is carried onto the reference twice: at the mesh's depth (the relief) and at the
+    plane's (n . x = offset), and compared in windows (windowed_ncc) on the relief's textured pixels.
+    A view takes part where ``min_pixels`` land on the relief (the sample's 4 mm lump is 3 pixels wide
+    in its photos); the windows about them reach onto the plane round it, which both hypotheses carry
+    alike. Returns {"pairs", "pixels", "ncc_surface", "ncc_plane"} (pixel-weighted means), or
+    {"skipped": why} with fewer than ``min_total`` pixels in all."""
+    import open3d as o3d
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    on = np.isin(f, relief).any(1)
+    n, off = np.asarray(plane["normal"], np.float64), float(plane["offset"])
+    centre = v[relief].mean(0)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    seen = []  # per view: (crop box, u, v, mesh depth, relief pixels) or None
+    for view in views:
+        H, W = view.gray.shape
+        w2c = np.linalg.inv(view.c2w)
+        p = (v[relief] @ w2c[:3, :3].T + w2c[:3, 3]) @ view.K.T
+        if (p[:, 2] <= 0).any():
+            seen.append(None)
+            continue
+        px = p[:, :2] / p[:, 2:]
+        x0, y0 = np.maximum(np.floor(px.min(0)).astype(int) - 2 * win, 0)
+        x1, y1 = np.minimum(np.ceil(px.max(0)).astype(int) + 2 * win, [W, H])
+        if x1 - x0 < win or y1 - y0 < win:
+            seen.append(None)
+            continue
+        u, w = np.meshgrid(np.arange(x0, x1) + 0.5, np.arange(y0, y1) + 0.5)
+        d = np.stack([u, w, np.ones_like(u)], -1).reshape(-1, 3) @ (view.c2w[:3, :3] @ np.linalg.inv(view.K)).T
+        rays = np.concatenate([np.broadcast_to(view.c2w[:3, 3], d.shape), d], 1).astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        t = hit["t_hit"].numpy().astype(np.float64).reshape(u.shape)
+        prim = hit["primitive_ids"].numpy().reshape(u.shape)
+        mine = np.isfinite(t) & on[np.where(np.isfinite(t), prim, 0).astype(np.int64)]
+        seen.append((x0, y0, x1, y1, u, w, t, mine) if mine.sum() >= min_pixels else None)
+    counts = np.array([0 if s is None else int(s[7].sum()) for s in seen])
+    refs = [int(i) for i in np.argsort(-counts, kind="stable")[:max_refs] if counts[i] >= min_pixels]
+    seeing = [i for i in range(len(views)) if counts[i] >= min_pixels]
+    if not refs:
+        return {"skipped": f"no view sees {min_pixels} pixels of it"}
+
+    def direction(i):
+        d = views[i].c2w[:3, 3] - centre
+        return d / np.linalg.norm(d)
+
+    pairs, pixels, surface, flat = 0, 0, 0.0, 0.0
+    for r in refs:
+        x0, y0, x1, y1, u, w, t, mine = seen[r]
+        ref = views[r]
+        d = np.stack([u, w, np.ones_like(u)], -1) @ (ref.c2w[:3, :3] @ np.linalg.inv(ref.K)).T
+        denom = d @ n
+        t_plane = np.where(np.abs(denom) > 1e-12, (off - n @ ref.c2w[:3, 3]) / np.where(denom == 0, 1.0, denom), np.inf)
+        near = sorted((float(np.degrees(np.arccos(np.clip(direction(s) @ direction(r), -1, 1)))), s)
+                      for s in seeing if s != r)
+        for _, s in [a for a in near if min_angle_deg <= a[0] <= max_angle_deg][:sources]:
+            at_mesh = _depth_warp(ref, views[s], t, u, w)
+            at_plane = _depth_warp(ref, views[s], t_plane, u, w)
+            mask = (at_mesh >= 0) & (at_plane >= 0)
+            gray = ref.gray[y0:y1, x0:x1]
+            _, fixed = windowed_ncc(gray, gray, mask, win, min_std)
+            fixed &= mine
+            if fixed.sum() < min_pixels:
+                continue
+            k = int(fixed.sum())
+            surface += k * float(windowed_ncc(gray, at_mesh, mask, win, min_std)[0][fixed].mean())
+            flat += k * float(windowed_ncc(gray, at_plane, mask, win, min_std)[0][fixed].mean())
+            pairs, pixels = pairs + 1, pixels + k
+    if pixels < min_total:
+        return {"skipped": f"the view pairs share {pixels} textured pixels of it, under {min_total}"}
+    return {"pairs": pairs, "pixels": pixels, "ncc_surface": surface / pixels, "ncc_plane": flat / pixels}

@@ -199,6 +199,35 @@ def reach(vertices, triangles, plane: dict, tol: float) -> np.ndarray:
     return near & np.isin(comp, np.unique(comp[own]))
 
 
+def enclosed_relief(vertices, triangles, plane: dict, near: np.ndarray, max_height: float,
+                    min_vertices: int = 5) -> list[np.ndarray]:
+    """Relief on a region that its plane's snap left: the connected sets of vertices not in ``near``
+    (the snap's own), within ``max_height`` of the plane on either side, whose every neighbour outside
+    the set is in ``near``: a lump or a pit the snapped face surrounds. A set joined to anything else (a
+    wall rising from the face, the next face past an edge) is not relief of this plane. Returns the
+    sets' vertex indices, each of ``min_vertices`` or more. A lump fused onto a face (the sample's hole
+    walls carry density blobs 3-5 mm proud of them) is one; so is a real boss, which the photos then
+    keep (photo_planes.relief_seen)."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import connected_components
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    near = np.asarray(near, bool)
+    height = np.abs(v @ np.asarray(plane["normal"], np.float64) - plane["offset"])
+    cand = ~near & (height <= max_height)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    inner = e[cand[e[:, 0]] & cand[e[:, 1]]]
+    graph = sparse.coo_matrix((np.ones(len(inner)), (inner[:, 0], inner[:, 1])), shape=(len(v), len(v)))
+    _, comp = connected_components(graph, directed=False)
+    # a set with a neighbour that is neither in it nor snapped is joined to something else
+    leaks = e[cand[e[:, 0]] & ~cand[e[:, 1]] & ~near[e[:, 1]], 0]
+    joined = np.zeros(comp.max() + 1, bool)
+    joined[comp[leaks]] = True
+    sets = np.unique(comp[cand])
+    sizes = np.bincount(comp[cand], minlength=comp.max() + 1)
+    return [np.nonzero(cand & (comp == c))[0] for c in sets if not joined[c] and sizes[c] >= min_vertices]
+
+
 def _outward(v: np.ndarray, f: np.ndarray, planes: list[dict]) -> list[tuple[np.ndarray, float]]:
     """Per plane (normal, offset) with the normal turned out of the material, the way its region's
     faces are wound."""
@@ -568,7 +597,7 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                  points=None, points_band: float = 0.0, square_deg: float = 0.0, photo=None, edge_band: float = 3.0,
                  photo_reach: float = 1.0, on_ground: bool = False):
     """find_planes, (with ``square_deg``, in a levelled frame) square_planes, (with ``points``)
-    planes_from_points, (with ``photo``: (views, span, max_tilt_deg, square_photo_deg, square_ncc_drop))
+    planes_from_points, (with ``photo``, a photo_planes.PhotoPlanes)
     photo_planes.refine_planes, then for
     the planes the photos placed regrow, reach (within ``photo_reach`` tol), the ``edge_band`` (in tol)
     along the edges between known planes (edge_bands) and corner_fills; flatten, and a cleanup of what
@@ -592,9 +621,9 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
             p["offset"], from_points[i] = 0.0, None
     from_photos = [None] * len(planes)
     if photo is not None and planes:
-        views, span, max_tilt, square_photo_deg, square_ncc_drop = photo
-        from_photos = refine_planes(planes, vertices, triangles, views, span, max_tilt, square_deg > 0, tol,
-                                    square_photo_deg if square_deg > 0 else 0.0, square_ncc_drop)
+        from_photos = refine_planes(planes, vertices, triangles, photo.views, photo.span, photo.max_tilt_deg,
+                                    square_deg > 0, tol, photo.square_deg if square_deg > 0 else 0.0,
+                                    photo.square_ncc_drop)
         moved_by_photos = [placed(ph) for ph in from_photos]
         if square_deg > 0:  # a plane the photos turned to within square_deg of upright or level is squared
             for p, ph, t in zip(planes, from_photos, square_planes(planes, square_deg)):
@@ -623,6 +652,28 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
             for ph, col in zip(from_photos, bands.T):
                 if placed(ph):
                     ph["vertices_in_edge_bands"] = int(col.sum())
+        if photo.relief_height > 0:
+            from .photo_planes import relief_seen
+
+            own = np.zeros_like(extra)
+            for i, p in enumerate(planes):
+                own[np.unique(np.asarray(triangles)[p["faces"]]), i] = True
+            for i, (p, ph) in enumerate(zip(planes, from_photos)):
+                if not placed(ph):
+                    continue
+                tested = []
+                for ids in enclosed_relief(vertices, triangles, p, extra[:, i] | own[:, i], photo.relief_height):
+                    seen = relief_seen(photo.views, vertices, triangles, p, ids)
+                    seen["vertices"] = int(len(ids))
+                    seen["height"] = float(np.abs(np.asarray(vertices)[ids] @ p["normal"] - p["offset"]).max())
+                    # the photos agree with the plane under it as well as with the relief: not there
+                    seen["flattened"] = bool("skipped" not in seen and
+                                             seen["ncc_plane"] >= seen["ncc_surface"] - photo.relief_ncc_drop)
+                    if seen["flattened"]:
+                        extra[ids, i] = True
+                    tested.append(seen)
+                if tested:
+                    ph["relief"] = tested
         fills = corner_fills(vertices, triangles, planes, from_photos, tol)
         for i, (a, b) in fills.items():  # the fill's vertices go onto the two walls, not onto its own plane
             ids = np.unique(np.asarray(triangles)[np.asarray(planes[i]["faces"])])
@@ -654,6 +705,9 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                        for p, a, fp, ph, mf, t, g in zip(planes, after, from_points, from_photos, mesh_fit, turned,
                                                          ground)],
             "vertices_moved": int(moved.sum()), "vertices_lifted_onto_ground": int(below.sum()),
+            "relief_snapped": sum(r["flattened"] for ph in from_photos if placed(ph) for r in ph.get("relief", [])),
+            "relief_kept": sum("skipped" not in r and not r["flattened"]
+                               for ph in from_photos if placed(ph) for r in ph.get("relief", [])),
             "max_move": float(np.linalg.norm(v2 - np.asarray(vertices), axis=1).max()) if len(v2) else 0.0,
             "faces_removed": int(len(triangles) - m.face_number()), "corners": len(corners),
             "_corners": corners}  # for the re-extraction (remesh_solid); not written out
