@@ -52,6 +52,12 @@ def poisson_surface(ms, depth: int, log=None, trim_distance: float = 0.0) -> dic
     return info
 
 
+def _relief_records(info: dict, k: int) -> list[dict]:
+    """The reliefs flatten_mesh's photos judged (not those too few pixels see), with their pass and plane."""
+    return [{"pass": k, "normal": p["normal"], "offset": p["offset"], **r} for p in info["planes"]
+            for r in (p["from_photos"] or {}).get("relief", []) if "skipped" not in r]
+
+
 def _relief_note(info: dict) -> str:
     """The log's words for the relief flatten_mesh tested on the placed planes."""
     snapped, kept = info.get("relief_snapped", 0), info.get("relief_kept", 0)
@@ -185,6 +191,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                                                   plane_points, band, square_deg, photo,
                                                   photo_reach=cfg.plane_photo_reach, on_ground=on_ground)
         corners = steps["planes"].pop("_corners")
+        steps["planes"]["relief_tested"] = _relief_records(steps["planes"], 1)
         if log:
             log(f"[mesh] {len(steps['planes']['planes'])} planar region(s) flattened, "
                 f"{steps['planes']['vertices_moved']} vertices moved" + _relief_note(steps["planes"]))
@@ -235,6 +242,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                 if check["valid_solid"]:  # over the passes: a lump snapped in one is gone from the next
                     for key in ("relief_snapped", "relief_kept"):
                         steps["planes"][key] += again[key]
+                    steps["planes"]["relief_tested"] += _relief_records(again, k + 1)
                 if check["valid_solid"]:
                     v, f, col = v2, f2, c2
                 if log:

@@ -665,6 +665,7 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                 for ids in enclosed_relief(vertices, triangles, p, extra[:, i] | own[:, i], photo.relief_height):
                     seen = relief_seen(photo.views, vertices, triangles, p, ids)
                     seen["vertices"] = int(len(ids))
+                    seen["centre"] = np.asarray(vertices)[ids].mean(0).tolist()
                     seen["height"] = float(np.abs(np.asarray(vertices)[ids] @ p["normal"] - p["offset"]).max())
                     # the photos agree with the plane under it as well as with the relief: not there
                     seen["flattened"] = bool("skipped" not in seen and
