@@ -225,12 +225,8 @@ def refine_keypoints(rec, image_dir: Path, radius: int = 7, min_ncc: float = 0.8
         sel = targets[image[targets] == iid]
         uv = _project(rec, iid, corners[point[sel]].reshape(-1, 3)).reshape(len(sel), 3, 2)
         affine[sel] = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], -1)  # columns: d(uv)/du, d(uv)/dv
-    images = {}  # the grey photos only (13 MB at 1600 x 1067); gradients are taken per target photo
-
     def grey(iid):
-        if iid not in images:
-            images[iid] = _grey(Path(image_dir) / rec.images[int(iid)].name, blur_px)
-        return images[iid]
+        return _grey(Path(image_dir) / rec.images[int(iid)].name, blur_px)
 
     offsets, window = patch_offsets(radius)
     new_xy = xy.copy()
@@ -239,7 +235,22 @@ def refine_keypoints(rec, image_dir: Path, radius: int = 7, min_ncc: float = 0.8
     ok_affine = np.isfinite(affine).all((1, 2))
     todo = targets[ok_affine[targets]]
     ref_obs_of = ref_of_point[point]
-    # templates are read per reference image, alignment runs per target image, in chunks
+    # every track's template first, one reference photo at a time, then the alignment one target photo at
+    # a time: one photo in memory (13 MB at 1600 x 1067) however many there are, and the templates
+    # (1.8 kB a track)
+    refs = np.unique(ref_obs_of[todo])
+    row = np.full(len(point), -1)
+    row[refs] = np.arange(len(refs))
+    templates = np.empty((len(refs), len(offsets)))
+    ref_inside = np.zeros(len(refs), bool)
+    for rid in np.unique(image[refs]):
+        m = refs[image[refs] == rid]
+        rimg = grey(rid)
+        c = xy[m] - 0.5
+        pts = c[:, None, :] + offsets[None]
+        templates[row[m]] = bilinear(rimg, pts[..., 0], pts[..., 1])
+        rh, rw = rimg.shape
+        ref_inside[row[m]] = (c.min(1) >= radius) & (c[:, 0] + radius <= rw - 1) & (c[:, 1] + radius <= rh - 1)
     for iid in (progress(np.unique(image[todo])) if progress else np.unique(image[todo])):
         sel_all = todo[image[todo] == iid]
         img = grey(iid)
@@ -247,17 +258,8 @@ def refine_keypoints(rec, image_dir: Path, radius: int = 7, min_ncc: float = 0.8
         h, w = img.shape
         for s in range(0, len(sel_all), chunk):
             sel = sel_all[s:s + chunk]
-            ro = ref_obs_of[sel]
-            template = np.empty((len(sel), len(offsets)))
-            inside = np.ones(len(sel), bool)
-            for rid in np.unique(image[ro]):
-                m = image[ro] == rid
-                rimg = grey(rid)
-                c = xy[ro[m]] - 0.5
-                pts = c[:, None, :] + offsets[None]
-                template[m] = bilinear(rimg, pts[..., 0], pts[..., 1])
-                rh, rw = rimg.shape
-                inside[m] = ((c.min(1) >= radius) & (c[:, 0] + radius <= rw - 1) & (c[:, 1] + radius <= rh - 1))
+            template = templates[row[ref_obs_of[sel]]]
+            inside = ref_inside[row[ref_obs_of[sel]]].copy()
             centre = xy[sel] - 0.5
             reach = np.abs(affine[sel]).sum(2) * radius + max_shift_px  # (N, 2): the patch's half-extent
             inside &= ((centre - reach).min(1) >= 0) & (centre[:, 0] + reach[:, 0] <= w - 1) \
