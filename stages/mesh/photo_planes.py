@@ -70,16 +70,32 @@ def load_views(cams: list, images_dir, frame_from_world: np.ndarray) -> list[Vie
     return views
 
 
+def _ray_directions(K, c2w, u, v):
+    """Rays' directions (not unit) in the frame for pixel coordinates (u, v), centres at +0.5: the ray
+    parameter along them is the camera's z depth."""
+    return np.stack([u, v, np.ones_like(u)], -1) @ (np.asarray(c2w)[:3, :3] @ np.linalg.inv(K)).T
+
+
+def _plane_depth(C, d, normal, offset: float):
+    """The ray parameter where rays C + t d meet the plane normal . x = offset (huge where parallel)."""
+    n = np.asarray(normal, np.float64)
+    denom = d @ n
+    return (offset - n @ C) / np.where(np.abs(denom) > 1e-12, denom, 1e-12)
+
+
+def _direction_to(view, centre):
+    """Unit vector from ``centre`` to the view's camera."""
+    d = view.c2w[:3, 3] - centre
+    return d / np.linalg.norm(d)
+
+
 def plane_to_pixels(K_ref, c2w_ref, K_src, c2w_src, normal, offset, u, v):
     """Reference pixel coordinates (u, v) (continuous, centres at +0.5) carried through the plane
     n . x = offset into the source view: (u_src, v_src, ok), ok where the point is in front of both
     cameras."""
-    K_inv = np.linalg.inv(K_ref)
-    d = np.stack([u, v, np.ones_like(u)], -1) @ (np.asarray(c2w_ref)[:3, :3] @ K_inv).T
+    d = _ray_directions(K_ref, c2w_ref, u, v)
     C = np.asarray(c2w_ref)[:3, 3]
-    n = np.asarray(normal, np.float64)
-    denom = d @ n
-    lam = (offset - n @ C) / np.where(np.abs(denom) > 1e-12, denom, 1e-12)
+    lam = _plane_depth(C, d, normal, offset)
     X = C + lam[..., None] * d
     w2c = np.linalg.inv(np.asarray(c2w_src, np.float64))
     p = (X @ w2c[:3, :3].T + w2c[:3, 3]) @ np.asarray(K_src).T
@@ -131,6 +147,16 @@ def windowed_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray, win: int, min_s
     return ncc, full & (va > min_std ** 2)
 
 
+def ray_scene(vertices, triangles):
+    """An open3d RaycastingScene of the mesh."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(triangles).astype(np.uint32)))
+    return scene
+
+
 def region_labels(views: list[View], vertices, triangles, planes: list[dict], tol: float,
                   max_angle_deg: float = 45.0, box_grow: float = 4.0) -> list[np.ndarray]:
     """Per view, (H, W) int32: the region each pixel sees, -1 for none. The mesh is ray cast; a pixel
@@ -142,8 +168,7 @@ def region_labels(views: list[View], vertices, triangles, planes: list[dict], to
     import open3d as o3d
 
     v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    scene = ray_scene(v, f)
     grow = box_grow * tol
     boxes = [(v[np.unique(f[p["faces"]])].min(0) - grow, v[np.unique(f[p["faces"]])].max(0) + grow) for p in planes]
     cos_max = np.cos(np.radians(max_angle_deg))
@@ -151,7 +176,7 @@ def region_labels(views: list[View], vertices, triangles, planes: list[dict], to
     for view in views:
         H, W = view.gray.shape
         u, w = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-        d = np.stack([u, w, np.ones_like(u)], -1).reshape(-1, 3) @ (view.c2w[:3, :3] @ np.linalg.inv(view.K)).T
+        d = _ray_directions(view.K, view.c2w, u, w).reshape(-1, 3)
         rays = np.concatenate([np.broadcast_to(view.c2w[:3, 3], d.shape), d], 1).astype(np.float32)
         hit = scene.cast_rays(o3d.core.Tensor(rays))
         t = hit["t_hit"].numpy()
@@ -181,8 +206,7 @@ def view_pairs(views: list[View], labels: list[np.ndarray], region: int, centre:
     seeing = [i for i in np.argsort(-counts, kind="stable") if counts[i] >= min_pixels]
 
     def direction(i):
-        d = views[i].c2w[:3, 3] - centre
-        return d / np.linalg.norm(d)
+        return _direction_to(views[i], centre)
 
     per_ref = []
     for r in seeing[:max_refs]:
@@ -487,7 +511,7 @@ def _depth_warp(ref: View, src: View, t: np.ndarray, u: np.ndarray, v: np.ndarra
     the depth is not finite, the point is behind the source or off its image."""
     import cv2
 
-    d = np.stack([u, v, np.ones_like(u)], -1) @ (ref.c2w[:3, :3] @ np.linalg.inv(ref.K)).T
+    d = _ray_directions(ref.K, ref.c2w, u, v)
     ok = np.isfinite(t) & (t > 0)
     X = ref.c2w[:3, 3] + np.where(ok, t, 0.0)[..., None] * d
     w2c = np.linalg.inv(src.c2w)
@@ -501,7 +525,7 @@ def _depth_warp(ref: View, src: View, t: np.ndarray, u: np.ndarray, v: np.ndarra
 
 def relief_seen(views: list[View], vertices, triangles, plane: dict, relief: np.ndarray, win: int = 5,
                 min_std: float = 0.02, min_pixels: int = 10, min_total: int = 50, max_refs: int = 6, sources: int = 2,
-                min_angle_deg: float = 3.0, max_angle_deg: float = 45.0) -> dict:
+                min_angle_deg: float = 3.0, max_angle_deg: float = 45.0, scene=None) -> dict:
     """Whether the photos see a relief on a region (planes.enclosed_relief: ``relief``, vertex indices)
     or only the plane under it. The mesh is ray cast about the relief in every view; the references are
     the views where most pixels land on its faces, each with the ``sources`` views nearest in direction
@@ -510,15 +534,15 @@ def relief_seen(views: list[View], vertices, triangles, plane: dict, relief: np.
     A view takes part where ``min_pixels`` land on the relief (the sample's 4 mm lump is 3 pixels wide
     in its photos); the windows about them reach onto the plane round it, which both hypotheses carry
     alike. Returns {"pairs", "pixels", "ncc_surface", "ncc_plane"} (pixel-weighted means), or
-    {"skipped": why} with fewer than ``min_total`` pixels in all."""
+    {"skipped": why} with fewer than ``min_total`` pixels in all. ``scene``: the mesh's open3d
+    RaycastingScene, when the caller tests several reliefs on it."""
     import open3d as o3d
 
     v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
     on = np.isin(f, relief).any(1)
     n, off = np.asarray(plane["normal"], np.float64), float(plane["offset"])
     centre = v[relief].mean(0)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    scene = ray_scene(v, f) if scene is None else scene
     seen = []  # per view: (crop box, u, v, mesh depth, relief pixels) or None
     for view in views:
         H, W = view.gray.shape
@@ -534,7 +558,7 @@ def relief_seen(views: list[View], vertices, triangles, plane: dict, relief: np.
             seen.append(None)
             continue
         u, w = np.meshgrid(np.arange(x0, x1) + 0.5, np.arange(y0, y1) + 0.5)
-        d = np.stack([u, w, np.ones_like(u)], -1).reshape(-1, 3) @ (view.c2w[:3, :3] @ np.linalg.inv(view.K)).T
+        d = _ray_directions(view.K, view.c2w, u, w).reshape(-1, 3)
         rays = np.concatenate([np.broadcast_to(view.c2w[:3, 3], d.shape), d], 1).astype(np.float32)
         hit = scene.cast_rays(o3d.core.Tensor(rays))
         t = hit["t_hit"].numpy().astype(np.float64).reshape(u.shape)
@@ -547,18 +571,13 @@ def relief_seen(views: list[View], vertices, triangles, plane: dict, relief: np.
     if not refs:
         return {"skipped": f"no view sees {min_pixels} pixels of it"}
 
-    def direction(i):
-        d = views[i].c2w[:3, 3] - centre
-        return d / np.linalg.norm(d)
-
     pairs, pixels, surface, flat = 0, 0, 0.0, 0.0
     for r in refs:
         x0, y0, x1, y1, u, w, t, mine = seen[r]
         ref = views[r]
-        d = np.stack([u, w, np.ones_like(u)], -1) @ (ref.c2w[:3, :3] @ np.linalg.inv(ref.K)).T
-        denom = d @ n
-        t_plane = np.where(np.abs(denom) > 1e-12, (off - n @ ref.c2w[:3, 3]) / np.where(denom == 0, 1.0, denom), np.inf)
-        near = sorted((float(np.degrees(np.arccos(np.clip(direction(s) @ direction(r), -1, 1)))), s)
+        t_plane = _plane_depth(ref.c2w[:3, 3], _ray_directions(ref.K, ref.c2w, u, w), n, off)
+        to_r = _direction_to(ref, centre)
+        near = sorted((float(np.degrees(np.arccos(np.clip(_direction_to(views[s], centre) @ to_r, -1, 1)))), s)
                       for s in seeing if s != r)
         for _, s in [a for a in near if min_angle_deg <= a[0] <= max_angle_deg][:sources]:
             at_mesh = _depth_warp(ref, views[s], t, u, w)

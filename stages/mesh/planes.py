@@ -653,17 +653,17 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                 if placed(ph):
                     ph["vertices_in_edge_bands"] = int(col.sum())
         if photo.relief_height > 0:
-            from .photo_planes import relief_seen
+            from .photo_planes import ray_scene, relief_seen
 
-            own = np.zeros_like(extra)
-            for i, p in enumerate(planes):
-                own[np.unique(np.asarray(triangles)[p["faces"]]), i] = True
+            scene = ray_scene(vertices, triangles)
             for i, (p, ph) in enumerate(zip(planes, from_photos)):
                 if not placed(ph):
                     continue
+                snapped = extra[:, i].copy()
+                snapped[np.asarray(triangles)[p["faces"]].ravel()] = True
                 tested = []
-                for ids in enclosed_relief(vertices, triangles, p, extra[:, i] | own[:, i], photo.relief_height):
-                    seen = relief_seen(photo.views, vertices, triangles, p, ids)
+                for ids in enclosed_relief(vertices, triangles, p, snapped, photo.relief_height):
+                    seen = relief_seen(photo.views, vertices, triangles, p, ids, scene=scene)
                     seen["vertices"] = int(len(ids))
                     seen["centre"] = np.asarray(vertices)[ids].mean(0).tolist()
                     seen["height"] = float(np.abs(np.asarray(vertices)[ids] @ p["normal"] - p["offset"]).max())
