@@ -58,10 +58,11 @@ def _relief_records(info: dict, k: int) -> list[dict]:
             for r in (p["from_photos"] or {}).get("relief", []) if "skipped" not in r]
 
 
-def _relief_note(info: dict) -> str:
-    """The log's words for the relief flatten_mesh tested on the placed planes."""
-    snapped, kept = info.get("relief_snapped", 0), info.get("relief_kept", 0)
-    if not snapped and not kept:
+def _relief_note(records: list[dict]) -> str:
+    """The log's words for the reliefs the photos judged (_relief_records)."""
+    snapped = sum(r["flattened"] for r in records)
+    kept = len(records) - snapped
+    if not records:
         return ""
     return (f"; {snapped} lump(s) or pit(s) the photos do not show snapped onto their plane"
             + (f", {kept} they show kept" if kept else ""))
@@ -194,7 +195,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         steps["planes"]["relief_tested"] = _relief_records(steps["planes"], 1)
         if log:
             log(f"[mesh] {len(steps['planes']['planes'])} planar region(s) flattened, "
-                f"{steps['planes']['vertices_moved']} vertices moved" + _relief_note(steps["planes"]))
+                f"{steps['planes']['vertices_moved']} vertices moved" + _relief_note(steps["planes"]["relief_tested"]))
     if voxel and cfg.solid_remesh and len(f) and not boundary_loops(len(v), f):
         # cells no finer than max_faces allows: marching cubes gives about 2 faces per cell of area
         area = surface_area(v, f)
@@ -239,16 +240,15 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
                     "regions": [{key: p[key] for key in ("normal", "offset", "area", "faces", "rms_before", "from_points",
                                                          "from_photos")} for p in again["planes"]],
                     "max_move": again["max_move"], "valid_solid": check["valid_solid"], "kept": bool(check["valid_solid"])}
+                judged = _relief_records(again, k + 1)
                 if check["valid_solid"]:  # over the passes: a lump snapped in one is gone from the next
-                    for key in ("relief_snapped", "relief_kept"):
-                        steps["planes"][key] += again[key]
-                    steps["planes"]["relief_tested"] += _relief_records(again, k + 1)
+                    steps["planes"]["relief_tested"] += judged
                 if check["valid_solid"]:
                     v, f, col = v2, f2, c2
                 if log:
                     log(f"[mesh] after re-extraction {k}, {len(again['planes'])} planar region(s) snapped again"
                         + (f" ({steps['planes']['second_pass']['from_photos']} placed by the photos)" if photo else "")
-                        + _relief_note(again)
+                        + _relief_note(judged)
                         + ("" if check["valid_solid"] else ": not kept, the result would not be a valid solid"))
     if cfg.despike_angle_deg > 0 and len(f):
         v, steps["despike"] = despike(v, f, cfg.despike_angle_deg)

@@ -706,9 +706,6 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                        for p, a, fp, ph, mf, t, g in zip(planes, after, from_points, from_photos, mesh_fit, turned,
                                                          ground)],
             "vertices_moved": int(moved.sum()), "vertices_lifted_onto_ground": int(below.sum()),
-            "relief_snapped": sum(r["flattened"] for ph in from_photos if placed(ph) for r in ph.get("relief", [])),
-            "relief_kept": sum("skipped" not in r and not r["flattened"]
-                               for ph in from_photos if placed(ph) for r in ph.get("relief", [])),
             "max_move": float(np.linalg.norm(v2 - np.asarray(vertices), axis=1).max()) if len(v2) else 0.0,
             "faces_removed": int(len(triangles) - m.face_number()), "corners": len(corners),
             "_corners": corners}  # for the re-extraction (remesh_solid); not written out
