@@ -12,11 +12,12 @@ POSES  ?=
 
 .PHONY: reconstruct test test-all venv clean-runs bench bench-quick bench-peer bench-suite bench-scale
 
-$(STAMP): requirements.txt scripts/system-deps.sh $(wildcard stages/nerf/kernels/*.cpp stages/nerf/kernels/*.h)
+$(STAMP): requirements.txt pyproject.toml scripts/system-deps.sh $(wildcard stages/nerf/kernels/*.cpp stages/nerf/kernels/*.h)
 	bash scripts/system-deps.sh
 	test -x $(PY) || $(PYTHON3) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.txt
+	$(PY) -m pip install -q --no-deps -e .
 	$(PY) -c "import open3d, pymeshlab, pycolmap, cv2, torch; print('environment ready: torch', torch.__version__)"
 	$(PY) -m stages.nerf.kernels || echo "grid kernels not built: the pure-torch path runs instead (about 5x slower)"
 	touch $(STAMP)

@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 OUT = ROOT / "bench" / "batch.json"
 WORK = ROOT / "bench" / "runs" / "batch"
@@ -43,7 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, nargs=2, default=(240, 180))
     ap.add_argument("--preset", default="tiny")
     args = ap.parse_args(argv)
-    from pipeline.synth import SynthOptions, render_scene
+    from scenes.synth import SynthOptions, render_scene
 
     data = WORK / "data"
     folders = []

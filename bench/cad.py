@@ -18,10 +18,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from bench.run import SCENES, WORK, prepare_scene  # noqa: E402
-from pipeline.__main__ import cad_sets  # noqa: E402
+from bench.run import SCENES, WORK, prepare_scene
+from pipeline.__main__ import cad_sets
 
 OUT = ROOT / "bench" / "cad.json"
 CASES = [("sample", "loaded/quiet", []), ("sample", "loaded/quiet", ["mesh.flatten_planes=false"]),
@@ -47,7 +46,7 @@ def freecad_check(stl: Path, step: Path | None) -> dict:
 
 
 def planarity(ws: Path, prep: dict) -> str | None:
-    res = subprocess.run([sys.executable, str(ROOT / "bench" / "planarity.py"), str(ws), str(prep["poses"]),
+    res = subprocess.run([sys.executable, "-m", "bench.planarity", str(ws), str(prep["poses"]),
                           str(prep["truth_mesh"])], capture_output=True, text=True)
     lines = res.stdout.strip().splitlines()
     if not lines or not lines[-1].startswith("all planar faces"):

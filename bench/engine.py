@@ -29,7 +29,7 @@ def prepare() -> Path:
     """The sample's rays (24 views 400x300, masks, true poses), made once."""
     from pipeline.config import load_config
     from pipeline.runner import RunInputs, reconstruct
-    from pipeline.synth import SynthOptions, render_scene
+    from scenes.synth import SynthOptions, render_scene
 
     data = WORK / "data"
     if not (data / "transforms.json").exists():

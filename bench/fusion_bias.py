@@ -21,10 +21,9 @@ import numpy as np
 import open3d as o3d
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from pipeline.cameras import load_transforms_json  # noqa: E402
-from pipeline.geometry import apply_transform, umeyama_sim3  # noqa: E402
-from stages.fuse import fuse_depth_maps  # noqa: E402
+from vision.cameras import load_transforms_json
+from vision.geometry import apply_transform, umeyama_sim3
+from stages.fuse import fuse_depth_maps
 
 
 def depth_jumps(z: np.ndarray, focal_px: float, max_jump_px: float) -> np.ndarray:

@@ -3,7 +3,7 @@ bench/setup_nerfstudio.sh), on exactly the views, cameras and held-out split our
 
 nerfstudio has no time budget, so the iteration count is the budget over its measured seconds per
 step on this machine (calibrated once per scene with a short run). Its held-out renders come from
-`ns-eval --render-output-path`; PSNR/SSIM are computed by our own pipeline.metrics against our copy of
+`ns-eval --render-output-path`; PSNR/SSIM are computed by our own vision.image_metrics against our copy of
 the held-out photos, not taken from nerfstudio's output."""
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ class PeerUnavailable(RuntimeError):
 def ns_data_from_rays(rays_dir: Path, out: Path, held_out: set[str]) -> dict:
     """A nerfstudio data folder: our undistorted views (train_/eval_ prefixes give the split) and a
     transforms.json with OpenGL camera-to-world matrices in our normalised frame."""
-    from pipeline.geometry import c2w_cv_to_gl
+    from vision.geometry import c2w_cv_to_gl
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "images").mkdir(exist_ok=True)
@@ -81,7 +81,7 @@ def run_nerfacto_job(scene, prep: dict, job: dict, work: Path) -> dict:
     import torch
 
     from pipeline.config import load_config
-    from pipeline.metrics import psnr, ssim
+    from vision.image_metrics import psnr, ssim
     from pipeline.runner import RunInputs, reconstruct
     from stages.nerf.train import holdout_split
 

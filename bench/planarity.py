@@ -16,9 +16,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipeline.cameras import load_transforms_json  # noqa: E402
-from pipeline.geometry import apply_transform, umeyama_sim3  # noqa: E402
+from vision.cameras import load_transforms_json
+from vision.geometry import apply_transform, umeyama_sim3
 
 ws=Path(sys.argv[1]); truth_cams=Path(sys.argv[2]); truth_mesh=sys.argv[3]
 if len(sys.argv) > 4:

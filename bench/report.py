@@ -6,6 +6,8 @@ import json
 import math
 from pathlib import Path
 
+from bench.registry import ABLATION_SCENES, LISTS, SCENES, SUITE_METHODS, SUITE_SCENES, outputs
+
 ROOT = Path(__file__).resolve().parent.parent
 PLOTS = ROOT / "bench" / "plots"
 
@@ -156,12 +158,11 @@ def _median(xs):
 
 def suite_tables(res: dict) -> list[str]:
     """The Robovision suite: one row per capture and method, then each method's median and worst."""
-    from bench.run import SUITE_METHODS, SUITE_SCENES
 
     runs = [r for r in res.get("runs", []) if r.get("list") == res.get("list") and r["scene"] in SUITE_SCENES]
     if not runs:
         return []
-    L = ["## robovision suite", "",
+    L = ["## robovision suite", "", "Regenerate: `make bench-suite`.", "",
          "Eight real objects on one calibrated 12-camera ring (photos 1280x1024, no masks), each with its PMVS "
          "reference cloud; judged by the median over the eight. Methods: " + "; ".join(
              f"`{m}`: {' '.join(SUITE_METHODS[m]) or 'the defaults'}" for m in SUITE_METHODS if m != "fixed")
@@ -213,7 +214,6 @@ def suite_tables(res: dict) -> list[str]:
 
 def ablation_table(res: dict) -> list[str]:
     """The regulariser ablation on the suite: per capture, the field alone and with each regulariser."""
-    from bench.run import ABLATION_SCENES, SUITE_METHODS
 
     methods = [m for m in SUITE_METHODS if m.startswith("abl-")]
     runs = {(r["scene"], r["method"]): r for r in res.get("runs", [])
@@ -410,7 +410,6 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
 
     path = Path(path or ROOT / "BENCHMARKS.md")
     plots_dir = Path(plots_dir or (PLOTS if path == ROOT / "BENCHMARKS.md" else path.parent / "plots"))
-    from bench.run import outputs
 
     m = res.get("machine", {})
     w = res.get("warmup", {})
@@ -437,7 +436,6 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
     for r in res.get("runs", []):
         if r.get("list") == res.get("list") and r["scene"] not in scenes:
             scenes.append(r["scene"])
-    from bench.run import SCENES
 
     order = list(SCENES)
     scenes.sort(key=lambda n: order.index(n) if n in order else len(order))
@@ -451,7 +449,8 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
         if scene.startswith("rv-"):
             continue  # in the suite's tables
         rows = _rows(res, scene)
-        L += [f"## {scene}", "", SCENES[scene].description if scene in SCENES else "", ""]
+        L += [f"## {scene}", "", f"Regenerate: `python -m bench.run --list {res.get('list')} --only {scene}`.", "",
+              SCENES[scene].description if scene in SCENES else "", ""]
         L += ["| method | budget s | sfm s | rays s | nerf s | depth s | fuse s | mesh s | to mesh s | peak MB | "
               "params M | PSNR dB | SSIM | depth err % | Chamfer % diag | F@1% | watertight |",
               "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
@@ -491,7 +490,6 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
         for p in plot_scene(res, scene, plots_dir):
             L += ["", f"![{p.stem}]({os.path.relpath(p, path.parent)})"]
         L.append("")
-    from bench.run import LISTS
 
     done = {(r["scene"], r["method"], r["preset"], r["budget_s"]) for r in res.get("runs", [])
             if r.get("list") == res.get("list")}
@@ -502,8 +500,8 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
               "These jobs of the list did not run (the run was stopped before them); rerun the same command to "
               "add them (finished jobs are kept):", ""]
         L += [f"- {j['scene']} {j['method']} ({j['preset']}) {j['budget_s']} s" for j in missing] + [""]
-    notes_md = ROOT / "bench" / "NOTES.md"
-    if notes_md.exists():
-        L += [notes_md.read_text()]
+    L += ["## Studies", "", "What each figure above led to, and the side-by-side runs behind the defaults, are in "
+          f"[docs/notes/]({os.path.relpath(ROOT / 'docs' / 'notes' / 'README.md', path.parent)}) (one dated file per "
+          f"study) and [docs/decisions.md]({os.path.relpath(ROOT / 'docs' / 'decisions.md', path.parent)}).", ""]
     path.write_text("\n".join(L) + "\n")
     return path

@@ -30,170 +30,37 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
-from pipeline.datasets import SHARED_DATA, load_dtu_neus, load_middlebury, load_robovision, load_strecha  # noqa: E402
+from scenes.datasets import SHARED_DATA, load_dtu_neus, load_middlebury, load_robovision, load_strecha
 
-BENCH = ROOT / "bench"
-RESULTS = BENCH / "results.json"
-WORK = BENCH / "runs"
-QUICK = BENCH / "quick"
-"""The quick list's results, page and plots: a development check must never overwrite the committed
-BENCHMARKS.md and bench/results.json of the standard list."""
-
-
-def outputs(list_name: str) -> tuple[Path, Path]:
-    """(results.json, BENCHMARKS.md) of one list."""
-    if list_name == "quick":
-        return QUICK / "results.json", QUICK / "BENCHMARKS.md"
-    return RESULTS, ROOT / "BENCHMARKS.md"
-
-FIXED_CAPACITY = ["nerf.voxel_size=0.0001", "nerf.shrink_box=false", "nerf.max_resolution=192",
-                  "nerf.memory_budget_mb=8192"]
-"""The field with its capacity not chosen from the scene: a 192³ grid over the whole normalised box
-(what a fixed-size Plenoxels/DVGO-style grid would use), no box shrinking."""
-
-
-@dataclass
-class Scene:
-    name: str
-    kind: str  # synthetic | strecha | middlebury | robovision | nerf_synthetic | dtu
-    folder: str = ""
-    overrides: list = field(default_factory=list)
-    description: str = ""
-
-
-SCENES = {
-    "synthetic": Scene("synthetic", "synthetic", description="built-in turntable (frame with a hole, 120x90x45 mm), "
-                       "32 views 200x200, true metric poses, ground-truth mesh"),
-    "synthetic-quick": Scene("synthetic-quick", "synthetic", description="the same at 20 views 120x120"),
-    "sample": Scene("sample", "synthetic", overrides=["mesh.marker_size_mm=50"],
-                    description="the `make reconstruct` sample as it runs it: the same turntable, 24 views 400x300, poses from "
-                    "SfM, scale from its two 50 mm ArUco markers, the balanced preset's own budget (120 s, "
-                    "4000 steps), ground-truth mesh"),
-    "fountain": Scene("fountain", "strecha", "strecha_fountain-P11_x4", ["rays.downscale=2"],
-                      "EPFL fountain-P11, 11 photos 768x512 (used at 384x256), ground-truth cameras"),
-    "fountain-full": Scene("fountain-full", "strecha", "strecha_fountain-P11_full", [],
-                           "EPFL fountain-P11 at full size: 11 photos 3072x2048 (6.3 MP; the balanced preset works them at 1600x1067, its "
-                           "sfm.max_image_side), ground-truth cameras"),
-    "temple": Scene("temple", "middlebury", "middlebury_templeRing_subset", [],
-                    "Middlebury templeRing subset, 19 photos 640x480, ground-truth cameras"),
-    "robovision": Scene("robovision", "robovision", "robovision_mvs_2016_10_25__12_12_50",
-                        ["rays.downscale=4", "nerf.max_resolution=128"],
-                        "Robovision MVS object, 12 photos 1280x1024 (used at 320x256), calibrated cameras, "
-                        "PMVS reference cloud (metres)"),
-}
-SCENES["chair"] = Scene("chair", "nerf_synthetic", "nerf_synthetic_chair_subset", [],
-                        "NeRF-synthetic chair: 25 training views 200x200 with true poses, their alpha as soft masks (targets composited "
-                        "on white), its 13 held-out views; PSNR only (field and held-out evaluation, no mesh)")
-SCENES["dtu65"] = Scene("dtu65", "dtu", "dtu_scan65_neus_x4", [],
-                        "DTU scan65 (a skull: real photos, fine relief), 49 photos 400x300 with object masks and the "
-                        "robot's true cameras; every 8th photo held out (7 of 49), composited on white; no reference "
-                        "geometry here, so PSNR only")
-ROBOVISION_SUITE = ["robovision_mvs_2016_10_24__17_43_02", "robovision_mvs_2016_10_24__17_44_51",
-                    "robovision_mvs_2016_10_24__18_25_52", "robovision_mvs_2016_10_24__18_26_46",
-                    "robovision_mvs_2016_10_24__18_27_23", "robovision_mvs_2016_10_25__12_11_32",
-                    "robovision_mvs_2016_10_25__12_12_50", "robovision_mvs_2016_10_25__12_57_06"]
-"""Eight real objects (five walnuts, three textured objects) on one calibrated 12-camera ring: one suite,
-judged by its median, never a capture at a time."""
-for _folder in ROBOVISION_SUITE:
-    SCENES["rv-" + _folder.split("mvs_")[1]] = Scene(
-        "rv-" + _folder.split("mvs_")[1], "robovision", _folder, [],
-        "Robovision MVS capture, 12 photos 1280x1024 at full size, calibrated cameras, PMVS reference cloud (m)")
-SUITE_SCENES = [n for n in SCENES if n.startswith("rv-")]
-
-NERF_ON_SUITE = ["nerf.model=grid", "depth.source=nerf", "rays.downscale=4", "nerf.max_resolution=128"]
-"""The field on the suite, as an ablation: the photos at 320x256 (at full size one step takes ~2 s on
-2 cores), its depths fused the same way as the plane sweep's."""
-TV_FOR_PSNR = ["nerf.tv_density=0.0001", "nerf.tv_colour=0.00003", "nerf.tv_until=0.5", "nerf.max_steps=3000"]
-"""The field tuned for held-out PSNR, not the default: total variation for the first half of a 3000-step
-schedule. It lifts the chair by ~0.9 dB and costs the sample's mesh (F 0.977 -> 0.938 at 1 %,
-bench/NOTES.md), so `ours` keeps it off."""
-TV_DIST_FOR_PSNR = [o for o in TV_FOR_PSNR if not o.startswith("nerf.max_steps=")] + [
-    "nerf.max_steps=5000", "nerf.distortion_weight=0.01", "nerf.voxels_per_pixel=1.3"]
-"""ours-tv over 5000 steps with the distortion loss (in the fused kernel) and voxels 1/1.3 of the pixel
-footprint (110 M parameters, ~230 s of training: 34.81 dB on the chair).
-It costs the sample's mesh as TV does (F 0.977 -> 0.953 with the distortion loss alone, bench/NOTES.md)."""
-TV_DIST_PX4_FOR_PSNR = [o for o in TV_DIST_FOR_PSNR if not o.startswith("nerf.max_steps=")] + [
-    "nerf.pixel_samples=4", "nerf.batch_rays=16384", "nerf.max_steps=8000", "nerf.early_stop_after=1.0"]
-"""The most held-out PSNR measured on the chair inside 600 s of training: ours-tv-dist with every training pixel
-the mean of four rays, one in each quarter of its area (the photos' pixels are area averages), as many pixels
-a step as before (so 4x the rays), and 8000 steps with no convergence stop: the held-out checks level off
-by step ~6600 while the last of the learning-rate decay still adds ~0.1 dB (bench/NOTES.md)."""
-OUTSIDE_FIELD = ["nerf.model=grid", "nerf.background=grid", "nerf.max_resolution=96"]
-"""Without masks, a field forced with the outside grid behind a small object grid (bench/NOTES.md: the
-fountain at 20.06 dB held-out with 2.7 M parameters)."""
-SUITE_METHODS = {
-    "ours": [],
-    "nerf": NERF_ON_SUITE,
-    "nerf-ds": NERF_ON_SUITE + ["nerf.depth_weight=0.1"],
-    "fixed": NERF_ON_SUITE + FIXED_CAPACITY,
-    # the regulariser ablation: the nerf row again, side by side in one run, then with each regulariser
-    "abl-none": NERF_ON_SUITE,
-    "abl-tv": NERF_ON_SUITE + ["nerf.tv_density=0.0001", "nerf.tv_colour=0.00003"],  # the chair's best (bench/NOTES.md)
-    "abl-distortion": NERF_ON_SUITE + ["nerf.distortion_weight=0.1"],
-}
-ABLATION_SCENES = ["rv-2016_10_24__17_43_02", "rv-2016_10_24__18_26_46", "rv-2016_10_25__12_12_50",
-                   "rv-2016_10_25__12_57_06"]
-"""Four of the eight (two walnuts, the worst granule capture, one textured object): three field runs
-each cost ~3 min, so the ablation is judged on these four, side by side."""
-"""Rows of the suite table. Without masks `ours` trains no field (nerf.model=auto → none): it is the
-`mvs` row the issue asks for, the plane sweep over the object box fused like every other depth; the nerf
-rows put the field back (nerf-ds: with the sparse and photo-consistent points as depth supervision;
-fixed: the field at a fixed 192³)."""
-
-
-def J(scene, method, budget, preset="balanced"):
-    return {"scene": scene, "method": method, "budget_s": budget, "preset": preset}
-
-
-LISTS = {
-    "quick": [J("synthetic-quick", "ours", 10), J("synthetic-quick", "ours", 30),
-              J("synthetic-quick", "fixed", 30), J("synthetic-quick", "vanilla", 30),
-              J("synthetic-quick", "sgbm", 0)],
-    "standard": [
-        J("sample", "ours-sfm", 0),
-        J("chair", "ours", 30), J("chair", "ours", 120), J("chair", "ours", 0),
-        J("chair", "ours-tv", 0), J("chair", "ours-tv", 120), J("chair", "ours-tv", 600),
-        J("chair", "ours-tv-dist", 0), J("chair", "ours-tv-dist-px4", 0),
-        J("dtu65", "ours", 0), J("dtu65", "ours", 120), J("dtu65", "ours-tv", 0),
-        J("synthetic", "ours", 15), J("synthetic", "ours", 30), J("synthetic", "ours", 60), J("synthetic", "ours", 120),
-        J("synthetic", "ours", 60, "fast"), J("synthetic", "ours-sfm", 60),
-        J("synthetic", "fixed", 15), J("synthetic", "fixed", 60),
-        J("synthetic", "vanilla", 60), J("synthetic", "sgbm", 0), J("synthetic", "nerfacto", 60),
-        J("fountain", "ours", 0), J("fountain", "sgbm", 0), J("fountain", "fixed", 30),
-        J("fountain", "outside", 120),
-        J("fountain-full", "ours", 0), J("fountain-full", "outside", 120),
-        J("robovision", "ours", 30), J("robovision", "sgbm", 0), J("robovision", "ours", 120),
-        J("robovision", "fixed", 30),
-        J("fountain", "vanilla", 60), J("robovision", "vanilla", 60),
-        J("fountain", "nerfacto", 60), J("robovision", "nerfacto", 60),
-    ],
-}
-SUITE_JOBS = ([J(s, "ours", 0) for s in SUITE_SCENES] + [J(s, "sgbm", 0) for s in SUITE_SCENES]
-                       + [J(s, "nerf", 60) for s in SUITE_SCENES] + [J(s, "nerf-ds", 60) for s in SUITE_SCENES]
-                       + [J(s, "fixed", 60) for s in SUITE_SCENES]
-                       + [J(s, m, 60) for s in ABLATION_SCENES for m in ("abl-none", "abl-tv", "abl-distortion")])
-"""Cheapest rows first, so a cut-short run still fills the suite's main columns."""
-LISTS["standard"] = LISTS["standard"] + SUITE_JOBS
-LISTS["full"] = LISTS["standard"] + [
-    J(s, m, b, p) for s in ("synthetic", "fountain", "temple", "robovision") for m in ("ours", "fixed")
-    for b in (15, 30, 60, 120, 300) for p in ("fast", "balanced", "quality")]
-
+from bench.registry import (
+    FIXED_CAPACITY,
+    LISTS,
+    OUTSIDE_FIELD,
+    RESULTS,
+    SCENES,
+    SUITE_METHODS,
+    SUITE_SCENES,
+    Scene,
+    TV_DIST_FOR_PSNR,
+    TV_DIST_PX4_FOR_PSNR,
+    TV_FOR_PSNR,
+    WORK,
+    outputs,
+)
 
 # ------------------------------------------------------------------------------------------ scenes
 
 
 def prepare_scene(scene: Scene) -> dict:
     """Photos, true cameras (transforms.json) and the reference geometry for one scene."""
-    from pipeline.cameras import write_transforms_json
-    from pipeline.synth import SynthOptions, render_scene
+    from vision.cameras import write_transforms_json
+    from scenes.synth import SynthOptions, render_scene
 
     data = WORK / "data" / scene.name
     if scene.kind == "synthetic":
@@ -233,7 +100,7 @@ def prepare_nerf_synthetic(folder: Path, data: Path) -> dict:
     held-out images alike: the chair at 2000 steps read 32.41 dB held-out against 33.31 dB like this."""
     import cv2
 
-    from pipeline.cameras import Frame, write_transforms_json
+    from vision.cameras import Frame, write_transforms_json
 
     images, masks = data / "images", data / "masks"
     stamp = data / "soft-alpha"
@@ -272,7 +139,7 @@ def prepare_dtu(folder: Path, data: Path) -> dict:
     belongs to ``image/000000.png``), the cameras as transforms.json, every 8th photo held out."""
     import shutil
 
-    from pipeline.cameras import write_transforms_json
+    from vision.cameras import write_transforms_json
 
     frames = load_dtu_neus(folder)
     masks = data / "masks"
@@ -294,7 +161,7 @@ def depth_error(workspace: Path, truth_mesh: Path) -> dict | None:
     """Median |rendered median depth - true ray distance| over confident pixels, relative to the box
     diagonal, on the fused (training) views; None without a reference mesh."""
     from pipeline.evaluate import load_geometry, raycast_depth
-    from pipeline.geometry import apply_transform
+    from vision.geometry import apply_transform
 
     v, f = load_geometry(truth_mesh)
     if f is None or not len(f):

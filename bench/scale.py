@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 OUT = ROOT / "bench" / "scale.json"
 WORK = ROOT / "bench" / "runs" / "scale"
@@ -31,7 +30,7 @@ STAGES = ("sfm", "rays", "nerf", "depth", "fuse", "mesh")
 def run_one(views: int, size: tuple[int, int], preset: str, sets: list[str]) -> dict:
     from pipeline.config import load_config
     from pipeline.runner import RunInputs, reconstruct
-    from pipeline.synth import SynthOptions, render_scene
+    from scenes.synth import SynthOptions, render_scene
 
     photos = WORK / "data" / f"turntable-{views}-{size[0]}x{size[1]}"
     if not (photos / "transforms.json").exists():

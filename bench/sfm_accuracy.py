@@ -4,7 +4,7 @@ Herz-Jesus x4, temple, DTU scan65, the eight robovision captures). The sfm stage
 
     python -m bench.sfm_accuracy [SCENE ...]
 
-Writes bench/sfm_accuracy.json; the figures are quoted in bench/NOTES.md.
+Writes bench/sfm_accuracy.json; the figures are quoted in docs/notes.
 """
 from __future__ import annotations
 
@@ -17,11 +17,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from bench.run import SCENES, WORK, _config, prepare_scene  # noqa: E402
-from pipeline.cameras import load_transforms_json  # noqa: E402
-from pipeline.runner import RunInputs, reconstruct  # noqa: E402
+from bench.run import SCENES, WORK, _config, prepare_scene
+from vision.cameras import load_transforms_json
+from pipeline.runner import RunInputs, reconstruct
 
 OUT = ROOT / "bench" / "sfm_accuracy.json"
 SCENES.setdefault("herz-jesus", dataclasses.replace(SCENES["fountain"], name="herz-jesus",

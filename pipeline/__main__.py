@@ -6,49 +6,16 @@ import sys
 from pathlib import Path
 
 from .cache import LockError
-from .config import ConfigError, load_config
+from .config import ConfigError, load_config, preset_overrides
+from .inputs import parse_pixel_point, photo_inputs
 from .runner import STAGE_ORDER, PipelineError, RunInputs, reconstruct
 
-CAD_TARGET_FACES = 20000
-"""``--cad``'s face count: a CAD kernel turns it into a solid in seconds (the full mesh took FreeCAD 629 s)."""
-CAD_SETS = [f"mesh.target_faces={CAD_TARGET_FACES}", "mesh.flatten_planes=true"]
-"""What ``--cad`` sets, each unless the user set that key: the decimated copy, and planar regions snapped
-flat (one B-rep face each in mesh.step). On the sample the flattening took the decimated copy's largest
-deviation from 0.36 % to 0.23 % of the diagonal and the truth Chamfer from 0.29 % to 0.25 %."""
-
-
 def cad_sets(sets: list[str]) -> list[str]:
-    given = {x.split("=", 1)[0] for x in sets}
-    return list(sets) + [s for s in CAD_SETS if s.split("=", 1)[0] not in given]
+    """The user's ``--set`` overrides, then configs/cad.yaml's for every key the user did not set."""
+    given = {x.split("=", 1)[0].strip() for x in sets}
+    return list(sets) + [s for s in preset_overrides("cad") if s.split("=", 1)[0] not in given]
 
 SAMPLE_SCENE = "turntable"
-
-
-def photo_inputs(photos: Path) -> tuple[Path, Path | None]:
-    """A folder of photos, or a folder holding ``images/`` (and optionally ``masks/``); for
-    ``scan/images`` a sibling ``scan/masks`` is found too."""
-    image_dir = photos / "images" if (photos / "images").is_dir() else photos
-    cands = [photos / "masks", image_dir / "masks"]
-    if image_dir.name.lower() == "images":
-        cands.append(image_dir.parent / "masks")
-    for cand in cands:
-        if cand.is_dir():
-            return image_dir, cand
-    return image_dir, None
-
-
-def parse_pixel_point(text: str) -> list:
-    """'a.jpg:812.5,433;b.jpg:640,401.2' -> [['a.jpg', 812.5, 433.0], ['b.jpg', 640.0, 401.2]]."""
-    obs = []
-    for part in text.split(";"):
-        try:
-            photo, uv = part.rsplit(":", 1)
-            u, v = (float(x) for x in uv.split(","))
-        except ValueError:
-            raise ValueError(f"--known-distance-px point '{text}': write it as PHOTO:U,V;PHOTO:U,V "
-                             "(the same point in two or more photos, pixels as an image viewer shows them)") from None
-        obs.append([photo.strip(), u, v])
-    return obs
 
 
 def cmd_reconstruct(args) -> int:
@@ -69,7 +36,7 @@ def cmd_reconstruct(args) -> int:
     truth = Path(args.truth) if args.truth else None
     truth_mesh = Path(args.truth_mesh) if args.truth_mesh else None
     if args.photos is None:
-        from .synth import SynthOptions, render_scene
+        from scenes.synth import SynthOptions, render_scene
 
         out = Path(args.out or f"runs/sample")
         photos = out / "photos"
@@ -112,7 +79,7 @@ def cmd_batch(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from .synth import SynthOptions, render_scene
+    from scenes.synth import SynthOptions, render_scene
 
     opts = SynthOptions(views=args.views, width=args.width, height=args.height, seed=args.seed,
                         marker=not args.no_marker, image_format=args.format)
@@ -167,7 +134,7 @@ def main(argv=None) -> int:
                    help="distance in mm between two points, each given as PHOTO:U,V;PHOTO:U,V (the same point "
                         "in two or more photos), for metric scale")
     r.add_argument("--cad", action="store_true",
-                   help=f"CAD deliverables: a decimated mesh (mesh/mesh_cad.stl, mesh.target_faces={CAD_TARGET_FACES}) and "
+                   help="CAD deliverables (configs/cad.yaml): a decimated mesh (mesh/mesh_cad.stl, mesh.target_faces) and "
                         "mesh.step, planar regions snapped flat (mesh.flatten_planes)")
     r.add_argument("--force", action="append", choices=STAGE_ORDER, help="recompute this stage (repeatable)")
     r.add_argument("--from", dest="from_stage", choices=STAGE_ORDER, help="recompute from this stage on")

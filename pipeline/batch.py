@@ -14,7 +14,10 @@ import os
 import time
 from pathlib import Path
 
+from stages.base import RunInputs
+
 from .config import load_config
+from .inputs import photo_inputs
 
 MAX_RETRIES = 3
 """Ray retries of a folder whose worker died (a failure of the pipeline itself is not retried)."""
@@ -23,9 +26,6 @@ MAX_RETRIES = 3
 def folder_inputs(folder: Path):
     """RunInputs for a photo folder as `reconstruct` takes it; a ``transforms.json`` in the folder is
     its known cameras (as ``--poses``)."""
-    from .__main__ import photo_inputs
-    from .runner import RunInputs
-
     image_dir, mask_dir = photo_inputs(folder)
     poses = folder / "transforms.json"
     return RunInputs(image_dir=image_dir, mask_dir=mask_dir, poses=poses if poses.is_file() else None)

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .cameras import Frame, frames_from_reconstruction, load_transforms_json
-from .geometry import pose_errors
+from vision.cameras import Frame, frames_from_reconstruction, load_transforms_json
+from vision.geometry import pose_errors
 
 
 def compare_frames(estimated: list[Frame], truth: list[Frame]) -> dict:
@@ -37,7 +37,7 @@ def raycast_depth(vertices: np.ndarray, triangles: np.ndarray, K: np.ndarray, c2
     """
     import open3d as o3d
 
-    from .geometry import pixel_centers, pixels_to_rays
+    from vision.geometry import pixel_centers, pixels_to_rays
 
     # float32 in camera-centred coordinates, so far-from-origin scenes keep their precision
     centre = np.asarray(c2w, np.float64)[:3, 3]
@@ -228,7 +228,7 @@ def mesh_error_against_truth(workspace: Path, truth_mesh: Path, truth_cameras: P
     ``cloud_crop_margin`` of its diagonal before accuracy; a reference mesh is the whole truth."""
     import json
 
-    from .geometry import apply_transform, umeyama_sim3
+    from vision.geometry import apply_transform, umeyama_sim3
 
     workspace = Path(workspace)
     info = json.loads((workspace / "mesh" / "mesh.json").read_text())

@@ -41,7 +41,7 @@ def render_mesh_views(vertices: np.ndarray, triangles: np.ndarray, size: int = 3
     import cv2
     import open3d as o3d
 
-    from .geometry import look_at, pixel_centers, pixels_to_rays
+    from vision.geometry import look_at, pixel_centers, pixels_to_rays
 
     v = np.asarray(vertices, np.float64)
     centre = 0.5 * (v.min(0) + v.max(0))
@@ -125,7 +125,7 @@ def view_data(ws: Path, max_faces: int = VIEW_MAX_FACES) -> dict | None:
     the sparse points and the cameras (from mesh/transforms.json)."""
     import open3d as o3d
 
-    from pipeline.geometry import apply_transform
+    from vision.geometry import apply_transform
 
     m = o3d.io.read_triangle_mesh(str(ws / "mesh" / "mesh.ply"))
     if len(m.triangles) == 0:
@@ -177,7 +177,7 @@ def render_mesh_from_camera(vertices: np.ndarray, triangles: np.ndarray, colours
     a glance whether the mesh is the object and where it is not."""
     import open3d as o3d
 
-    from .geometry import pixel_centers, pixels_to_rays
+    from vision.geometry import pixel_centers, pixels_to_rays
 
     s = min(1.0, max_side / max(width, height))
     w, h = max(1, int(round(width * s))), max(1, int(round(height * s)))

@@ -11,54 +11,15 @@ import shutil
 import signal
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 from . import cache
-from .config import Config, save_config, to_dict
+from stages.base import PipelineError, RunInputs, StageContext, StageError
+
+from .config import Config, key_dict, save_config, to_dict
 
 STAGE_ORDER = ("sfm", "rays", "nerf", "depth", "fuse", "mesh")
-
-
-class PipelineError(RuntimeError):
-    """An error the user can act on; printed without a traceback."""
-
-
-class StageError(PipelineError):
-    """A stage could not produce its artifacts; the message says why and what to try."""
-
-
-@dataclass
-class RunInputs:
-    """What the user handed in, beside the config."""
-
-    image_dir: Path
-    mask_dir: Path | None = None
-    poses: Path | None = None
-    truth: Path | None = None
-    """Ground-truth transforms.json (synthetic scenes, benchmarks); used for evaluation only."""
-    holdout: Path | None = None
-    """Text file naming the images held out from NeRF training (one per line)."""
-    truth_mesh: Path | None = None
-    """Ground-truth mesh or point cloud in the frame of ``truth`` (evaluation only)."""
-
-
-@dataclass
-class StageContext:
-    name: str
-    config: Any
-    """The stage's own config section (a dataclass)."""
-    inputs: dict[str, Path]
-    """Upstream stage folders by stage name."""
-    out_dir: Path
-    """Where the stage writes; a temporary folder moved into place on success."""
-    run: RunInputs
-    device: str = "cpu"
-    log: Callable[[str], None] = print
-    workspace: Path | None = None
-    resume_dir: Path | None = None
-    """Survives an interrupted run with the same key (checkpoints); removed when the stage commits."""
 
 
 def resolve_device(name: str) -> str:
@@ -171,7 +132,7 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
                 section = getattr(cfg, mod.SECTION)
                 upstream = {r: keys[r] for r in mod.REQUIRES}
                 extra = mod.key_extra(run) if hasattr(mod, "key_extra") else {}
-                key = cache.stage_key(name, mod.VERSION, to_dict(section), upstream, extra)
+                key = cache.stage_key(name, mod.VERSION, key_dict(section), upstream, extra)
                 final = workspace / name
                 manifest = cache.read_manifest(final)
                 forced = name in force or STAGE_ORDER.index(name) >= start_forced

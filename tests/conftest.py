@@ -6,11 +6,10 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from scenes.datasets import SHARED_DATA
+from scenes.synth import SynthOptions, render_scene
 
-from pipeline.datasets import SHARED_DATA  # noqa: E402
-from pipeline.synth import SynthOptions, render_scene  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.hookimpl(trylast=True)
@@ -78,7 +77,7 @@ def posed_full_run(turntable, turntable_posed_run, tmp_path_factory):
     import shutil
 
     from pipeline.config import load_config
-    from pipeline.runner import RunInputs, reconstruct
+    from pipeline.runner import reconstruct
 
     ws = tmp_path_factory.mktemp("ws_e2e")
     shutil.copytree(turntable_posed_run[0], ws, dirs_exist_ok=True)

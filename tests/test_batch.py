@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.batch import run_batch, workspace_names
-from pipeline.synth import SynthOptions, render_scene
+from scenes.synth import SynthOptions, render_scene
 
 
 @pytest.fixture(scope="module")

@@ -53,7 +53,7 @@ def test_stereo_depth_of_a_fronto_parallel_plane(direction):
 
 
 def test_partner_is_a_neighbour_with_a_moderate_angle():
-    from pipeline.geometry import look_at
+    from vision.geometry import look_at
 
     cams = [{"c2w": look_at([2 * np.cos(a), 2 * np.sin(a), 0.3], [0, 0, 0])}
             for a in np.radians([0, 3, 12, 40, 180])]
@@ -86,13 +86,14 @@ def test_benchmarks_page_lists_every_run_with_its_ratios(tmp_path):
 def test_quick_list_never_touches_the_standard_results(tmp_path, monkeypatch):
     """`make bench-quick --fresh` during development must leave BENCHMARKS.md, bench/results.json and the
     standard list's workspaces alone."""
-    import json
 
+    import bench.registry as registry
     import bench.run as br
 
-    monkeypatch.setattr(br, "RESULTS", tmp_path / "results.json")
-    monkeypatch.setattr(br, "QUICK", tmp_path / "quick")
-    monkeypatch.setattr(br, "WORK", tmp_path / "runs")
+    for module in (registry, br):  # run.py holds its own names of the registry's paths
+        monkeypatch.setattr(module, "RESULTS", tmp_path / "results.json", raising=module is registry)
+        monkeypatch.setattr(module, "QUICK", tmp_path / "quick", raising=module is registry)
+        monkeypatch.setattr(module, "WORK", tmp_path / "runs", raising=module is registry)
     standard = {"list": "standard", "runs": [{"scene": "fountain", "method": "ours", "preset": "balanced",
                                               "budget_s": 30, "status": "ok", "list": "standard"}]}
     br.RESULTS.write_text(json.dumps(standard))
@@ -101,7 +102,7 @@ def test_quick_list_never_touches_the_standard_results(tmp_path, monkeypatch):
     # the harness's bookkeeping under test, not the jobs: each job "runs" instantly
     import bench.report
 
-    monkeypatch.setitem(br.LISTS, "quick", [br.J("synthetic-quick", "ours", 10)])
+    monkeypatch.setitem(registry.LISTS, "quick", [registry.J("synthetic-quick", "ours", 10)])
     monkeypatch.setattr(br, "run_job_isolated", lambda job: {"psnr_heldout_db": 30.0})
     monkeypatch.setattr(br, "warmup", lambda: {})
     pages = []
@@ -112,7 +113,7 @@ def test_quick_list_never_touches_the_standard_results(tmp_path, monkeypatch):
     assert not (br.WORK / "synthetic-quick" / "ours-balanced").exists()
     quick = json.loads((tmp_path / "quick" / "results.json").read_text())
     assert [(r["scene"], r["psnr_heldout_db"]) for r in quick["runs"]] == [("synthetic-quick", 30.0)]
-    assert pages == [tmp_path / "quick" / "BENCHMARKS.md"] and br.outputs("standard")[1].name == "BENCHMARKS.md"
+    assert pages == [tmp_path / "quick" / "BENCHMARKS.md"] and registry.outputs("standard")[1].name == "BENCHMARKS.md"
 
 
 def test_rows_measured_on_a_slower_machine_are_flagged():

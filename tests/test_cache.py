@@ -3,7 +3,6 @@ import json
 import shutil
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -104,10 +103,10 @@ def test_corrupt_artifact_or_manifest_is_a_miss(turntable, turntable_run, tmp_pa
 def test_second_concurrent_run_refuses(tmp_path):
     ws = tmp_path / "ws"
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; sys.path.insert(0, %r)\n"
+        "import time\n"
         "from pipeline.cache import WorkspaceLock\n"
-        "with WorkspaceLock(%r):\n    print('locked', flush=True); time.sleep(30)\n") % (str(ROOT), str(ws))],
-        stdout=subprocess.PIPE, text=True)
+        "with WorkspaceLock(%r):\n    print('locked', flush=True); time.sleep(30)\n") % str(ws)],
+        stdout=subprocess.PIPE, text=True, cwd=ROOT)
     try:
         assert holder.stdout.readline().strip() == "locked"
         with pytest.raises(LockError, match=f"pid {holder.pid}.*another --out"):

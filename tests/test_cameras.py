@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.cameras import Frame, PosesError, load_transforms_json, write_transforms_json
-from pipeline.datasets import load_dtu_neus, load_middlebury, load_strecha
-from pipeline.geometry import look_at, project
+from vision.cameras import Frame, PosesError, load_transforms_json, write_transforms_json
+from scenes.datasets import load_dtu_neus, load_middlebury, load_strecha
+from vision.geometry import look_at, project
 
 from conftest import shared_set
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.geometry import look_at, pixel_centers, pixels_to_rays
+from vision.geometry import look_at, pixel_centers, pixels_to_rays
 from stages.depth import ray_distance_to_z, valid_depth
 from stages.fuse import auto_voxel_size, fuse_depth_maps
 
@@ -175,11 +175,11 @@ def test_ideal_depths_of_the_sample_object_fuse_and_clean_to_its_shape(turntable
     precision loses is the cap the hole closing puts over the through-hole's bottom, whose lower walls no
     camera sees (the raw TSDF surface has precision 1.000). Fed ray distances as z, F falls to 0.69;
     depth maps half a pixel off give Chamfer 0.36 %, one pixel off 0.50 %."""
-    from pipeline.cameras import load_transforms_json
+    from vision.cameras import load_transforms_json
     from pipeline.config import FuseConfig, MeshConfig
     from pipeline.evaluate import load_geometry, mesh_errors, raycast_depth
     from stages.mesh import clean_mesh
-    from stages.nerf.train import pixel_footprint
+    from vision.geometry import median_pixel_footprint
 
     frames = load_transforms_json(turntable / "transforms.json")
     ref_v, ref_f = load_geometry(turntable / "ground_truth.ply")
@@ -187,7 +187,7 @@ def test_ideal_depths_of_the_sample_object_fuse_and_clean_to_its_shape(turntable
     box = np.stack([lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo)])  # the rays stage's default margin
     cams = [{"K": fr.K, "c2w": fr.c2w, "width": fr.width, "height": fr.height} for fr in frames]
     fuse, mesh = FuseConfig(), MeshConfig()
-    voxel, _ = auto_voxel_size(box, pixel_footprint(cams, box), fuse.voxels_per_pixel, fuse.max_voxels_per_axis)
+    voxel, _ = auto_voxel_size(box, median_pixel_footprint(cams, box), fuse.voxels_per_pixel, fuse.max_voxels_per_axis)
     views = []
     for c in cams:
         t = raycast_depth(ref_v, ref_f, c["K"], c["c2w"], c["height"], c["width"]).reshape(-1)

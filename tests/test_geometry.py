@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from pipeline.geometry import (c2w_cv_to_gl, c2w_gl_to_cv, look_at, pixel_centers, pixels_to_rays, pose_errors,
+from vision.geometry import (c2w_cv_to_gl, c2w_gl_to_cv, look_at, pixel_centers, pixels_to_rays, pose_errors,
                                project, rotation_angle_deg, umeyama_sim3)
 
 
@@ -92,7 +92,7 @@ def test_pose_errors_zero_after_random_sim3_and_known_rotation_error():
 def test_epipolar_geometry_of_known_poses():
     """Projections of one point satisfy x2^T E x1 = 0; a match moved off its epipolar line by d (in
     normalised units) has a Sampson distance of about d."""
-    from pipeline.geometry import essential_from_poses, look_at, sampson_distance
+    from vision.geometry import essential_from_poses, look_at, sampson_distance
 
     rng = np.random.default_rng(0)
     c1 = look_at(np.array([1.0, 0.2, 0.3]), np.zeros(3))

@@ -3,12 +3,11 @@ left out, or a clear error; never a wrong model reported as good. (The texturele
 test_sfm.py: no pairs → an error that says the surfaces look textureless.)"""
 import shutil
 
-import numpy as np
 import pytest
 
 from pipeline.config import load_config
 from pipeline.runner import RunInputs, StageError, reconstruct
-from pipeline.synth import render_scene
+from scenes.synth import render_scene
 from tests.conftest import small_options
 
 

@@ -10,10 +10,13 @@ import open3d as o3d
 import pytest
 
 from pipeline.evaluate import mesh_errors, sample_surface, visible_from_cameras
-from pipeline.geometry import fit_plane, frame_from_axes, look_at, apply_transform, triangulate, umeyama_sim3
+from vision.geometry import fit_plane, frame_from_axes, look_at, apply_transform, triangulate, umeyama_sim3
 from stages.mesh import step as step_export
-from stages.mesh import (_join_pinched, boundary_loops, clean_mesh, close_to_ground, export_mesh, marker_scale, mesh_measures,
-                         triangulate_markers)
+from stages.mesh.cleanup import clean_mesh
+from stages.mesh.export import export_mesh, mesh_measures
+from stages.mesh.ground import close_to_ground, join_pinched
+from stages.mesh.markers import marker_scale, triangulate_markers
+from stages.mesh.topology import boundary_loops
 
 
 def sphere(radius=1.0, resolution=30, centre=(0, 0, 0)):
@@ -227,7 +230,7 @@ def _frame_seen_from_above():
     """The sample's frame with a through-hole (metres) as a TSDF gives it: no underside, and the
     inside of the hole only down to 15-25 mm, with a ragged rim; plus a small hole in an outer wall
     near the ground."""
-    from pipeline.synth import frame_with_hole
+    from scenes.synth import frame_with_hole
 
     v, f = frame_with_hole()
     m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
@@ -339,11 +342,11 @@ def test_the_ground_is_read_from_a_flat_open_rim_when_no_marker_gives_it():
 
 
 def test_rims_that_touch_at_a_vertex_are_one_footprint():
-    assert _join_pinched([[1, 2, 3, 4], [9, 8], [4, 5, 6]]) == [[4, 1, 2, 3, 4, 5, 6], [9, 8]]
+    assert join_pinched([[1, 2, 3, 4], [9, 8], [4, 5, 6]]) == [[4, 1, 2, 3, 4, 5, 6], [9, 8]]
 
 
 def _frame_truth():
-    from pipeline.synth import frame_with_hole
+    from scenes.synth import frame_with_hole
 
     return frame_with_hole()
 
@@ -865,7 +868,7 @@ def test_glb_and_3mf_round_trip_in_their_own_units(tmp_path, units):
 
 def test_aruco_markers_give_the_metric_scale(turntable_run, turntable):
     """SfM without poses: the markers' triangulated side gives metres per SfM unit within 2 %."""
-    from pipeline.cameras import load_transforms_json
+    from vision.cameras import load_transforms_json
 
     ws, _ = turntable_run
     cams = json.loads((ws / "rays" / "cameras.json").read_text())
@@ -886,8 +889,8 @@ def test_aruco_markers_give_the_metric_scale(turntable_run, turntable):
 def test_known_distance_between_two_pixel_points_gives_the_metric_scale(turntable_run, turntable):
     """Two corners of the frame clicked in two photos each (here: projected from the truth): their
     triangulated distance in the SfM frame against the true 120 mm is the metric scale, within 1 %."""
-    from pipeline.cameras import load_transforms_json
-    from pipeline.geometry import project
+    from vision.cameras import load_transforms_json
+    from vision.geometry import project
     from stages.mesh import known_distance_points_world
 
     ws, _ = turntable_run

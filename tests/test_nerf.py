@@ -373,7 +373,6 @@ def test_holdout_file_names_the_views(turntable, turntable_posed_run, tmp_path):
 
 
 def test_vanilla_model_trains_on_the_same_data_path(views):
-    from stages.nerf.train import evaluate_views
 
     cfg = _small_cfg(model="vanilla", max_steps=6, eval_every=3, eval_rays=256, vanilla_batch_rays=128,
                      vanilla_coarse_samples=16, vanilla_fine_samples=16, vanilla_width=64)
@@ -500,7 +499,7 @@ def test_subpixel_offsets_are_one_per_cell_of_the_pixel():
 
 
 def test_rays_off_the_pixel_centre_go_through_the_offset_point(views):
-    from pipeline.geometry import pixels_to_rays
+    from vision.geometry import pixels_to_rays
     from stages.nerf.train import pixel_rays
 
     train, _, cams, _ = views
@@ -589,7 +588,7 @@ def test_views_at_a_coarser_mip_are_block_means_seen_through_the_blocks_centres(
     """load_views(downscale=f): a coarse pixel's ray is the full view's ray through its block's centre
     (checked against pixels_to_rays), and its target is the mean of the block's targets (composited on
     the background, so a rim block mixes object and background by the mask's share) to the 8-bit step."""
-    from pipeline.geometry import pixels_to_rays
+    from vision.geometry import pixels_to_rays
     from stages.nerf.train import load_views
 
     ws, _ = turntable_posed_run

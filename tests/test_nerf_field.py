@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.metrics import psnr, ssim
+from vision.image_metrics import psnr, ssim
 from stages.nerf.field import GridField, march, render_grid
 from stages.nerf.grid import trilinear, upsample
 from stages.nerf.sh import sh_basis

@@ -11,7 +11,7 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.cameras import load_transforms_json, write_transforms_json
+from vision.cameras import load_transforms_json, write_transforms_json
 from pipeline.config import load_config
 from pipeline.runner import RunInputs, reconstruct
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from stages.mesh import photo_planes as pp
+from vision import photoconsistency
 from stages.mesh.planes import find_planes, reach, regrow
 from tests.test_photometric import look_at
 
@@ -70,7 +71,7 @@ def test_the_plane_homography_carries_pixels_as_the_ray_plane_intersection_does(
     ref, src = CAMERAS[0], CAMERAS[2]
     u, v = rng.uniform(0, W, 50), rng.uniform(0, H, 50)
     us, vs, ok = pp.plane_to_pixels(K, ref, K, src, NORMAL, OFFSET, u, v)
-    Hm, a = pp.plane_homography(K, ref, K, src, NORMAL, OFFSET)
+    Hm, a = photoconsistency.plane_homography(K, ref, K, src, NORMAL, OFFSET)
     p = np.stack([u, v, np.ones_like(u)], -1) @ Hm.T
     assert ok.all() and (np.sign(p[:, 2]) == np.sign(a)).all()
     np.testing.assert_allclose(p[:, 0] / p[:, 2], us, atol=1e-9)
@@ -87,13 +88,13 @@ def test_windowed_ncc_is_one_for_an_affine_copy_minus_one_for_a_negative_and_zer
     a = rng.uniform(0, 1, (20, 30)).astype(np.float32)
     mask = np.ones(a.shape, bool)
     for b, want in ((2 * a + 0.3, 1.0), (1 - a, -1.0)):
-        ncc, ok = pp.windowed_ncc(a, b, mask, 5, 0.01)
+        ncc, ok = photoconsistency.masked_window_ncc(a, b, mask, 5, 0.01)
         np.testing.assert_allclose(ncc[ok], want, atol=1e-4)
-    ncc, ok = pp.windowed_ncc(a, np.full_like(a, 0.4), mask, 5, 0.01)
+    ncc, ok = photoconsistency.masked_window_ncc(a, np.full_like(a, 0.4), mask, 5, 0.01)
     assert ok.sum() > 300 and np.abs(ncc[ok]).max() == 0.0
     # a window more than a third outside the mask is not judged
     mask[:, 15:] = False
-    _, ok = pp.windowed_ncc(a, a, mask, 5, 0.01)
+    _, ok = photoconsistency.masked_window_ncc(a, a, mask, 5, 0.01)
     assert not ok[:, 15:].any() and ok[2:-2, 2:13].all() and not ok[:, 14].any()
 
 
@@ -173,9 +174,9 @@ def test_the_snap_reaches_the_vertices_near_the_plane_joined_to_its_region_and_n
 
 
 def _box_planes(v, f, tol):
-    from stages.mesh.planes import square_planes
+    from stages.mesh.square import square_planes
 
-    from stages.mesh.planes import surface_area
+    from stages.mesh.topology import surface_area
 
     planes = find_planes(v, f, tol, 30.0, 0.01 * surface_area(v, f))
     square_planes(planes, 1.0)
@@ -284,7 +285,7 @@ def test_a_plane_leaning_past_the_squaring_limit_is_squared_only_where_the_photo
 
 
 def test_squaring_a_plane_keeps_its_place_at_the_centre():
-    from stages.mesh.planes import square_planes
+    from stages.mesh.square import square_planes
 
     n = np.array([np.sin(np.radians(0.5)), 0.0, 0.0]) + np.array([0.0, 0.0, 1.0]) * np.cos(np.radians(0.5))
     c = np.array([3.0, -2.0, 7.0])
@@ -333,7 +334,7 @@ def test_a_strip_across_a_corner_of_two_known_walls_comes_out_of_the_re_extracti
 def test_upright_planes_near_parallel_or_square_to_the_sides_are_turned_onto_them():
     """Four box sides whose azimuths the fusion left 0.05-0.1 deg off square, a small wall the photos
     turned 0.7 deg (the sample's hole wall), and a wall at 30 deg, which is no side's."""
-    from stages.mesh.planes import square_planes
+    from stages.mesh.square import square_planes
 
     def wall(deg, area, centre):
         a = np.radians(deg)

@@ -1,10 +1,10 @@
-"""The photometric plane sweep (pipeline.photometric) and the depth stage's use of it, on images rendered
+"""The photometric plane sweep (vision.photoconsistency) and the depth stage's use of it, on images rendered
 here in closed form: a textured plane seen by pinhole cameras, pixel centres at +0.5."""
 import numpy as np
 import pytest
 import torch
 
-from pipeline import photometric
+from vision import photoconsistency
 from pipeline.config import DepthConfig
 from stages.depth import refine_view
 
@@ -71,7 +71,7 @@ def sweep(ref_img, z_init, sources, top_k=2, pixels=None, ref_c2w=REF):
     footprint = float(np.median(z_init)) / F
     along = np.arange(-4, 9) * footprint
     z0 = z_init[pixels[:, 1], pixels[:, 0]]
-    z, s, s0 = photometric.sweep_depth(ref_img, K, ref_c2w, pixels, z0, sources, photometric.patch_offsets(2, 1),
+    z, s, s0 = photoconsistency.sweep_depth(ref_img, K, ref_c2w, pixels, z0, sources, photoconsistency.patch_offsets(2, 1),
                                        along, top_k=top_k)
     return pixels, z, s, s0, footprint
 
@@ -118,24 +118,24 @@ def test_hypotheses_no_source_can_judge_score_no_score():
     pixels = np.array([[30, 20], [10, 10]])
     hyp = torch.tensor(z_true[pixels[:, 1], pixels[:, 0]])[:, None].repeat(1, 3)
     behind = look_at((0.0, 0.0, -1.0), (0.0, 0.0, -2.0))  # looks away from the plane
-    scores = photometric.ncc_scores(ref_img, K, REF, pixels, hyp, [(flat, K, SOURCES[0]), (ref_img, K, behind)],
-                                    photometric.patch_offsets(2, 1))
+    scores = photoconsistency.ncc_scores(ref_img, K, REF, pixels, hyp, [(flat, K, SOURCES[0]), (ref_img, K, behind)],
+                                    photoconsistency.patch_offsets(2, 1))
     assert scores.shape == (2, 3, 2)
-    assert torch.all(scores == photometric.NO_SCORE)  # a textureless source; a source facing away
+    assert torch.all(scores == photoconsistency.NO_SCORE)  # a textureless source; a source facing away
     # a textureless reference patch cannot be judged by anyone
-    scores = photometric.ncc_scores(flat, K, REF, pixels, hyp, [(render_plane(SOURCES[0])[0], K, SOURCES[0])],
-                                    photometric.patch_offsets(2, 1))
-    assert torch.all(scores == photometric.NO_SCORE)
-    empty = photometric.sweep_depth(ref_img, K, REF, np.zeros((0, 2), int), np.zeros(0),
-                                    [(ref_img, K, SOURCES[0])], photometric.patch_offsets(1, 1), np.array([0.0, 0.01]))
+    scores = photoconsistency.ncc_scores(flat, K, REF, pixels, hyp, [(render_plane(SOURCES[0])[0], K, SOURCES[0])],
+                                    photoconsistency.patch_offsets(2, 1))
+    assert torch.all(scores == photoconsistency.NO_SCORE)
+    empty = photoconsistency.sweep_depth(ref_img, K, REF, np.zeros((0, 2), int), np.zeros(0),
+                                    [(ref_img, K, SOURCES[0])], photoconsistency.patch_offsets(1, 1), np.array([0.0, 0.01]))
     assert all(len(a) == 0 for a in empty)
 
 
 def test_choose_sources_skips_the_reference_near_duplicates_and_far_views():
     centre = np.zeros(3)
     c2ws = [look_at((np.cos(a), np.sin(a), 0.5)) for a in np.radians([0, 1, 20, 40, 90, 180])]
-    assert photometric.choose_sources(c2ws, 0, centre, 3) == [2, 3]
-    assert photometric.choose_sources(c2ws, 0, centre, 1) == [2]
+    assert photoconsistency.choose_sources(c2ws, 0, centre, 3) == [2, 3]
+    assert photoconsistency.choose_sources(c2ws, 0, centre, 1) == [2]
 
 
 def _cams():
@@ -153,7 +153,7 @@ def test_the_depth_stage_refines_judged_depths_keeps_unjudged_and_drops_disagree
     z, score, row = refine_view(cfg, z_init, ok, 0, imgs, _cams(), np.zeros(3))
     err = np.abs(z - z_true)[ok] / footprint
     assert np.median(err) < 0.15 and row["refined_fraction"] > 0.9 and row["sources"] == 3
-    assert np.all(z[~ok] == 0) and np.all(score[~ok] == photometric.NO_SCORE)
+    assert np.all(z[~ok] == 0) and np.all(score[~ok] == photoconsistency.NO_SCORE)
 
     # a textureless view: nothing can be judged, the rendered depth stays
     flat = [torch.full((H, W), 0.5)] * 4
@@ -165,4 +165,4 @@ def test_the_depth_stage_refines_judged_depths_keeps_unjudged_and_drops_disagree
     noise = [torch.from_numpy(rng.uniform(0, 1, (H, W)).astype(np.float32)) for _ in range(4)]
     z, score, row = refine_view(cfg, z_init, ok, 0, noise, _cams(), np.zeros(3))
     assert row["rejected_fraction"] > 0.8
-    assert np.all(z[ok & (score < cfg.refine_min_score) & (score > photometric.NO_SCORE)] == 0)
+    assert np.all(z[ok & (score < cfg.refine_min_score) & (score > photoconsistency.NO_SCORE)] == 0)

@@ -249,8 +249,8 @@ def test_robovision_mesh_against_its_reference_cloud(tmp_path):
     photos' alpha (valid pixels of the undistortion) stopped being read as an object mask, this
     measured 11.6 mm / 16.4 mm; while the black padding it marks (1.7-2 % of each photo) was still
     trained on, 1.33 mm / 3.02 mm / 3.9 mm."""
-    from pipeline.cameras import write_transforms_json
-    from pipeline.datasets import load_robovision
+    from vision.cameras import write_transforms_json
+    from scenes.datasets import load_robovision
     from tests.conftest import shared_set
 
     folder = shared_set("robovision_mvs_2016_10_25__12_12_50")

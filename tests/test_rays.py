@@ -4,7 +4,7 @@ import json
 import numpy as np
 import open3d as o3d
 
-from pipeline.geometry import project
+from vision.geometry import project
 
 
 def _load(ws):

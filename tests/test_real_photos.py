@@ -3,7 +3,6 @@ features to match, a dark real walnut on a ring of cameras, and a set nothing ca
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 
@@ -12,8 +11,8 @@ import numpy as np
 import pytest
 
 from pipeline.config import load_config
-from pipeline.runner import PipelineError, RunInputs, reconstruct
-from pipeline.synth import render_scene
+from pipeline.runner import RunInputs, reconstruct
+from scenes.synth import render_scene
 
 from conftest import ROOT, shared_set, small_options
 
@@ -116,8 +115,8 @@ WALNUT = "robovision_mvs_2016_10_24__17_43_02"
 def test_a_dark_real_walnut_on_a_ring_of_cameras(tmp_path):
     """The capture that gave no mesh at all (70-160 keypoints a photo, 0 points, no surface): with its
     calibrated cameras at the tiny preset, a watertight metric mesh within the measured Chamfer bound."""
-    from pipeline.cameras import write_transforms_json
-    from pipeline.datasets import load_robovision
+    from vision.cameras import write_transforms_json
+    from scenes.datasets import load_robovision
 
     folder = shared_set(WALNUT)
     poses = tmp_path / "transforms.json"

@@ -6,9 +6,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from pipeline.cameras import frames_from_reconstruction, load_transforms_json
+from vision.cameras import frames_from_reconstruction, load_transforms_json
 from pipeline.config import load_config
-from pipeline.datasets import load_middlebury, load_strecha
+from scenes.datasets import load_middlebury, load_strecha
 from pipeline.evaluate import compare_frames
 from pipeline.runner import RunInputs, StageError, reconstruct
 
@@ -119,7 +119,7 @@ def test_a_shuffled_80_photo_folder_registers_fully_by_retrieval(tmp_path):
     import shutil
 
     from conftest import small_options
-    from pipeline.synth import render_scene
+    from scenes.synth import render_scene
     from stages.sfm.mapping import build_visual_index
 
     scene = render_scene("turntable", tmp_path / "scene", small_options(views=80, supersample=1), progress=False)

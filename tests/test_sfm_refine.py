@@ -5,9 +5,8 @@ import shutil
 import cv2
 import numpy as np
 import pycolmap
-import pytest
 
-from pipeline.cameras import frames_from_reconstruction, load_transforms_json
+from vision.cameras import frames_from_reconstruction, load_transforms_json
 from pipeline.config import load_config
 from pipeline.evaluate import compare_frames
 from stages.sfm.refine import align_patches, bilinear, drop_outliers, patch_offsets, refine_model

@@ -1,10 +1,10 @@
-"""Plane-sweep stereo, the depth-map sweep, multi-view consistency and the object box (pipeline.stereo),
+"""Plane-sweep stereo, the depth-map sweep, multi-view consistency and the object box (vision.stereo),
 on closed-form renders of a textured plane (tests.test_photometric) and on point sets built here."""
 import numpy as np
 import pytest
 import torch
 
-from pipeline import photometric, stereo
+from vision import photoconsistency, stereo
 from tests.test_photometric import K, REF, REF_SLANTED, SOURCES, SOURCES_SLANTED, H, W, look_at, render_plane
 
 
@@ -18,15 +18,15 @@ def test_box_filtered_ncc_equals_the_per_pixel_score():
     src = render_plane(SOURCES[0])[0]
     z = float(np.median(z_true)) * 1.01  # a wrong plane too: the scores must agree off the surface as well
     for plane in (float(np.median(z_true)), z):
-        Hm = stereo.plane_homography(K, REF, K, SOURCES[0], plane)
-        warped, inside = stereo.warp_to_reference(_np(src), Hm, (H, W))
-        mu, sd = stereo.window_stats(_np(ref), 2)
-        box = stereo.window_ncc(_np(ref), mu, sd, warped, inside, 2, 0.01)
+        Hm = photoconsistency.fronto_parallel_homography(K, REF, K, SOURCES[0], plane)
+        warped, inside = photoconsistency.warp_to_reference(_np(src), Hm, (H, W))
+        mu, sd = photoconsistency.window_stats(_np(ref), 2)
+        box = photoconsistency.window_ncc(_np(ref), mu, sd, warped, inside, 2, 0.01)
         vv, uu = np.mgrid[8:H - 8:3, 8:W - 8:3]
         pixels = np.stack([uu.ravel(), vv.ravel()], 1)
-        per_pixel = photometric.ncc_scores(ref, K, REF, pixels, torch.full((len(pixels), 1), plane, dtype=torch.float64),
-                                           [(src, K, SOURCES[0])], photometric.patch_offsets(2, 1))[:, 0, 0].numpy()
-        both = (per_pixel > photometric.NO_SCORE) & (box[pixels[:, 1], pixels[:, 0]] > stereo.NO_SCORE)
+        per_pixel = photoconsistency.ncc_scores(ref, K, REF, pixels, torch.full((len(pixels), 1), plane, dtype=torch.float64),
+                                           [(src, K, SOURCES[0])], photoconsistency.patch_offsets(2, 1))[:, 0, 0].numpy()
+        both = (per_pixel > photoconsistency.NO_SCORE) & (box[pixels[:, 1], pixels[:, 0]] > stereo.NO_SCORE)
         assert both.mean() > 0.9
         np.testing.assert_allclose(box[pixels[:, 1], pixels[:, 0]][both], per_pixel[both], atol=2e-3)
 
@@ -37,11 +37,11 @@ def test_a_nan_free_warp_does_not_poison_whole_rows():
     straight = look_at((0.0, 0.0, 1.0))  # the plane z = 0 is fronto-parallel to it: one depth everywhere
     ref, z_true = render_plane(straight)
     src = _np(render_plane(SOURCES[0])[0])
-    Hm = stereo.plane_homography(K, straight, K, SOURCES[0], float(np.median(z_true)))
-    warped, inside = stereo.warp_to_reference(src, Hm, (H, W))
+    Hm = photoconsistency.fronto_parallel_homography(K, straight, K, SOURCES[0], float(np.median(z_true)))
+    warped, inside = photoconsistency.warp_to_reference(src, Hm, (H, W))
     assert not inside.all() and inside.mean() > 0.5
-    mu, sd = stereo.window_stats(_np(ref), 2)
-    ncc = stereo.window_ncc(_np(ref), mu, sd, warped, inside, 2, 0.01)
+    mu, sd = photoconsistency.window_stats(_np(ref), 2)
+    ncc = photoconsistency.window_ncc(_np(ref), mu, sd, warped, inside, 2, 0.01)
     assert np.all(ncc[~inside] == stereo.NO_SCORE)
     deep = inside.copy()
     for _ in range(3):  # three pixels in from the border of the valid region: whole windows
@@ -108,8 +108,8 @@ def test_noise_estimate_follows_the_noise_not_the_texture():
     texture, _ = render_plane(REF)
     dark = _np(texture) * 0.08 + rng.normal(0, 0.001, (H, W)).astype(np.float32)
     # a dark photo's texture is below an absolute 0.01 but above its own noise
-    mu, sd = stereo.window_stats(dark, 2)
-    assert np.median(sd) < 0.01 < np.median(stereo.window_stats(_np(texture), 2)[1])
+    mu, sd = photoconsistency.window_stats(dark, 2)
+    assert np.median(sd) < 0.01 < np.median(photoconsistency.window_stats(_np(texture), 2)[1])
     assert np.median(sd) > stereo.textured_threshold(dark, 2.5)
 
 

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import open3d as o3d
 
-from pipeline.cameras import load_transforms_json
-from pipeline.geometry import project
-from pipeline.synth import frame_with_hole, render_scene
+from vision.cameras import load_transforms_json
+from vision.geometry import project
+from scenes.synth import frame_with_hole, render_scene
 
 from conftest import small_options
 

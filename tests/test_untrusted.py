@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.cameras import PosesError, load_transforms_json
+from vision.cameras import PosesError, load_transforms_json
 from pipeline.config import ConfigError, load_config
 
 

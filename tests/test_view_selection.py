@@ -1,11 +1,11 @@
-"""View selection for the per-view stages (pipeline/view_selection.py): a dense ring is thinned, a view
+"""View selection for the per-view stages (vision/view_selection.py): a dense ring is thinned, a view
 that alone sees part of the object box is never dropped."""
 from __future__ import annotations
 
 import numpy as np
 
-from pipeline.geometry import look_at
-from pipeline.view_selection import select_views, surface_samples, visibility
+from vision.geometry import look_at
+from vision.view_selection import select_views, surface_samples, visibility
 
 BOX = np.array([[-0.5, -0.5, -0.3], [0.5, 0.5, 0.3]])
 

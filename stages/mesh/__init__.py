@@ -20,13 +20,13 @@ import json
 
 import numpy as np
 
-from pipeline.geometry import apply_transform, fit_plane, frame_from_axes
-from pipeline.runner import StageContext, StageError
+from stages.base import StageContext, StageError
+from vision.geometry import apply_transform, fit_plane, frame_from_axes
 
 from . import step
-from .cleanup import _largest_component_faces, clean_mesh, decimate, fill_small_loops  # noqa: F401
+from .cleanup import clean_mesh, decimate, fill_small_loops  # noqa: F401
 from .export import UNIT_PER_METRE, export_cad_mesh, export_mesh, mesh_measures, nerfstudio_transforms, stl_check
-from .ground import (_join_pinched, boundary_loops, close_to_ground, ground_outline, mask_see_through,  # noqa: F401
+from .ground import (close_to_ground, ground_outline, mask_see_through,  # noqa: F401
                      refine_ground_plane, rim_plane)
 from .markers import detect_markers, known_distance_points_world, marker_scale, triangulate_markers  # noqa: F401
 
@@ -77,8 +77,6 @@ def view_concentration(centres: np.ndarray, object_points: np.ndarray) -> float:
 def choose_closing(setting: str, ground: str | None, centres: np.ndarray, vertices: np.ndarray) -> tuple[str, str]:
     """'ground', 'poisson' or 'holes' for mesh.closing, and why. ``ground``: what gave the ground plane
     ('marker plane', or 'rim plane': the fused surface's own flat open rim), None without one."""
-    if setting not in ("auto", "holes", "poisson"):
-        raise StageError(f"mesh.closing must be 'auto', 'holes' or 'poisson', not {setting!r}")
     if ground:
         return "ground", f"the {ground} gives the ground: the underside is closed onto it"
     if setting != "auto":
@@ -93,8 +91,6 @@ def run(ctx: StageContext) -> dict:
     import open3d as o3d
 
     cfg = ctx.config
-    if cfg.units not in UNIT_PER_METRE:
-        raise StageError(f"mesh.units must be one of m, cm, mm (not {cfg.units!r})")
     sfm_dir, rays_dir, fuse_dir = ctx.inputs["sfm"], ctx.inputs["rays"], ctx.inputs["fuse"]
     src = o3d.io.read_triangle_mesh(str(fuse_dir / "tsdf_mesh.ply"))
     v, f = np.asarray(src.vertices, np.float64), np.asarray(src.triangles, np.int64)

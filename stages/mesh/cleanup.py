@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .ground import boundary_loops, close_to_ground
-from .planes import surface_area
-from .solid import crossing_faces, remesh_solid, remove_crossing_faces
+from .ground import close_to_ground
+from .solid import remesh_solid, remove_crossing_faces
+from .topology import boundary_loops, largest_component_faces, surface_area
 
 
 def poisson_depth(extent: float, voxel: float, lo: int = 5, hi: int = 10) -> int:
@@ -96,7 +96,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
     ms.meshing_remove_duplicate_faces()
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
-    largest = _largest_component_faces(ms)
+    largest = largest_component_faces(ms)
     min_faces = max(1, int(cfg.min_component_fraction * largest))
     before = ms.current_mesh().face_number()
     ms.meshing_remove_connected_component_by_face_number(mincomponentsize=min_faces, removeunref=True)
@@ -108,7 +108,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         steps["poisson"] = poisson_surface(ms, poisson_depth(extent, poisson_voxel), log,
                                            cfg.poisson_trim_voxels * poisson_voxel)
         # the reconstruction can leave bubbles of its own: keep the main surface
-        largest = _largest_component_faces(ms)
+        largest = largest_component_faces(ms)
         ms.meshing_remove_connected_component_by_face_number(
             mincomponentsize=max(1, int(cfg.min_component_fraction * largest)), removeunref=True)
     if ground is not None:
@@ -118,7 +118,7 @@ def clean_mesh(vertices, triangles, colours, cfg, log=None, ground=None, poisson
         if ms.current_mesh().selected_vertex_number():
             ms.meshing_remove_selected_vertices()
             ms.meshing_remove_unreferenced_vertices()
-            largest = _largest_component_faces(ms)  # the cut can leave crumbs along the ground
+            largest = largest_component_faces(ms)  # the cut can leave crumbs along the ground
             ms.meshing_remove_connected_component_by_face_number(
                 mincomponentsize=max(1, int(cfg.min_component_fraction * largest)), removeunref=True)
         m = ms.current_mesh()
@@ -405,16 +405,6 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
     info.update({"deviation_max_rel_diagonal": info["deviation_max"] / diag,
                  "deviation_mean_rel_diagonal": info["deviation_mean"] / diag})
     return v, f, c, info
-
-
-def _largest_component_faces(ms) -> int:
-    import open3d as o3d
-
-    m = ms.current_mesh()
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertex_matrix()),
-                                     o3d.utility.Vector3iVector(m.face_matrix()))
-    _, counts, _ = mesh.cluster_connected_triangles()
-    return int(np.max(counts)) if len(counts) else 0
 
 
 def fill_small_loops(vertices, triangles, colours, max_edges: int):

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.geometry import apply_transform
+from vision.geometry import apply_transform
 
 
 def mesh_measures(vertices, triangles) -> dict:
@@ -156,7 +156,7 @@ def _ply_comment(path: Path, comment: str) -> None:
 
 def nerfstudio_transforms(cams: list, output_from_world: np.ndarray, image_prefix: str) -> dict:
     """Cameras as nerfstudio's transforms.json (OpenGL c2w), in the mesh's frame and units."""
-    from pipeline.geometry import c2w_cv_to_gl
+    from vision.geometry import c2w_cv_to_gl
 
     s = float(np.cbrt(np.linalg.det(output_from_world[:3, :3])))
     frames = []

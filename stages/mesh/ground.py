@@ -5,46 +5,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.geometry import apply_transform
+from vision.geometry import apply_transform
 
-
-def boundary_loops(n_vertices: int, triangles) -> list[list[int]]:
-    """The mesh's boundary loops, each a list of vertex indices in the direction of its faces' border
-    half-edges. A rim vertex where two loops touch (two border edges leave it) splits them in two."""
-    f = np.asarray(triangles, np.int64)
-    if len(f) == 0:
-        return []
-    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    key = half[:, 0] * (n_vertices + 1) + half[:, 1]
-    twin = half[:, 1] * (n_vertices + 1) + half[:, 0]
-    border = half[~np.isin(key, twin)]
-    leaving: dict[int, list[int]] = {}
-    for i, a in enumerate(border[:, 0].tolist()):
-        leaving.setdefault(a, []).append(i)
-    used = np.zeros(len(border), bool)
-    loops = []
-    for first in range(len(border)):
-        if used[first]:
-            continue
-        path, at, e = [], {}, first
-        while True:  # walk border edges head to tail; a return to a vertex on the path closes a loop
-            used[e] = True
-            at[int(border[e, 0])] = len(path)
-            path.append(int(border[e, 0]))
-            head = int(border[e, 1])
-            if head in at:
-                j = at[head]
-                loops.append(path[j:])
-                for u in path[j:]:
-                    del at[u]
-                path = path[:j]
-                if not path:
-                    break
-            nxt = [k for k in leaving.get(head, []) if not used[k]]
-            if not nxt:  # a rim with inconsistent orientation: what is left of it stays open
-                break
-            e = nxt[0]
-    return loops
+from .topology import boundary_loops
 
 
 def refine_ground_plane(origin, normal, points, band: float, min_points: int = 100, rounds: int = 6,
@@ -59,7 +22,7 @@ def refine_ground_plane(origin, normal, points, band: float, min_points: int = 1
     Why: marker corners are a handful of points, each found to a fraction of a pixel at a grazing
     angle. On the built-in sample the 8 corners put the ground 0.6-0.9 mm (about 0.8 px) below the true
     one, while the 3790 SfM points on the textured ground agree with it to 0.1 mm."""
-    from pipeline.geometry import fit_plane
+    from vision.geometry import fit_plane
 
     p = np.asarray(points, np.float64).reshape(-1, 3)
     o = np.asarray(origin, np.float64)
@@ -100,7 +63,7 @@ def rim_plane(vertices, triangles, centres, voxel: float, max_rms_voxels: float 
     (origin, up, x_axis, info) with the origin at the rim's median height (a fused rim frays by a few
     voxels either way; its lowest point put the sample's ground 1.8 voxels low, F 0.77 against 0.88),
     or None with no such rim (a capture whose support was fused with it, or a surface seen from below)."""
-    from pipeline.geometry import fit_plane
+    from vision.geometry import fit_plane
 
     v = np.asarray(vertices, np.float64)
     loops = [lp for lp in boundary_loops(len(v), triangles) if len(lp) >= 3]
@@ -231,7 +194,7 @@ def loft(rim: list[int], rim_xyz: np.ndarray, ground: list[int], ground_xy: np.n
     return faces
 
 
-def _join_pinched(loops: list[list[int]]) -> list[list[int]]:
+def join_pinched(loops: list[list[int]]) -> list[list[int]]:
     """Loops that share a rim vertex (boundary_loops splits a rim where it touches itself) joined back
     into one vertex sequence that passes that vertex twice: one rim, one footprint."""
     loops = [list(lp) for lp in loops]
@@ -294,7 +257,7 @@ def close_to_ground(vertices, triangles, colours, ground_tol: float, spacing: fl
         return vertices, triangles, colours, {"skipped": "no boundary loop comes down to the ground"}
     # a through-hole goes down: its rim encloses a footprint (a window in a wall, seen through sideways,
     # is capped as before)
-    through = _join_pinched([lp for lp in loops if lp not in ground])
+    through = join_pinched([lp for lp in loops if lp not in ground])
     through = [lp for lp in through if see_through is not None and compactness(lp) >= 0.1 and see_through(v[lp])]
     new_xy, new_col, band, outlines, ground_edges, used = [], [], [], [], [], {"ground": 0, "through": 0}
     for kind, lp in [("ground", lp) for lp in ground] + [("through", lp) for lp in through]:

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.geometry import triangulate
-from pipeline.runner import StageError
+from vision.geometry import triangulate
+from stages.base import StageError
 
 
 def detect_markers(image_bgr: np.ndarray, dictionary: str) -> dict[int, np.ndarray]:
@@ -71,7 +71,7 @@ def known_distance_points_world(points: list, sfm_dir: Path, cams: list[dict]) -
     the SfM frame. Raises StageError naming the photo when one is unknown or not registered."""
     import pycolmap
 
-    from pipeline.geometry import triangulate
+    from vision.geometry import triangulate
 
     if len(points) != 2:
         raise StageError(f"mesh.known_distance_points needs exactly two points, got {len(points)}")

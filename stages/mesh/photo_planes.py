@@ -10,7 +10,7 @@ its true cameras this puts every face within 0.02 % of the diagonal of the truth
 
 Score of a plane hypothesis: for pairs of views that both see the region (a reference and the sources
 nearest to it in direction), the source image is carried onto the reference through the plane
-(plane_homography) and compared in small windows (windowed_ncc); the mean NCC over a fixed set of
+(plane_homography) and compared in small windows (masked_window_ncc); the mean NCC over a fixed set of
 reference pixels, averaged over the pairs. The set: the reference's pixels on the region that every
 hypothesis of a narrow sweep (the start plane, for a wide one) carries onto the region in the source,
 two pixels in from its edge there. A set that changed with the hypothesis would favour the hypotheses
@@ -25,6 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from vision.photoconsistency import masked_window_ncc, plane_homography
 
 
 @dataclass
@@ -56,7 +58,7 @@ def load_views(cams: list, images_dir, frame_from_world: np.ndarray) -> list[Vie
     ``frame_from_world`` (the cleanup's levelled frame)."""
     import cv2
 
-    from pipeline.runner import StageError
+    from stages.base import StageError
 
     T = np.asarray(frame_from_world, np.float64)
     views = []
@@ -103,48 +105,6 @@ def plane_to_pixels(K_ref, c2w_ref, K_src, c2w_src, normal, offset, u, v):
     ok = (lam > 0) & (z > 1e-12)
     z = np.where(ok, z, 1.0)
     return p[..., 0] / z, p[..., 1] / z, ok
-
-
-def plane_homography(K_ref, c2w_ref, K_src, c2w_src, normal, offset: float):
-    """(H, a): the 3x3 homography carrying reference pixels (homogeneous, centres at +0.5) to the source
-    through the plane n . x = offset, and a = offset - n . C_ref. Derivation: X = C_ref + lam D with
-    D = R_ref K_ref^-1 p and lam = a / (n . D); times n . D, K_src R_src^T (X - C_src) becomes
-    H p with H = K_src R_src^T ((C_ref - C_src) n^T + a I) R_ref K_ref^-1. The third coordinate of H p
-    is (n . D) times the source depth, so a point is in front of both cameras where n . D and (H p)_z
-    both have the sign of a."""
-    n = np.asarray(normal, np.float64)
-    R_ref, C_ref = np.asarray(c2w_ref, np.float64)[:3, :3], np.asarray(c2w_ref, np.float64)[:3, 3]
-    R_src, C_src = np.asarray(c2w_src, np.float64)[:3, :3], np.asarray(c2w_src, np.float64)[:3, 3]
-    a = float(offset - n @ C_ref)
-    H = np.asarray(K_src) @ R_src.T @ (np.outer(C_ref - C_src, n) + a * np.eye(3)) @ R_ref @ np.linalg.inv(K_ref)
-    return H, a
-
-
-def windowed_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray, win: int, min_std: float,
-                 min_fill: float = 2.0 / 3.0):
-    """NCC of images ``a`` and ``b`` over the ``mask`` pixels of the ``win`` x ``win`` window about
-    each pixel. Returns (ncc, ok): ok where the pixel is in ``mask``, at least ``min_fill`` of its
-    window is, and ``a`` is textured there (standard deviation above ``min_std``); ncc is 0 where ``b``
-    is flat (under a quarter of that: it cannot agree). A face seen at a grazing angle is a strip a few
-    pixels wide: whole windows alone would leave little of it."""
-    import cv2
-
-    m = mask.astype(np.float32)
-
-    def box(x):
-        return cv2.boxFilter(x, -1, (win, win), normalize=False, borderType=cv2.BORDER_CONSTANT)
-
-    count = box(m)
-    full = (count >= min_fill * win * win - 0.5) & mask
-    a, b = a.astype(np.float32) * m, b.astype(np.float32) * m
-    inv = 1.0 / np.maximum(count, 1.0)
-    ma, mb = box(a) * inv, box(b) * inv
-    va = box(a * a) * inv - ma * ma
-    vb = box(b * b) * inv - mb * mb
-    cab = box(a * b) * inv - ma * mb
-    # float32 moments leave about 1e-7 of variance on a flat window: a quarter of min_std is flat
-    ncc = np.where(vb > (0.25 * min_std) ** 2, cab / np.sqrt(np.maximum(va * vb, 1e-20)), 0.0)
-    return ncc, full & (va > min_std ** 2)
 
 
 def ray_scene(vertices, triangles):
@@ -275,7 +235,7 @@ def pair_pixels(views, labels, pairs, region: int, visibility: list, win: int, m
             seen = cv2.remap(src_on, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
             mask &= front & (seen > 0.5)
         gray = ref.gray[y0:y1, x0:x1]
-        _, fixed = windowed_ncc(gray, gray, mask, win, min_std)
+        _, fixed = masked_window_ncc(gray, gray, mask, win, min_std)
         if fixed.sum() < min_pixels:
             continue
         out.append(PairPixels(ref, src, gray, u, v, mask, fixed))
@@ -335,7 +295,7 @@ def score_hypotheses(prepared: list[PairPixels], hypotheses: list, win: int, min
         for plane in hypotheses:
             warped = _warped(pp, plane)
             inside = warped >= 0
-            ncc, _ = windowed_ncc(pp.gray, np.where(inside, warped, 0.0), pp.mask, win, min_std)
+            ncc, _ = masked_window_ncc(pp.gray, np.where(inside, warped, 0.0), pp.mask, win, min_std)
             # a window the source cannot show (off its image, behind it) does not agree
             whole = cv2.erode(inside.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
             scores.append(np.where(whole, ncc, 0.0)[pp.fixed].mean())
@@ -476,9 +436,9 @@ def refine_planes(planes: list[dict], vertices, triangles, views: list[View], sp
     or one square to the sides is only moved, not turned. Returns per
     plane its info ({"skipped": why} where it was left as it was). ``tol``: how near its plane a surface
     point belongs to a region (region_labels). With ``square_deg`` (levelled only) a plane the photos
-    placed within that angle of square (planes.nearest_square: level, or upright and onto the sides) is
+    placed within that angle of square (square.nearest_square: level, or upright and onto the sides) is
     squared when the photos score the square plane at most ``square_ncc_drop`` under it (refine_plane)."""
-    from .planes import nearest_square, sides_azimuth
+    from .square import nearest_square, sides_azimuth
 
     labels = region_labels(views, vertices, triangles, planes, tol)
     square = None
@@ -530,7 +490,7 @@ def relief_seen(views: list[View], vertices, triangles, plane: dict, relief: np.
     or only the plane under it. The mesh is ray cast about the relief in every view; the references are
     the views where most pixels land on its faces, each with the ``sources`` views nearest in direction
     to it. Each source is carried onto the reference twice: at the mesh's depth (the relief) and at the
-    plane's (n . x = offset), and compared in windows (windowed_ncc) on the relief's textured pixels.
+    plane's (n . x = offset), and compared in windows (masked_window_ncc) on the relief's textured pixels.
     A view takes part where ``min_pixels`` land on the relief (the sample's 4 mm lump is 3 pixels wide
     in its photos); the windows about them reach onto the plane round it, which both hypotheses carry
     alike. Returns {"pairs", "pixels", "ncc_surface", "ncc_plane"} (pixel-weighted means), or
@@ -584,13 +544,13 @@ def relief_seen(views: list[View], vertices, triangles, plane: dict, relief: np.
             at_plane = _depth_warp(ref, views[s], t_plane, u, w)
             mask = (at_mesh >= 0) & (at_plane >= 0)
             gray = ref.gray[y0:y1, x0:x1]
-            _, fixed = windowed_ncc(gray, gray, mask, win, min_std)
+            _, fixed = masked_window_ncc(gray, gray, mask, win, min_std)
             fixed &= mine
             if fixed.sum() < min_pixels:
                 continue
             k = int(fixed.sum())
-            surface += k * float(windowed_ncc(gray, at_mesh, mask, win, min_std)[0][fixed].mean())
-            flat += k * float(windowed_ncc(gray, at_plane, mask, win, min_std)[0][fixed].mean())
+            surface += k * float(masked_window_ncc(gray, at_mesh, mask, win, min_std)[0][fixed].mean())
+            flat += k * float(masked_window_ncc(gray, at_plane, mask, win, min_std)[0][fixed].mean())
             pairs, pixels = pairs + 1, pixels + k
     if pixels < min_total:
         return {"skipped": f"the view pairs share {pixels} textured pixels of it, under {min_total}"}

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .topology import largest_component_faces
+
 
 def crossing_face_ids(ms) -> np.ndarray:
     """The faces of the current mesh that cross another: pymeshlab's candidates, checked
@@ -215,9 +217,8 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
     ms = ml.MeshSet()
     ms.add_mesh(ml.Mesh(vertex_matrix=mv.astype(np.float64) * k, face_matrix=mf.astype(np.int32)))
     faces_mc = len(mf)
-    from .cleanup import _largest_component_faces
 
-    largest = _largest_component_faces(ms)
+    largest = largest_component_faces(ms)
     ms.meshing_remove_connected_component_by_face_number(
         mincomponentsize=max(1, int(min_component_fraction * largest)), removeunref=True)
     repaired = remove_crossing_faces(ms)

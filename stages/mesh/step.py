@@ -62,11 +62,11 @@ def mesh_to_solid(vertices, triangles):
     from OCP.ShapeFix import ShapeFix_Solid
     from OCP.TopoDS import TopoDS_Face, TopoDS_Shell, TopoDS_Wire
 
-    from .planes import _face_geometry
+    from .topology import face_geometry
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(triangles, np.int64)
-    normals, areas, _ = _face_geometry(v, f)
+    normals, areas, _ = face_geometry(v, f)
     if not (areas > 0).all():
         raise ValueError(f"{int((areas <= 0).sum())} triangle(s) of zero area (coincident or collinear corners)")
     points = [BRepBuilderAPI_MakeVertex(gp_Pnt(*p)).Vertex() for p in v.tolist()]
@@ -116,7 +116,8 @@ def planar_faces_exact(vertices, triangles, tol: float, max_angle_deg: float = 2
     """The mesh's planar regions (within ``tol``, normals within ``max_angle_deg``, each at least
     ``min_area_fraction`` of the area) with their vertices moved exactly onto their planes, the edges'
     onto the intersections. Returns (vertices, planes, max_move)."""
-    from .planes import find_planes, flatten, surface_area
+    from .planes import find_planes, flatten
+    from .topology import surface_area
 
     v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
     planes = find_planes(v, f, tol, max_angle_deg, min_area_fraction * surface_area(v, f))

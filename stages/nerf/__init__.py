@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from pipeline.runner import StageContext, StageError
+from stages.base import StageContext, StageError
 
 from .kernels import status as kernels_status
 
@@ -127,10 +127,6 @@ def run(ctx: StageContext) -> dict:
         (ctx.out_dir / "split.json").write_text(json.dumps({"train": train_names, "holdout": held_names}, indent=1))
         ctx.log("[nerf] nerf.model is 'none': no radiance field trained")
         return {"model": "none", "train_views": len(train_names), "holdout_views": len(held_names)}
-    if cfg.schedule not in ("steps", "time"):
-        raise StageError(f"nerf.schedule must be 'steps' or 'time', not {cfg.schedule!r}")
-    if cfg.model not in ("grid", "vanilla"):
-        raise StageError(f"nerf.model must be 'grid', 'vanilla' or 'none', not {cfg.model!r}")
     device = torch.device(ctx.device)
     torch.manual_seed(cfg.seed)
     t_load = time.perf_counter()

@@ -28,7 +28,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.runner import StageContext, StageError
+from stages.base import StageContext, StageError
 
 from .features import _camera_groups, _extraction_options, _prior_params, choose_feature_images, renumber_images_by_name
 from .ingest import (IMAGE_EXTENSIONS, MAX_PIXELS, alpha_is_valid_region, content_hash, ingest, ingest_photo,  # noqa: F401

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.runner import StageError
+from stages.base import StageError
 
 
 def _camera_groups(kept: list[dict], share: bool) -> dict[str, list[dict]]:
@@ -137,8 +137,6 @@ def choose_peak_threshold(image_dir: Path, names: list[str], cfg, probes: int = 
 def choose_feature_images(image_dir: Path, names: list[str], copy_dir: Path, cfg) -> tuple[Path, float, dict]:
     """Grey copies of the photos for SIFT, written to ``copy_dir`` (contrast-normalised by
     ``contrast_normalise``), and the peak threshold to read them at."""
-    if cfg.contrast_normalise not in ("auto", "always", "never"):
-        raise StageError(f"sfm.contrast_normalise must be auto, always or never, not {cfg.contrast_normalise!r}")
     plain = None
     if cfg.contrast_normalise != "always":
         # grey copies by our conversion even when plain: which grey image SIFT sees decides marginal sets

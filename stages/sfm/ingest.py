@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.runner import RunInputs, StageContext, StageError
+from stages.base import RunInputs, StageContext, StageError
 
 IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 MAX_PIXELS = 500_000_000  # decode limit: large enough for a 12000x9000 photo, small enough to stop bombs

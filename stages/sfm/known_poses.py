@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.runner import StageContext, StageError
+from stages.base import StageContext, StageError
 
 from .features import _extraction_options, renumber_images_by_name
 from .mapping import _match, deterministic_threads
@@ -19,7 +19,7 @@ def verify_with_known_poses(db_path: Path, c2w_by_name: dict, max_epipolar_px: f
     ones; with the geometry given, each match is simply tested against it."""
     import pycolmap
 
-    from pipeline.geometry import essential_from_poses, sampson_distance
+    from vision.geometry import essential_from_poses, sampson_distance
 
     db = pycolmap.Database.open(str(db_path))
     try:
@@ -64,7 +64,7 @@ def _known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_
     """Features + matches with the given cameras, then points triangulated for the fixed poses."""
     import pycolmap
 
-    from pipeline.cameras import PosesError, load_poses
+    from vision.cameras import PosesError, load_poses
 
     try:
         frames = load_poses(Path(ctx.run.poses), ctx.run.image_dir)

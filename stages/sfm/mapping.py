@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.runner import StageError
+from stages.base import StageError
 
 
 def build_visual_index(db_path: Path, index_path: Path, seed: int = 0, max_descriptors: int = 100_000,
@@ -94,9 +94,6 @@ def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
     if cfg.mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
         opts.min_num_matches = cfg.min_num_matches
-        if cfg.refine_principal_point not in ("auto", "always", "never"):
-            raise StageError(f"sfm.refine_principal_point is '{cfg.refine_principal_point}'; "
-                             "use 'auto', 'always' or 'never'")
         opts.ba_refine_principal_point = cfg.refine_principal_point == "always"
         opts.random_seed = cfg.seed
         opts.num_threads = deterministic_threads(cfg)

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vision.photoconsistency import weighted_patch_ncc
+
 N_PARAMS = 8  # shift (2), affine (4), photometric gain and bias (2)
 
 
@@ -63,7 +65,7 @@ def _sampler(image: np.ndarray):
 def patch_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
     """The patch's pixel offsets (P, 2) and a Gaussian window over them (P,) that favours the centre,
     where the local-plane warp holds best."""
-    from pipeline.photometric import patch_offsets as square_patch
+    from vision.photoconsistency import patch_offsets as square_patch
 
     offsets = square_patch(radius, 1)
     window = np.exp(-(offsets ** 2).sum(1) / (2 * (radius / 1.5) ** 2))
@@ -115,10 +117,7 @@ def align_patches(template: np.ndarray, image: np.ndarray, grad_x: np.ndarray, g
         bias[k] += step[:, 7]
         active = k[np.abs(step[:, :2]).max(1) >= tolerance_px]
     warped = warp()
-    I = bilinear(image, warped[..., 0], warped[..., 1])
-    Iz = I - (I * window).sum(1, keepdims=True) / window.sum()
-    Tz = template - (template * window).sum(1, keepdims=True) / window.sum()
-    ncc = (Iz * Tz * window).sum(1) / np.sqrt((Iz ** 2 * window).sum(1) * (Tz ** 2 * window).sum(1) + 1e-20)
+    ncc = weighted_patch_ncc(bilinear(image, warped[..., 0], warped[..., 1]), template, window)
     return shift, A, ncc
 
 

@@ -9,7 +9,7 @@ in the nerf stage's log and its report, ``kernels``). ``PIPELINE_KERNELS=torch``
 
 On an x86-64 CPU with AVX2 (as torch detects it) the build uses AVX2: the same bits as the baseline
 build (no fused multiply-add is allowed, so every operation rounds as before), 1.16x the training step
-(bench/NOTES.md). The flags are part of torch's build hash, so a virtual environment moved to a CPU
+(docs/notes). The flags are part of torch's build hash, so a virtual environment moved to a CPU
 without AVX2 rebuilds for it instead of crashing on an illegal instruction.
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Loaders for the real photo sets in ../shared/data, converted to the project's convention.
 
-Each returns a list of :class:`pipeline.cameras.Frame` (OpenCV c2w, K with pixel centres at +0.5).
+Each returns a list of :class:`vision.cameras.Frame` (OpenCV c2w, K with pixel centres at +0.5).
 The Strecha and Middlebury files put pixel centres at integer coordinates, so their principal
 point moves by +0.5 here.
 """
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cameras import Frame
+from vision.cameras import Frame
 
 SHARED_DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 

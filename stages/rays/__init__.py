@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.geometry import pixel_centers, pixels_to_rays, robust_bounds
-from pipeline.runner import StageContext, StageError
+from vision.geometry import pixel_centers, pixels_to_rays, robust_bounds
+from stages.base import StageContext, StageError
 
 NAME = "rays"
 VERSION = 3
@@ -177,7 +177,7 @@ def object_box(cfg, views: list, sparse: np.ndarray, has_masks: bool, log=print)
     sparse points; else the cones' meeting region; else a guess from where the cameras look."""
     import cv2
 
-    from pipeline import photometric, stereo
+    from vision import photoconsistency, stereo
 
     notes, info = [], {}
     c2ws = np.stack([v["c2w"] for v in views])
@@ -219,7 +219,7 @@ def object_box(cfg, views: list, sparse: np.ndarray, has_masks: bool, log=print)
             Ks_small.append(np.diag([w / W, h / H, 1.0]) @ views[i]["K"])
             c2w_small.append(views[i]["c2w"])
         centre = 0.5 * (cones[0] + cones[1])
-        sources = [photometric.choose_sources(c2w_small, i, centre, 4) for i in range(len(pick))]
+        sources = [photoconsistency.choose_sources(c2w_small, i, centre, 4) for i in range(len(pick))]
         import time
 
         t = time.perf_counter()

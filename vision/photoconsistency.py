@@ -138,3 +138,123 @@ def sweep_depth(ref_gray, K_ref, c2w_ref, pixels, z_init: np.ndarray, sources: l
         s_best[sl] = scf.gather(1, k)[:, 0].numpy()
         s_init[sl] = sc[:, i0].numpy()
     return z_best, s_best, s_init
+
+
+def fronto_parallel_homography(K_ref: np.ndarray, c2w_ref: np.ndarray, K_src: np.ndarray, c2w_src: np.ndarray,
+                     z: float) -> np.ndarray:
+    """3x3 map from reference pixels (centres at +0.5) to source pixels of the points on the reference's
+    fronto-parallel plane at camera-z ``z``: x_src ~ z A p + b, with p = (u, v, 1)."""
+    w2c = np.linalg.inv(np.asarray(c2w_src, np.float64))
+    R_ref, C_ref = np.asarray(c2w_ref, np.float64)[:3, :3], np.asarray(c2w_ref, np.float64)[:3, 3]
+    A = np.asarray(K_src, np.float64) @ w2c[:3, :3] @ R_ref @ np.linalg.inv(np.asarray(K_ref, np.float64))
+    b = np.asarray(K_src, np.float64) @ (w2c[:3, :3] @ C_ref + w2c[:3, 3])
+    return z * A + np.outer(b, [0.0, 0.0, 1.0])
+
+
+_TO_CV = np.array([[1.0, 0, -0.5], [0, 1.0, -0.5], [0, 0, 1.0]])
+
+
+_FROM_CV = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
+
+
+def warp_to_reference(src: np.ndarray, H: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The source image resampled (bilinear) at H p for every reference pixel p, and where it is inside
+    the source (every pixel the interpolation reads is a real one). Outside is 0 and flagged, not NaN:
+    OpenCV's box filter keeps running sums, so one NaN would poison the rest of its row."""
+    import cv2
+
+    M = _TO_CV @ H @ _FROM_CV  # OpenCV indexes pixel centres at integers
+    size, flags = (shape[1], shape[0]), cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    warped = cv2.warpPerspective(src, M, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    inside = cv2.warpPerspective(np.ones(src.shape, np.float32), M, size, flags=flags,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return warped, inside >= 1.0 - 1e-4
+
+
+def box_mean(img: np.ndarray, radius: int) -> np.ndarray:
+    import cv2
+
+    return cv2.boxFilter(img, -1, (2 * radius + 1, 2 * radius + 1), normalize=True,
+                         borderType=cv2.BORDER_ISOLATED | cv2.BORDER_REPLICATE)
+
+
+def window_stats(img: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of each pixel's (2r+1)^2 window."""
+    mu = box_mean(img, radius)
+    var = np.maximum(box_mean(img * img, radius) - mu * mu, 0.0)
+    return mu, np.sqrt(var)
+
+
+def window_ncc(ref: np.ndarray, ref_mu: np.ndarray, ref_sd: np.ndarray, warped: np.ndarray,
+               inside: np.ndarray, radius: int, min_std) -> np.ndarray:
+    """NCC of every reference window with the same window of ``warped``; NO_SCORE where either is
+    textureless (standard deviation below ``min_std``, a number or an (H,W) map) or the window leaves
+    the source (``inside`` False anywhere in it)."""
+    import cv2
+
+    whole = cv2.erode(inside.astype(np.uint8), np.ones((2 * radius + 1, 2 * radius + 1), np.uint8),
+                      borderType=cv2.BORDER_REPLICATE) > 0
+    mu = box_mean(warped, radius)
+    var = box_mean(warped * warped, radius)
+    var -= mu * mu
+    np.maximum(var, 0.0, out=var)
+    sd = np.sqrt(var, out=var)
+    cov = box_mean(ref * warped, radius)
+    cov -= ref_mu * mu
+    denom = ref_sd * sd
+    ok = whole & (sd > min_std) & (ref_sd > min_std)
+    np.maximum(denom, 1e-12, out=denom)
+    cov /= denom
+    np.clip(cov, -1.0, 1.0, out=cov)
+    cov[~ok] = NO_SCORE
+    return cov
+
+
+def plane_homography(K_ref, c2w_ref, K_src, c2w_src, normal, offset: float):
+    """(H, a): the 3x3 homography carrying reference pixels (homogeneous, centres at +0.5) to the source
+    through the plane n . x = offset, and a = offset - n . C_ref. Derivation: X = C_ref + lam D with
+    D = R_ref K_ref^-1 p and lam = a / (n . D); times n . D, K_src R_src^T (X - C_src) becomes
+    H p with H = K_src R_src^T ((C_ref - C_src) n^T + a I) R_ref K_ref^-1. The third coordinate of H p
+    is (n . D) times the source depth, so a point is in front of both cameras where n . D and (H p)_z
+    both have the sign of a."""
+    n = np.asarray(normal, np.float64)
+    R_ref, C_ref = np.asarray(c2w_ref, np.float64)[:3, :3], np.asarray(c2w_ref, np.float64)[:3, 3]
+    R_src, C_src = np.asarray(c2w_src, np.float64)[:3, :3], np.asarray(c2w_src, np.float64)[:3, 3]
+    a = float(offset - n @ C_ref)
+    H = np.asarray(K_src) @ R_src.T @ (np.outer(C_ref - C_src, n) + a * np.eye(3)) @ R_ref @ np.linalg.inv(K_ref)
+    return H, a
+
+
+def masked_window_ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray, win: int, min_std: float,
+                 min_fill: float = 2.0 / 3.0):
+    """NCC of images ``a`` and ``b`` over the ``mask`` pixels of the ``win`` x ``win`` window about
+    each pixel. Returns (ncc, ok): ok where the pixel is in ``mask``, at least ``min_fill`` of its
+    window is, and ``a`` is textured there (standard deviation above ``min_std``); ncc is 0 where ``b``
+    is flat (under a quarter of that: it cannot agree). A face seen at a grazing angle is a strip a few
+    pixels wide: whole windows alone would leave little of it."""
+    import cv2
+
+    m = mask.astype(np.float32)
+
+    def box(x):
+        return cv2.boxFilter(x, -1, (win, win), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    count = box(m)
+    full = (count >= min_fill * win * win - 0.5) & mask
+    a, b = a.astype(np.float32) * m, b.astype(np.float32) * m
+    inv = 1.0 / np.maximum(count, 1.0)
+    ma, mb = box(a) * inv, box(b) * inv
+    va = box(a * a) * inv - ma * ma
+    vb = box(b * b) * inv - mb * mb
+    cab = box(a * b) * inv - ma * mb
+    # float32 moments leave about 1e-7 of variance on a flat window: a quarter of min_std is flat
+    ncc = np.where(vb > (0.25 * min_std) ** 2, cab / np.sqrt(np.maximum(va * vb, 1e-20)), 0.0)
+    return ncc, full & (va > min_std ** 2)
+
+
+def weighted_patch_ncc(patches: np.ndarray, template: np.ndarray, window: np.ndarray) -> np.ndarray:
+    """(N,S) patches against their (N,S) templates: the NCC of each pair with the (S,) ``window``'s
+    weights (the SfM keypoint refinement's, after its alignment), in [-1, 1]."""
+    Iz = patches - (patches * window).sum(1, keepdims=True) / window.sum()
+    Tz = template - (template * window).sum(1, keepdims=True) / window.sum()
+    return (Iz * Tz * window).sum(1) / np.sqrt((Iz ** 2 * window).sum(1) * (Tz ** 2 * window).sum(1) + 1e-20)

@@ -1,7 +1,7 @@
 """Camera files in and out: transforms.json (nerfstudio / instant-ngp / Blender) and COLMAP models.
 
 Everything is converted to one in-memory form, :class:`Frame`, with an OpenCV ``c2w`` and a pinhole
-``K`` in COLMAP's pixel frame (pixel centres at +0.5). See ``pipeline.geometry`` for the conventions.
+``K`` in COLMAP's pixel frame (pixel centres at +0.5). See ``vision.geometry`` for the conventions.
 """
 from __future__ import annotations
 

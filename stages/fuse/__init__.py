@@ -13,7 +13,8 @@ import json
 
 import numpy as np
 
-from pipeline.runner import StageContext, StageError
+from stages.base import StageContext, StageError
+from vision.geometry import median_pixel_footprint
 
 NAME = "fuse"
 VERSION = 3
@@ -122,7 +123,6 @@ def canonical_order(vertices, triangles, colours):
 def run(ctx: StageContext) -> dict:
     import open3d as o3d
 
-    from stages.nerf.train import pixel_footprint
 
     cfg = ctx.config
     rays_dir, depth_dir = ctx.inputs["rays"], ctx.inputs["depth"]
@@ -137,7 +137,7 @@ def run(ctx: StageContext) -> dict:
     for r in listing["views"]:
         if "K" in r:
             cams[r["name"]] = dict(cams[r["name"]], K=r["K"], width=r["width"], height=r["height"])
-    footprint = pixel_footprint([cams[n] for n in names], aabb)
+    footprint = median_pixel_footprint([cams[n] for n in names], aabb)
     if cfg.voxel_size > 0:
         voxel, why = cfg.voxel_size, "config fuse.voxel_size"
     else:

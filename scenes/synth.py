@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .cameras import Frame, write_transforms_json
-from .geometry import look_at, pixel_centers
+from vision.cameras import Frame, write_transforms_json
+from vision.geometry import look_at, pixel_centers
 
 SCENES = ("turntable", "thin", "textureless", "far", "flat")
 

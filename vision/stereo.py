@@ -4,7 +4,7 @@ A depth hypothesis z for a reference pixel is a fronto-parallel plane at camera-
 source view, that plane is a homography, so one warp of the whole source image scores every pixel's
 hypothesis z at once; the normalised cross-correlation (NCC) of a window then comes from box filters
 of the warped image (Collins' plane sweep; COLMAP and MVSNet score the same fronto-parallel windows).
-The per-pixel version of the same score is :func:`pipeline.photometric.ncc_scores`, which this matches
+The per-pixel version of the same score is :func:`vision.photoconsistency.ncc_scores`, which this matches
 (tests compare them), and which the depth stage keeps for narrow per-pixel searches.
 
 Conventions as everywhere: pixel centres at +0.5, ``K`` pinhole, ``c2w`` OpenCV camera-to-world,
@@ -16,76 +16,8 @@ import math
 
 import numpy as np
 
-NO_SCORE = -1.0
-"""Score of a hypothesis a source cannot judge (outside it, behind it, textureless there)."""
+from .photoconsistency import NO_SCORE, box_mean, fronto_parallel_homography, warp_to_reference, window_ncc, window_stats
 
-
-def plane_homography(K_ref: np.ndarray, c2w_ref: np.ndarray, K_src: np.ndarray, c2w_src: np.ndarray,
-                     z: float) -> np.ndarray:
-    """3x3 map from reference pixels (centres at +0.5) to source pixels of the points on the reference's
-    fronto-parallel plane at camera-z ``z``: x_src ~ z A p + b, with p = (u, v, 1)."""
-    w2c = np.linalg.inv(np.asarray(c2w_src, np.float64))
-    R_ref, C_ref = np.asarray(c2w_ref, np.float64)[:3, :3], np.asarray(c2w_ref, np.float64)[:3, 3]
-    A = np.asarray(K_src, np.float64) @ w2c[:3, :3] @ R_ref @ np.linalg.inv(np.asarray(K_ref, np.float64))
-    b = np.asarray(K_src, np.float64) @ (w2c[:3, :3] @ C_ref + w2c[:3, 3])
-    return z * A + np.outer(b, [0.0, 0.0, 1.0])
-
-
-_TO_CV = np.array([[1.0, 0, -0.5], [0, 1.0, -0.5], [0, 0, 1.0]])
-_FROM_CV = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
-
-
-def warp_to_reference(src: np.ndarray, H: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """The source image resampled (bilinear) at H p for every reference pixel p, and where it is inside
-    the source (every pixel the interpolation reads is a real one). Outside is 0 and flagged, not NaN:
-    OpenCV's box filter keeps running sums, so one NaN would poison the rest of its row."""
-    import cv2
-
-    M = _TO_CV @ H @ _FROM_CV  # OpenCV indexes pixel centres at integers
-    size, flags = (shape[1], shape[0]), cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    warped = cv2.warpPerspective(src, M, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    inside = cv2.warpPerspective(np.ones(src.shape, np.float32), M, size, flags=flags,
-                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    return warped, inside >= 1.0 - 1e-4
-
-
-def _box(img: np.ndarray, radius: int) -> np.ndarray:
-    import cv2
-
-    return cv2.boxFilter(img, -1, (2 * radius + 1, 2 * radius + 1), normalize=True,
-                         borderType=cv2.BORDER_ISOLATED | cv2.BORDER_REPLICATE)
-
-
-def window_stats(img: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and standard deviation of each pixel's (2r+1)^2 window."""
-    mu = _box(img, radius)
-    var = np.maximum(_box(img * img, radius) - mu * mu, 0.0)
-    return mu, np.sqrt(var)
-
-
-def window_ncc(ref: np.ndarray, ref_mu: np.ndarray, ref_sd: np.ndarray, warped: np.ndarray,
-               inside: np.ndarray, radius: int, min_std) -> np.ndarray:
-    """NCC of every reference window with the same window of ``warped``; NO_SCORE where either is
-    textureless (standard deviation below ``min_std``, a number or an (H,W) map) or the window leaves
-    the source (``inside`` False anywhere in it)."""
-    import cv2
-
-    whole = cv2.erode(inside.astype(np.uint8), np.ones((2 * radius + 1, 2 * radius + 1), np.uint8),
-                      borderType=cv2.BORDER_REPLICATE) > 0
-    mu = _box(warped, radius)
-    var = _box(warped * warped, radius)
-    var -= mu * mu
-    np.maximum(var, 0.0, out=var)
-    sd = np.sqrt(var, out=var)
-    cov = _box(ref * warped, radius)
-    cov -= ref_mu * mu
-    denom = ref_sd * sd
-    ok = whole & (sd > min_std) & (ref_sd > min_std)
-    np.maximum(denom, 1e-12, out=denom)
-    cov /= denom
-    np.clip(cov, -1.0, 1.0, out=cov)
-    cov[~ok] = NO_SCORE
-    return cov
 
 
 def depth_planes(z_min: float, z_max: float, focal_px: float, step_px: float = 1.0) -> np.ndarray:
@@ -142,7 +74,7 @@ def plane_sweep(ref: np.ndarray, K_ref: np.ndarray, c2w_ref: np.ndarray, sources
     for k, z in enumerate(planes):
         per_source = []
         for gray, K_src, c2w_src in sources:
-            H = plane_homography(K_ref, c2w_ref, K_src, c2w_src, float(z))
+            H = fronto_parallel_homography(K_ref, c2w_ref, K_src, c2w_src, float(z))
             if not bool(np.all((corners @ H.T)[:, 2] > 0)):
                 # the plane crosses behind this source somewhere in the image: judge nothing with it
                 per_source.append(np.full(shape, NO_SCORE, np.float32))
@@ -152,8 +84,8 @@ def plane_sweep(ref: np.ndarray, K_ref: np.ndarray, c2w_ref: np.ndarray, sources
         score = top_k_mean(per_source, top_k) if per_source else np.full(shape, NO_SCORE, np.float32)
         if aggregate_radius > 0:
             judged = (score > NO_SCORE).astype(np.float32)
-            n = _box(judged, aggregate_radius)
-            total = _box(np.where(score > NO_SCORE, score, 0.0).astype(np.float32), aggregate_radius)
+            n = box_mean(judged, aggregate_radius)
+            total = box_mean(np.where(score > NO_SCORE, score, 0.0).astype(np.float32), aggregate_radius)
             score = np.where((score > NO_SCORE) & (n > 0.5), total / np.maximum(n, 1e-6), NO_SCORE).astype(np.float32)
         if z_lo is not None:
             score = np.where((z >= z_lo) & (z <= z_hi), score, NO_SCORE).astype(np.float32)

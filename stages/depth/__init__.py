@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.runner import StageContext, StageError
+from stages.base import StageContext, StageError
+from vision.geometry import pixel_footprint
 
 NAME = "depth"
 VERSION = 5
@@ -76,33 +77,33 @@ def gray_image(rgb_u8: np.ndarray) -> np.ndarray:
 
 def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cams: list, centre: np.ndarray,
                 min_std: float = 0.01):
-    """Photometric plane sweep of view ``index``'s valid depths (see pipeline.photometric). Returns the
+    """Photometric plane sweep of view ``index``'s valid depths (see vision.photoconsistency). Returns the
     new z map, the winning scores and figures for the report. A depth is kept only where at least
     ``refine_top_k`` views agree (a source that cannot judge scores NO_SCORE in the mean); a patch is
     textureless below ``min_std`` (the depth stage passes a multiple of the photo's own noise)."""
-    from pipeline import photometric
+    from vision import photoconsistency
 
     c = cams[index]
     K = np.asarray(c["K"], np.float64)
-    score = np.full(z.shape, photometric.NO_SCORE, np.float32)
+    score = np.full(z.shape, photoconsistency.NO_SCORE, np.float32)
     rows, cols = np.nonzero(ok)
-    src = photometric.choose_sources([cc["c2w"] for cc in cams], index, centre, cfg.refine_sources)
+    src = photoconsistency.choose_sources([cc["c2w"] for cc in cams], index, centre, cfg.refine_sources)
     if len(rows) == 0 or not src:
         return z, score, {"refined_fraction": 0.0, "rejected_fraction": 0.0, "sources": len(src)}
     # one pixel footprint at the view's typical depth: the sweep's natural step
-    footprint = float(np.median(z[ok])) / float(np.sqrt(K[0, 0] * K[1, 1]))
+    footprint = pixel_footprint(np.median(z[ok]), K)
     lo, hi = cfg.refine_search_px
     along_ray = np.arange(lo, hi + 1e-9, cfg.refine_step_px) * footprint
     sources = [(grays[j], np.asarray(cams[j]["K"], np.float64), np.asarray(cams[j]["c2w"], np.float64)) for j in src]
     pixels = np.stack([cols, rows], 1)
-    z_best, s_best, _ = photometric.sweep_depth(
+    z_best, s_best, _ = photoconsistency.sweep_depth(
         grays[index], K, np.asarray(c["c2w"], np.float64), pixels, z[rows, cols].astype(np.float64), sources,
-        photometric.patch_offsets(cfg.refine_patch_radius, 1), along_ray, top_k=cfg.refine_top_k, min_std=min_std)
+        photoconsistency.patch_offsets(cfg.refine_patch_radius, 1), along_ray, top_k=cfg.refine_top_k, min_std=min_std)
     use = s_best >= cfg.refine_min_score
     # judged and found wanting: no depth in the range looks like the photos (occluded, specular, or the
     # rendered depth is off by more than the range). Unjudged (textureless, seen by no source): the
     # rendered depth is all there is.
-    reject = (s_best < cfg.refine_min_score) & (s_best > photometric.NO_SCORE)
+    reject = (s_best < cfg.refine_min_score) & (s_best > photoconsistency.NO_SCORE)
     out = z.copy()
     out[rows[use], cols[use]] = z_best[use]
     out[rows[reject], cols[reject]] = 0.0
@@ -115,18 +116,18 @@ def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cam
 
 def sweep_view(cfg, index: int, grays: list, cams: list, box: np.ndarray, centre: np.ndarray, min_std: float):
     """Depth of view ``index`` from the photos alone: a plane sweep over where each pixel's ray crosses
-    the object box (see pipeline.stereo), kept where the best score reaches ``sweep_min_score``. With
+    the object box (see vision.stereo), kept where the best score reaches ``sweep_min_score``. With
     ``sweep_coarse_factor`` f > 1 the sweep runs on images f times smaller (f^2 fewer pixels, f fewer
-    planes), and each depth is then refined at full size along its ray (pipeline.photometric).
+    planes), and each depth is then refined at full size along its ray (vision.photoconsistency).
     Returns (z (H,W), score (H,W), figures)."""
     import cv2
 
-    from pipeline import photometric, stereo
+    from vision import photoconsistency, stereo
 
     c = cams[index]
     K, c2w = np.asarray(c["K"], np.float64), np.asarray(c["c2w"], np.float64)
     H, W = grays[index].shape
-    src = photometric.choose_sources([cc["c2w"] for cc in cams], index, centre, cfg.refine_sources)
+    src = photoconsistency.choose_sources([cc["c2w"] for cc in cams], index, centre, cfg.refine_sources)
     f = max(1, int(cfg.sweep_coarse_factor))
     Hc, Wc = max(8, H // f), max(8, W // f)
 
@@ -203,7 +204,7 @@ def working_scale(cam: dict, aabb: np.ndarray, max_pixels_across: int) -> float:
     if max_pixels_across <= 0:
         return 1.0
     K, c2w = np.asarray(cam["K"], np.float64), np.asarray(cam["c2w"], np.float64)
-    footprint = float(np.linalg.norm(c2w[:3, 3] - aabb.mean(0))) / float(np.sqrt(K[0, 0] * K[1, 1]))
+    footprint = pixel_footprint(np.linalg.norm(c2w[:3, 3] - aabb.mean(0)), K)
     needed = float(np.max(aabb[1] - aabb[0])) / max_pixels_across
     return min(1.0, footprint / needed) if needed > 0 else 1.0
 
@@ -239,7 +240,7 @@ class DepthViews:
         import cv2
         import torch
 
-        from pipeline import stereo
+        from vision import stereo
         from stages.nerf import load_model
 
         self.cfg, self.rays_dir = cfg, Path(rays_dir)
@@ -294,7 +295,7 @@ class DepthViews:
         """View ``index``: (its views.json row, z_depth, the arrays of its .npz, seconds and counts)."""
         import torch
 
-        from pipeline.geometry import pixel_centers, pixels_to_rays
+        from vision.geometry import pixel_centers, pixels_to_rays
 
         cfg, model, device = self.cfg, self.model, self.device
         name = self.names[index]
@@ -402,15 +403,9 @@ def run(ctx: StageContext) -> dict:
     import cv2
     from tqdm import tqdm
 
-    from pipeline import stereo
+    from vision import stereo
 
     cfg = ctx.config
-    if cfg.fused_depth not in ("median", "expected"):
-        raise StageError(f"depth.fused_depth must be 'median' or 'expected', not {cfg.fused_depth!r}")
-    if cfg.source not in ("auto", "nerf", "sweep"):
-        raise StageError(f"depth.source must be 'nerf' (the radiance field's depth, refined by the photos), "
-                         f"'sweep' (a plane sweep of the photos over the object box, no radiance field) or 'auto' "
-                         f"(nerf when a field was trained), not {cfg.source!r}")
     rays_dir, nerf_dir = ctx.inputs["rays"], ctx.inputs["nerf"]
     trained = json.loads((nerf_dir / "model.json").read_text()).get("kind") != "none"
     if cfg.source == "auto":
@@ -427,7 +422,7 @@ def run(ctx: StageContext) -> dict:
     (ctx.out_dir / "preview").mkdir()
     selected, selection = list(range(len(names))), None
     if cfg.view_selection:
-        from pipeline.view_selection import select_views
+        from vision.view_selection import select_views
 
         selected, selection = select_views(work, views.aabb, cfg.views_per_point, cfg.view_min_angle_deg)
         ctx.log(f"[depth] view selection: depth maps for {len(selected)} of {len(names)} views (each part of the "

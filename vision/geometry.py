@@ -212,3 +212,26 @@ def sampson_distance(x1: np.ndarray, x2: np.ndarray, E: np.ndarray) -> np.ndarra
     num = np.einsum("ij,ij->i", h2, Ex1)
     den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
+
+
+# Pixel footprints: the size of one pixel at a distance, in the units of that distance. Two means of
+# fx and fy are in use and stay apart until a study settles one (they differ only for non-square
+# pixels, and moving either would move the grid's or the depth maps' resolution in the last bits).
+
+def pixel_footprint(distance: float, K: np.ndarray) -> float:
+    """One pixel's side at ``distance`` along the axis: distance / sqrt(fx fy) (the side of a square of
+    the pixel's area). The depth stage's sweep step and its working resolution."""
+    return float(distance) / float(np.sqrt(K[0, 0] * K[1, 1]))
+
+
+def pixel_footprint_arithmetic(distance: float, K: np.ndarray) -> float:
+    """distance / ((fx + fy) / 2): the variant the field's capacity and the fusion voxel are sized by."""
+    return distance / (0.5 * (K[0, 0] + K[1, 1]))
+
+
+def median_pixel_footprint(cams: list, aabb: np.ndarray) -> float:
+    """Median over the views (dicts with ``K`` and ``c2w``) of one pixel's size at the distance of the
+    box centre (``pixel_footprint_arithmetic``), in the box's units."""
+    centre = aabb.mean(0)
+    return float(np.median([pixel_footprint_arithmetic(np.linalg.norm(np.asarray(c["c2w"])[:3, 3] - centre),
+                                                       np.asarray(c["K"])) for c in cams]))

@@ -1,0 +1,47 @@
+"""The rays stage's configuration: the ``rays`` section of a config file, one field a key."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class RaysConfig:
+    downscale: int = 1
+    """Integer factor by which undistorted images are shrunk before rays are made (1: full size)."""
+    bounds_percentile: float = 2.0
+    """Sparse points outside [p, 100-p] percentiles per axis are ignored for the object box."""
+    min_track_length: int = 3
+    """Sparse points seen by fewer images are ignored for bounds."""
+    box_margin: float = 0.1
+    """Object box grown by this fraction of its size on every side."""
+    near_far_percentile: float = 1.0
+    """Per-image near/far from the [p, 100-p] percentiles of the depths of the points the image sees."""
+    near_far_margin: float = 0.25
+    """near *= 1 - margin, far *= 1 + margin."""
+    scene_radius: float = 1.0
+    """The object box is scaled so that its largest half-extent equals this (normalised units)."""
+    visual_hull_resolution: int = 64
+    """Voxels per axis for the masks' visual hull (when masks exist)."""
+    cone_min_view_fraction: float = 0.8
+    """Without masks, the object is looked for where at least this fraction of the cameras have it in
+    front of them and inside their image (where the view cones meet)."""
+    box_photo_consistency: bool = True
+    """Without masks, the box is the bounds of what the photos agree on inside the cones' meeting
+    region: a plane sweep of every view at low resolution, kept where other views confirm the depth.
+    Off: the sparse points' bounds (which a dark capture with no triangulated point does not have, and
+    which stray background points stretch)."""
+    box_sweep_max_side: int = 200
+    """Longest image side of that sweep, in pixels."""
+    box_sweep_max_views: int = 40
+    """At most this many views (evenly spread) take part in it."""
+    box_min_score: float = 0.6
+    """A depth the sweep keeps has a normalised cross-correlation of at least this with its sources."""
+    box_min_points: int = 200
+    """Fewer photo-consistent points than this: fall back to the sparse points."""
+    box_density_fraction: float = 0.1
+    """The box is the densest connected cluster of photo-consistent points: cells of a 40^3 grid over the
+    cones' region holding at least this fraction of the 99th-percentile cell count (stray matches on the
+    background scatter thinly; percentile bounds stretched to them)."""
+    texture_noise_factor: float = 2.5
+    """A patch is textureless when its standard deviation is below this many times the image's noise
+    (estimated per photo), so dark and flat-lit photos are judged against their own noise."""
