@@ -1,5 +1,5 @@
 """The CAD deliverable, measured (issue 16): `--cad` on the built-in sample (with and without
-mesh.flatten_planes) and on a robovision capture, each from the bench's cached workspace (only the
+mesh.planes.flatten) and on a robovision capture, each from the bench's cached workspace (only the
 mesh stage reruns; without one, from its own last run's, or from the photos), then FreeCAD 0.20 (Debian's freecadcmd) turning mesh_cad.stl into a solid and
 reading mesh.step, with seconds; flatness of the sample's true planes by bench/planarity.py.
 
@@ -23,7 +23,7 @@ from bench.run import SCENES, WORK, prepare_scene
 from pipeline.__main__ import cad_sets
 
 OUT = ROOT / "bench" / "cad.json"
-CASES = [("sample", "loaded/quiet", []), ("sample", "loaded/quiet", ["mesh.flatten_planes=false"]),
+CASES = [("sample", "loaded/quiet", []), ("sample", "loaded/quiet", ["mesh.planes.flatten=false"]),
          ("rv-2016_10_25__12_12_50", "rv-2016_10_25__12_12_50/ours-balanced", [])]
 """(scene, workspace under bench/runs to start from, overrides). The sample is `make reconstruct`'s own
 (bench.loaded's quiet run, through the CLI: SfM cameras, ArUco scale); the capture has its true cameras."""

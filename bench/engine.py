@@ -49,7 +49,9 @@ def measure(ws: Path, steps: int, threads: int) -> dict:
 
     from pipeline.config import load_config
     from stages.nerf.kernels import status as kernels_status
-    from stages.nerf.train import Trainer, holdout_split, load_views, render_views
+    from stages.nerf.data import holdout_split, load_views
+    from stages.nerf.model import render_views
+    from stages.nerf.trainer import Trainer
 
     torch.set_num_threads(threads)
     cams = json.loads((ws / "rays" / "cameras.json").read_text())
@@ -79,11 +81,11 @@ def measure(ws: Path, steps: int, threads: int) -> dict:
         render_views(t.model.eval(), one, t.background(), chunk=cfg.render_chunk)
     render_s = time.perf_counter() - t0
     # as the depth stage renders: both depths, and the density's normal where the ray meets the surface
-    from stages.depth import render_view
+    from stages.nerf.model import render_view_outputs
 
     t0 = time.perf_counter()
-    render_view(t.model.eval(), one.origins, one.directions, one.near_far, t.background(), cfg.render_chunk,
-                normals=True)
+    render_view_outputs(t.model.eval(), one.origins, one.directions, one.near_far, t.background(),
+                        cfg.render_chunk, normals=True)
     depth_s = time.perf_counter() - t0
     return {"steps_per_s": steps / train_s, "train_samples_per_s": samples / train_s,
             "train_rays_per_s": steps * cfg.batch_rays / train_s, "render_rays_per_s": len(one) / render_s,

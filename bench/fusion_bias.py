@@ -1,5 +1,5 @@
 """Where the sample's flat faces lose their place: the fusion, or the depth maps it fuses. The workspace's
-own fuse settings and cameras are used three ways, each fused with stages.fuse.fuse_depth_maps and
+own fuse settings and cameras are used three ways, each fused with stages.fuse.tsdf.fuse_depth_maps and
 measured by bench/planarity.py against the truth:
 
   truth    the true surface's depth, ray cast in the workspace's own cameras (the truth mapped into the
@@ -23,7 +23,7 @@ import open3d as o3d
 ROOT = Path(__file__).resolve().parents[1]
 from vision.cameras import load_transforms_json
 from vision.geometry import apply_transform, umeyama_sim3
-from stages.fuse import fuse_depth_maps
+from stages.fuse.tsdf import fuse_depth_maps
 
 
 def depth_jumps(z: np.ndarray, focal_px: float, max_jump_px: float) -> np.ndarray:

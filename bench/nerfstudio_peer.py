@@ -83,7 +83,7 @@ def run_nerfacto_job(scene, prep: dict, job: dict, work: Path) -> dict:
     from pipeline.config import load_config
     from vision.image_metrics import psnr, ssim
     from pipeline.runner import RunInputs, reconstruct
-    from stages.nerf.train import holdout_split
+    from stages.nerf.data import holdout_split
 
     if not (NS_VENV / ".installed").exists():
         raise PeerUnavailable(f"{NS_VENV} is not set up: run `bash bench/setup_nerfstudio.sh` (needs pip access "

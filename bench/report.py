@@ -314,7 +314,7 @@ def loaded_table(path: Path | None = None) -> list[str]:
         L += ["", f"F differs by {abs((rows[0].get('fscore') or 0) - (rows[1].get('fscore') or 0)):.4f} (target: within "
                   f"0.02); the mesh files are {'bit-identical' if same else 'not identical'}"
               + ("." if same or cams else ": the SfM cameras already differ (COLMAP's multi-threaded mapping under "
-                 "load); from given cameras on, the stages repeat the same surface to float noise (tests/test_faults.py).")]
+                 "load); from given cameras on, the stages repeat the same surface to float noise (tests/pipeline/test_faults.py).")]
     return L + [""]
 
 
@@ -333,7 +333,7 @@ def cad_table(path: Path | None = None) -> list[str]:
         return []
     L = ["## CAD deliverable", "",
          f"`python -m bench.cad` ({e.get('measured')}): `--cad` (20 000 faces, planar regions snapped flat unless "
-         "`mesh.flatten_planes=false`) from the bench's cached workspaces, "
+         "`mesh.planes.flatten=false`) from the bench's cached workspaces, "
          "the mesh stage rerun; FreeCAD 0.20 (`freecadcmd`, bench/freecad_check.py) turns `mesh_cad.stl` into a "
          "solid (Part.makeShapeFromMesh, makeSolid, isValid) and reads `mesh.step`. Targets: deviation mean <= 0.1 %, "
          "max <= 0.3 % of the diagonal; FreeCAD <= 30 s each.", "",

@@ -235,7 +235,7 @@ def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
 # ------------------------------------------------------------------------------------------- jobs
 
 
-def _config(scene: Scene, job: dict, extra: list[str]):
+def job_config(scene: Scene, job: dict, extra: list[str]):
     from pipeline.config import load_config
 
     sets = list(scene.overrides) + list(extra)
@@ -270,7 +270,7 @@ def run_pipeline_job(scene: Scene, prep: dict, job: dict) -> dict:
                  "outside": OUTSIDE_FIELD,
                  "vanilla": ["nerf.model=vanilla", "nerf.eval_max_views=1",
                              "nerf.train_probe_views=0"]}[method]
-    cfg, sets = _config(scene, job, extra)
+    cfg, sets = job_config(scene, job, extra)
     ws = WORK / scene.name / f"{method}-{job['preset']}"
     _share_sfm(WORK / scene.name, ws)
     posed = method != "ours-sfm"
@@ -297,12 +297,12 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
     from pipeline.runner import RunInputs, StageContext, reconstruct
     from stages import fuse as fuse_stage
     from stages import mesh as mesh_stage
-    from stages.nerf.train import holdout_split
+    from stages.nerf.data import holdout_split
 
     from bench.classical import stereo_depth_maps
 
     # on the suite at the field's 320x256 (its rows fail at any size: see the suite's note)
-    cfg, sets = _config(scene, job, ["rays.downscale=4"] if scene.name in SUITE_SCENES else [])
+    cfg, sets = job_config(scene, job, ["rays.downscale=4"] if scene.name in SUITE_SCENES else [])
     ws = WORK / scene.name / "sgbm"
     _share_sfm(WORK / scene.name, ws)
     run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"],

@@ -18,7 +18,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from bench.run import SCENES, WORK, _config, prepare_scene
+from bench.run import SCENES, WORK, job_config, prepare_scene
 from vision.cameras import load_transforms_json
 from pipeline.runner import RunInputs, reconstruct
 
@@ -36,7 +36,7 @@ def run_one(name: str, variant: str) -> dict:
     scene = SCENES[name]
     prep = prepare_scene(scene)
     job = {"scene": name, "method": "ours-sfm", "preset": "balanced", "budget_s": None, "overrides": []}
-    cfg, _ = _config(scene, job, VARIANTS[variant])
+    cfg, _ = job_config(scene, job, VARIANTS[variant])
     ws = WORK / "sfm" / f"{name}-{variant}"
     t = time.perf_counter()
     report = reconstruct(RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], truth=prep["poses"]),

@@ -3,4 +3,5 @@
 # (one B-rep face each in mesh.step). See docs/decisions.md#cad-preset.
 mesh:
   target_faces: 20000
-  flatten_planes: true
+  planes:
+    flatten: true

@@ -6,13 +6,13 @@ import sys
 from pathlib import Path
 
 from .cache import LockError
-from .config import ConfigError, load_config, preset_overrides
+from .config import RENAMED, ConfigError, load_config, preset_overrides
 from .inputs import parse_pixel_point, photo_inputs
 from .runner import STAGE_ORDER, PipelineError, RunInputs, reconstruct
 
 def cad_sets(sets: list[str]) -> list[str]:
     """The user's ``--set`` overrides, then configs/cad.yaml's for every key the user did not set."""
-    given = {x.split("=", 1)[0].strip() for x in sets}
+    given = {RENAMED.get(k, k) for k in (x.split("=", 1)[0].strip() for x in sets)}
     return list(sets) + [s for s in preset_overrides("cad") if s.split("=", 1)[0] not in given]
 
 SAMPLE_SCENE = "turntable"
@@ -135,7 +135,7 @@ def main(argv=None) -> int:
                         "in two or more photos), for metric scale")
     r.add_argument("--cad", action="store_true",
                    help="CAD deliverables (configs/cad.yaml): a decimated mesh (mesh/mesh_cad.stl, mesh.target_faces) and "
-                        "mesh.step, planar regions snapped flat (mesh.flatten_planes)")
+                        "mesh.step, planar regions snapped flat (mesh.planes.flatten)")
     r.add_argument("--force", action="append", choices=STAGE_ORDER, help="recompute this stage (repeatable)")
     r.add_argument("--from", dest="from_stage", choices=STAGE_ORDER, help="recompute from this stage on")
     r.add_argument("--until", choices=STAGE_ORDER, help="stop after this stage")

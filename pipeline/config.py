@@ -36,6 +36,22 @@ class ConfigWarning(UserWarning):
 
 RENAMED: dict[str, str | None] = {
     "rays.chunk_rays": None,
+    # mesh VERSION 23: the plane keys nested under mesh.planes
+    "mesh.flatten_planes": "mesh.planes.flatten",
+    "mesh.plane_tolerance_voxels": "mesh.planes.tolerance_voxels",
+    "mesh.plane_max_angle_deg": "mesh.planes.max_angle_deg",
+    "mesh.plane_min_area_fraction": "mesh.planes.min_area_fraction",
+    "mesh.plane_square_deg": "mesh.planes.square_deg",
+    "mesh.plane_square_photo_deg": "mesh.planes.square_photo_deg",
+    "mesh.plane_square_photo_ncc": "mesh.planes.square_photo_ncc",
+    "mesh.plane_relief_voxels": "mesh.planes.relief_voxels",
+    "mesh.plane_relief_photo_ncc": "mesh.planes.relief_photo_ncc",
+    "mesh.planes_from_points": "mesh.planes.from_points",
+    "mesh.plane_snap_passes": "mesh.planes.snap_passes",
+    "mesh.planes_photometric": "mesh.planes.photometric",
+    "mesh.plane_photo_reach": "mesh.planes.photo_reach",
+    "mesh.plane_photo_span_voxels": "mesh.planes.photo_span_voxels",
+    "mesh.plane_photo_tilt_deg": "mesh.planes.photo_tilt_deg",
 }
 """Keys that moved, old dotted name -> new one (None: no longer used, ignored). The old name is still
 read, with a warning that names the new one; both at once is an error naming both. A stage whose key

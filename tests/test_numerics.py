@@ -1,7 +1,7 @@
 """Numerical stability end to end: the units and the distance from the origin do not change the answer,
 and nearly empty volumes do not break fusion or export. (Also: test_render.py for huge / zero densities,
 zero-length intervals and rays that miss, in float64 gradcheck; test_fuse.py for ideal depth fused
-1e5 m from the origin; test_nerf.py for a learning rate too high; test_mesh.py for triangulation far
+1e5 m from the origin; test_nerf.py for a learning rate too high; tests/vision/test_alignment.py for triangulation far
 from the origin.)"""
 from __future__ import annotations
 
@@ -96,8 +96,8 @@ def test_nearly_empty_volume_fuses_and_exports_a_tiny_mesh(tmp_path):
     'no faces' answer; never a crash, NaN or a file that does not reload."""
     import open3d as o3d
 
-    from stages.fuse import fuse_depth_maps
-    from stages.mesh import export_mesh, mesh_measures
+    from stages.fuse.tsdf import fuse_depth_maps
+    from stages.mesh.export import export_mesh, mesh_measures
 
     H, W = 60, 80
     K = np.array([[80.0, 0, W / 2], [0, 80.0, H / 2], [0, 0, 1]])

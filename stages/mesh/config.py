@@ -8,6 +8,72 @@ from stages.base import not_in_key
 
 
 @dataclass
+class PlanesConfig:
+    """mesh.planes: where the object is flat, the mesh is made flat (stages/mesh/planes/)."""
+
+    flatten: bool = False
+    """Find the mesh's planar regions and snap their vertices onto the fitted planes (where two or three
+    meet, onto their edge or corner), before the solid re-extraction; per region the RMS distance from
+    its plane before and after goes into mesh.json (``cleanup.planes``). ``--cad`` turns it on."""
+    tolerance_voxels: float = 1.5
+    """A face belongs to a plane when its corners are within this many fusion voxels of it ..."""
+    max_angle_deg: float = 30.0
+    """... and its normal within this angle of the plane's."""
+    min_area_fraction: float = 0.01
+    """Planar regions smaller than this fraction of the mesh's area are left alone."""
+    square_deg: float = 1.0
+    """With ``flatten``, when the cleanup's frame is levelled by a ground (the marker plane or a
+    flat open rim): a plane within this angle (degrees) of upright is made exactly upright, of level exactly
+    level, and an upright one within this angle of parallel or square to the sides (their area-weighted
+    median azimuth) is turned onto them, after which the photos only move it (0: never;
+    docs/decisions.md: mesh.planes.square_deg)."""
+    square_photo_deg: float = 3.0
+    """... and a plane the photos placed within this wider angle (degrees) of square (level, or upright
+    and parallel or square to the sides) is squared when they score the square plane no more than
+    ``square_photo_ncc`` under the placed one (0: never): a dark wall's lean can be beyond what the
+    photos can judge (docs/decisions.md: mesh.planes.square_photo_deg)."""
+    square_photo_ncc: float = 0.001
+    """The NCC (mean over the view pairs, on the same pixels) that squaring a plane may lose: 0 squares
+    only where the photos score the square plane as well; larger squares real drafts too
+    (docs/decisions.md: mesh.planes.square_photo_ncc)."""
+    relief_voxels: float = 6.0
+    """Relief up to this many fusion voxels high that the snap of a plane the photos placed left, and
+    that the plane's region encloses (a lump fused onto a face), is tested by the photos: carried
+    between the views at the mesh's depth and at the plane's (planes.photos.relief_seen), it is snapped
+    onto the plane when the plane scores no more than ``relief_photo_ncc`` under the relief (0:
+    not tested)."""
+    relief_photo_ncc: float = 0.0
+    """The NCC the plane may score under a relief's own surface, and the relief still be snapped."""
+    from_points: bool = True
+    """With ``flatten``: each region's plane is refitted to the SfM points on it (within
+    ``mesh.ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 20 points
+    at least), along the mesh's own normal: the fused surface of a flat face sits a fraction of a voxel
+    inside the true one (docs/decisions.md: mesh.planes.from_points)."""
+    snap_passes: int = 3
+    """With ``flatten`` and ``mesh.solid_remesh``: how many times planes are found and snapped, each
+    pass followed by the re-extraction (1: once, before it). The first pass finds the faces the fused
+    surface shows; the later ones find the rest on a smoother surface and place them by the photos on
+    cleaner regions. A pass after one where the photos placed no plane is not run: it would change
+    nothing (docs/decisions.md: mesh.planes.snap_passes)."""
+    photometric: bool = True
+    """With ``flatten``: each region's plane is then moved and turned to where the photos agree on
+    it best (every view pair that sees it carried through the plane and compared, stages/mesh/
+    planes/photos.py); a region the photos cannot judge keeps its plane. It places faces the radiance
+    field saw badly (docs/decisions.md: mesh.planes.photometric)."""
+    photo_reach: float = 2.0
+    """How far the snap of a plane the photos placed reaches: the vertices within this many times the
+    plane tolerance of it, joined to its region. A rough face strays further than the tolerance its plane
+    was found with; relief lower than this on such a face is flattened (docs/decisions.md:
+    mesh.planes.photo_reach)."""
+    photo_span_voxels: float = 3.0
+    """The offsets that photometric placement tries: up to this many fusion voxels either side."""
+    photo_tilt_deg: float = 8.0
+    """The turns it tries, in degrees: up to this either side, in whole degrees and then quarters (about
+    the vertical for a squared upright plane; a squared level one is not turned; docs/decisions.md:
+    mesh.planes.photo_tilt_deg)."""
+
+
+@dataclass
 class MeshConfig:
     units: Literal["m", "cm", "mm"] = "mm"
     """Units of the exported mesh when a metric scale is known: 'm', 'cm' or 'mm'."""
@@ -47,70 +113,12 @@ class MeshConfig:
     any corner a fused voxel surface resolves: a cube's corner sums 270) is moved to the centroid of its
     neighbours, after the rest of the cleanup (0: never). Robovision 12_12_50's one such tip, 0.22 mm on
     0.24 mm edges, was the CAD mesh's whole max deviation."""
-    flatten_planes: bool = False
-    """Find the mesh's planar regions and snap their vertices onto the fitted planes (where two or three
-    meet, onto their edge or corner), before the solid re-extraction; per region the RMS distance from
-    its plane before and after goes into mesh.json (``cleanup.planes``). ``--cad`` turns it on."""
-    plane_tolerance_voxels: float = 1.5
-    """A face belongs to a plane when its corners are within this many fusion voxels of it ..."""
-    plane_max_angle_deg: float = 30.0
-    """... and its normal within this angle of the plane's."""
-    plane_min_area_fraction: float = 0.01
-    """Planar regions smaller than this fraction of the mesh's area are left alone."""
-    plane_square_deg: float = 1.0
-    """With ``flatten_planes``, when the cleanup's frame is levelled by a ground (the marker plane or a
-    flat open rim): a plane within this angle (degrees) of upright is made exactly upright, of level exactly
-    level, and an upright one within this angle of parallel or square to the sides (their area-weighted
-    median azimuth) is turned onto them, after which the photos only move it (0: never;
-    docs/decisions.md: mesh.plane_square_deg)."""
-    plane_square_photo_deg: float = 3.0
-    """... and a plane the photos placed within this wider angle (degrees) of square (level, or upright
-    and parallel or square to the sides) is squared when they score the square plane no more than
-    ``plane_square_photo_ncc`` under the placed one (0: never): a dark wall's lean can be beyond what the
-    photos can judge (docs/decisions.md: mesh.plane_square_photo_deg)."""
-    plane_square_photo_ncc: float = 0.001
-    """The NCC (mean over the view pairs, on the same pixels) that squaring a plane may lose: 0 squares
-    only where the photos score the square plane as well; larger squares real drafts too
-    (docs/decisions.md: mesh.plane_square_photo_ncc)."""
-    plane_relief_voxels: float = 6.0
-    """Relief up to this many fusion voxels high that the snap of a plane the photos placed left, and
-    that the plane's region encloses (a lump fused onto a face), is tested by the photos: carried
-    between the views at the mesh's depth and at the plane's (photo_planes.relief_seen), it is snapped
-    onto the plane when the plane scores no more than ``plane_relief_photo_ncc`` under the relief (0:
-    not tested)."""
-    plane_relief_photo_ncc: float = 0.0
-    """The NCC the plane may score under a relief's own surface, and the relief still be snapped."""
-    planes_from_points: bool = True
-    """With ``flatten_planes``: each region's plane is refitted to the SfM points on it (within
-    ``ground_band_voxels`` of it and inside the region, then 3 robust sigmas about their median; 20 points
-    at least), along the mesh's own normal: the fused surface of a flat face sits a fraction of a voxel
-    inside the true one (docs/decisions.md: mesh.planes_from_points)."""
-    plane_snap_passes: int = 3
-    """With ``flatten_planes`` and ``solid_remesh``: how many times planes are found and snapped, each
-    pass followed by the re-extraction (1: once, before it). The first pass finds the faces the fused
-    surface shows; the later ones find the rest on a smoother surface and place them by the photos on
-    cleaner regions. A pass after one where the photos placed no plane is not run: it would change
-    nothing (docs/decisions.md: mesh.plane_snap_passes)."""
-    planes_photometric: bool = True
-    """With ``flatten_planes``: each region's plane is then moved and turned to where the photos agree on
-    it best (every view pair that sees it carried through the plane and compared, stages/mesh/
-    photo_planes.py); a region the photos cannot judge keeps its plane. It places faces the radiance
-    field saw badly (docs/decisions.md: mesh.planes_photometric)."""
-    plane_photo_reach: float = 2.0
-    """How far the snap of a plane the photos placed reaches: the vertices within this many times the
-    plane tolerance of it, joined to its region. A rough face strays further than the tolerance its plane
-    was found with; relief lower than this on such a face is flattened (docs/decisions.md:
-    mesh.plane_photo_reach)."""
-    plane_photo_span_voxels: float = 3.0
-    """The offsets that photometric placement tries: up to this many fusion voxels either side."""
-    plane_photo_tilt_deg: float = 8.0
-    """The turns it tries, in degrees: up to this either side, in whole degrees and then quarters (about
-    the vertical for a squared upright plane; a squared level one is not turned; docs/decisions.md:
-    mesh.plane_photo_tilt_deg)."""
+    planes: PlanesConfig = field(default_factory=PlanesConfig)
+    """Planar regions found and snapped flat (mesh.planes.flatten; ``--cad`` turns it on), their keys."""
     target_faces: int = 0
     """Beside the full mesh, a decimated one for CAD with about this many faces (mesh_cad.stl / .ply;
     quadric edge collapse keeping boundaries, normals and topology), and its deviation from the full mesh
-    in mesh.json (0: none; ``--cad`` sets 20000 and ``flatten_planes``)."""
+    in mesh.json (0: none; ``--cad`` sets 20000 and ``planes.flatten``)."""
     step_plane_tolerance: float = 1e-4
     """mesh.step: the CAD mesh's planar regions (flat within this fraction of its diagonal) are written as
     one B-rep face each instead of their triangles (0: triangles only; docs/decisions.md:
@@ -129,7 +137,7 @@ class MeshConfig:
     or shift it. Kept as the markers give it when fewer than 100 points lie there (docs/decisions.md:
     mesh.ground_from_points)."""
     ground_band_voxels: float = 3.0
-    """The first band, in fusion voxels, of that fit (and of ``planes_from_points``'s)."""
+    """The first band, in fusion voxels, of that fit (and of ``planes.from_points``'s)."""
     known_distance_mm: float = 0.0
     """A known distance between the two markers named in ``known_distance_ids``, or between the two
     points given by ``known_distance_points`` (0: unused)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .topology import largest_component_faces
+from .topology import largest_component_faces, surface_area
 
 
 def crossing_face_ids(ms) -> np.ndarray:
@@ -232,3 +232,21 @@ def remesh_solid(vertices, triangles, colours, cell: float, min_component_fracti
             "faces_in_bubbles_removed": int(faces_mc - len(mf) - repaired["faces_added"] + repaired["faces_removed"]),
             "crossing_faces_repaired": repaired, "seconds": round(time.perf_counter() - t0, 2)}
     return mv, mf, np.asarray(colours, np.float64)[nearest], info
+
+
+def reextract(v, f, col, cfg, voxel: float, levelled: bool, corners: list, on_ground: bool, log=None):
+    """The closed surface re-extracted as the boundary of the volume it encloses (remesh_solid), on cells
+    of mesh.solid_cell_voxels fusion voxels, no finer than mesh.max_faces allows. Returns (v, f, col,
+    figures, cell)."""
+    area = surface_area(v, f)
+    cell = cfg.solid_cell_voxels * voxel
+    if cfg.max_faces:  # about 3 faces per cell of area (measured on robovision's bumpy surfaces)
+        cell = max(cell, float(np.sqrt(3.0 * area / cfg.max_faces)))
+    vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled, corners, on_ground)
+    if cfg.max_faces and len(fs) > 1.1 * cfg.max_faces:  # the estimate was short: once more, coarser
+        cell *= float(np.sqrt(len(fs) / cfg.max_faces))
+        vs, fs, cs, info = remesh_solid(v, f, col, cell, cfg.min_component_fraction, levelled, corners, on_ground)
+    if log:
+        log(f"[mesh] re-extracted as the boundary of the enclosed volume (cell {cell:.4g}): "
+            f"{len(fs)} faces, {info['seconds']} s")
+    return vs, fs, cs, info, cell

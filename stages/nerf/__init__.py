@@ -6,6 +6,11 @@ Artifacts in OUT/nerf/:
   curve.json        training curve: step, seconds, training and held-out PSNR, samples per ray
   holdout/<name>.png  rendered | real, for every held-out view
   split.json        training and held-out view names
+
+Steps, in run order: data.py (the views as ray and colour columns, the held-out split, the exposure
+gain), capacity.py (mip level, grid resolution, view dependence), trainer.py (the loop, checkpoints),
+evaluate.py (held-out renders and scores). model.py is the field's face to the other stages (build,
+load, render); field.py, grid.py, render.py, sh.py, vanilla.py and kernels/ are the field itself.
 """
 from __future__ import annotations
 
@@ -24,84 +29,22 @@ REQUIRES = ("rays",)
 SECTION = "nerf"
 
 
-def read_holdout_file(path) -> list[str]:
-    from pathlib import Path
-
-    p = Path(path)
-    if not p.is_file():
-        raise StageError(f"--holdout file {p} does not exist; give a text file with one image name per line")
-    return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-
-
 def key_extra(run) -> dict:
+    from .data import read_holdout_file
+
     holdout = getattr(run, "holdout", None)
     return {"holdout": read_holdout_file(holdout)} if holdout else {}
-
-
-def load_model(nerf_dir, device="cpu"):
-    """The trained field from a `nerf` stage folder, in eval mode."""
-    import torch
-
-    from .train import build_model
-
-    spec = json.loads((nerf_dir / "model.json").read_text())
-    model = build_model(spec)
-    model.load_state_dict(torch.load(nerf_dir / "model.pt", map_location=device, weights_only=True))
-    return model.to(device).eval(), spec
-
-
-def training_depth_prior(path, cams_train: list, downscale: int = 1):
-    """The rays stage's depth prior restricted to the training views, as (indices into the training
-    Views' rays, distances): a held-out view's depths never reach training. With ``downscale`` f the
-    training views are f x f blocks: a prior pixel goes to the block that holds it."""
-    import torch
-
-    if not path.exists():
-        return None
-    with np.load(path) as f:
-        g, t = f["ray_index"], f["t"]
-    local, dist, start = [], [], 0
-    for c in cams_train:
-        n = c["width"] * c["height"]
-        m = (g >= c["offset"]) & (g < c["offset"] + n)
-        pix = g[m] - c["offset"]
-        w, h = c["width"] // downscale, c["height"] // downscale
-        x, y = pix % c["width"] // downscale, pix // c["width"] // downscale
-        inside = (x < w) & (y < h)
-        local.append(y[inside] * w + x[inside] + start)
-        dist.append(t[m][inside])
-        start += w * h
-    return torch.from_numpy(np.concatenate(local)), torch.from_numpy(np.concatenate(dist).astype(np.float32))
-
-
-def training_exposure_gain(rays_dir, cams: list, names: list, has_masks: bool, cfg) -> float:
-    """nerf.exposure_normalise's gain, from the training views' object pixels (real pixels, and inside
-    the masks where there are masks)."""
-    from .train import exposure_gain
-
-    if not cfg.exposure_normalise or not names:
-        return 1.0
-    rgb = np.load(rays_dir / "rgb.npy", mmap_mode="r")
-    mask = np.load(rays_dir / "mask.npy", mmap_mode="r")
-    valid = np.load(rays_dir / "valid.npy", mmap_mode="r") if (rays_dir / "valid.npy").exists() else None
-    by_name = {c["name"]: c for c in cams}
-    cols, weights = [], []
-    for n in names:
-        c = by_name[n]
-        sl = slice(c["offset"], c["offset"] + c["width"] * c["height"])
-        w = np.asarray(mask[sl]) > 127 if has_masks else np.ones(sl.stop - sl.start, bool)
-        if valid is not None:
-            w &= np.asarray(valid[sl]) > 0
-        cols.append(np.asarray(rgb[sl])[::4])  # every 4th pixel: a percentile needs no more
-        weights.append(w[::4])
-    return exposure_gain(np.concatenate(cols), np.concatenate(weights), cfg.exposure_target, cfg.exposure_max_gain)
 
 
 def run(ctx: StageContext) -> dict:
     import torch
 
     from .field import GridField
-    from .train import Trainer, TrainingError, choose_train_downscale, evaluate_views, holdout_split, load_views
+    from .capacity import choose_train_downscale
+    from .data import (TrainingError, holdout_split, load_views, read_holdout_file, training_depth_prior,
+                       training_exposure_gain)
+    from .evaluate import evaluate_views
+    from .trainer import Trainer
 
     cfg = ctx.config
     rays_dir = ctx.inputs["rays"]

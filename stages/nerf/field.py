@@ -363,9 +363,9 @@ class _FusedRender(torch.autograd.Function):
 
 def fused_render_applies(field: GridField, rays_o: torch.Tensor) -> bool:
     """Whether the compiled render can take this batch (CPU float32, a degree it shades)."""
-    from .grid import _fused
+    from .grid import fused_ops
 
-    k = _fused(field.density, field.colour, rays_o)
+    k = fused_ops(field.density, field.colour, rays_o)
     return k is not None and field.sh_degree <= 2 and hasattr(k, "render_forward")
 
 

@@ -30,7 +30,7 @@ def _corners(xyz: torch.Tensor, res: tuple[int, int, int]):
     return idx, w, frac, offs
 
 
-def _fused(*tensors):
+def fused_ops(*tensors):
     """The compiled kernels, where they apply (CPU float32), else None."""
     if not all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors):
         return None
@@ -43,7 +43,7 @@ class _Trilinear(torch.autograd.Function):
     @staticmethod
     def forward(ctx, grid, xyz, res, touched):
         ctx.res = res
-        k = _fused(grid, xyz)
+        k = fused_ops(grid, xyz)
         if k is not None:
             xyz = xyz.detach().contiguous()
             out, idx = k.trilinear_forward(grid.detach(), xyz, *res)
@@ -128,7 +128,7 @@ class RowAdam:
         self.t = 0
         self.m = [torch.zeros_like(p) for p in self.params]
         self.v = [torch.zeros_like(p) for p in self.params]
-        if _fused(*self.params) is not None:
+        if fused_ops(*self.params) is not None:
             for p in self.params:
                 p.row_grad = torch.zeros_like(p, memory_format=torch.contiguous_format).detach()
 
@@ -138,7 +138,7 @@ class RowAdam:
 
     @torch.no_grad()
     def step(self, touched: list[list]) -> bool:
-        k = _fused(*self.params)
+        k = fused_ops(*self.params)
         if k is not None and all(getattr(p, "row_grad", None) is not None for p in self.params):
             return self._step_fused(k, touched)
         rows_all, grads = [], []

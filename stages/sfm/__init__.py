@@ -30,11 +30,11 @@ from tqdm import tqdm
 
 from stages.base import StageContext, StageError
 
-from .features import _camera_groups, _extraction_options, _prior_params, choose_feature_images, renumber_images_by_name
+from .features import camera_groups, sift_extraction_options, prior_params, choose_feature_images, renumber_images_by_name
 from .ingest import (IMAGE_EXTENSIONS, MAX_PIXELS, alpha_is_valid_region, content_hash, ingest, ingest_photo,  # noqa: F401
                      key_extra, list_photos)
-from .known_poses import _known_pose_model
-from .mapping import _map, _match, _refine_principal_point, deterministic_threads, scene_geometry
+from .known_poses import known_pose_model
+from .mapping import run_mapping, run_matching, refine_principal_point_last, deterministic_threads, scene_geometry
 from .refine import refine_model
 
 NAME = "sfm"
@@ -74,22 +74,22 @@ def run(ctx: StageContext) -> dict:
     refinement = None
     if ctx.run.poses:
         t = time.perf_counter()
-        rec, matcher, pose_verification = _known_pose_model(ctx, kept, db_path, image_dir, sparse_dir, feature_dir,
+        rec, matcher, pose_verification = known_pose_model(ctx, kept, db_path, image_dir, sparse_dir, feature_dir,
                                                             peak_threshold)
         timings["features_matching_triangulation"] = time.perf_counter() - t
         models_found = 1
         pose_source = "given"
     else:
         t = time.perf_counter()
-        groups = _camera_groups(kept, cfg.share_intrinsics)
+        groups = camera_groups(kept, cfg.share_intrinsics)
         for gname, members in groups.items():
             ropts = pycolmap.ImageReaderOptions()
             ropts.camera_model = cfg.camera_model
-            ropts.camera_params = _prior_params(cfg.camera_model, members[0])
+            ropts.camera_params = prior_params(cfg.camera_model, members[0])
             pycolmap.extract_features(str(db_path), str(feature_dir), image_names=[m["name"] for m in members],
                                       camera_mode=pycolmap.CameraMode.SINGLE if cfg.share_intrinsics
                                       else pycolmap.CameraMode.PER_IMAGE,
-                                      reader_options=ropts, extraction_options=_extraction_options(cfg, peak_threshold),
+                                      reader_options=ropts, extraction_options=sift_extraction_options(cfg, peak_threshold),
                                       device=pycolmap.Device.cpu)
         renumber_images_by_name(db_path)
         timings["features"] = time.perf_counter() - t
@@ -97,7 +97,7 @@ def run(ctx: StageContext) -> dict:
         n_kp = {im.name: db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()}
         db.close()
         t = time.perf_counter()
-        matcher, retrieval = _match(db_path, len(kept), cfg)
+        matcher, retrieval = run_matching(db_path, len(kept), cfg)
         db = pycolmap.Database.open(str(db_path))
         n_pairs = db.num_verified_image_pairs()
         db.close()
@@ -113,7 +113,7 @@ def run(ctx: StageContext) -> dict:
                 "textured background or markers beside the object, matte spray on shiny parts, or give "
                 "known camera poses with --poses.")
         t = time.perf_counter()
-        models = _map(db_path, image_dir, sparse_dir, cfg)
+        models = run_mapping(db_path, image_dir, sparse_dir, cfg)
         timings["mapping"] = time.perf_counter() - t
         models_found = len(models)
         if not models:
@@ -127,7 +127,7 @@ def run(ctx: StageContext) -> dict:
                                   progress=lambda it: tqdm(it, desc="[sfm] refining keypoints", unit="photo",
                                                            leave=False))
         timings["refinement"] = refinement["seconds"]
-        timings["principal_point_ba"] = _refine_principal_point(rec, cfg, notes)
+        timings["principal_point_ba"] = refine_principal_point_last(rec, cfg, notes)
         if models_found > 1:
             sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
             notes.append(f"{models_found} separate models found (sizes {sizes}); kept the largest. "

@@ -8,14 +8,14 @@ import numpy as np
 from stages.base import StageError
 
 
-def _camera_groups(kept: list[dict], share: bool) -> dict[str, list[dict]]:
+def camera_groups(kept: list[dict], share: bool) -> dict[str, list[dict]]:
     groups: dict[str, list[dict]] = {}
     for k in kept:
         groups.setdefault(k["camera_group"] if share else k["name"], []).append(k)
     return groups
 
 
-def _prior_params(model: str, first: dict) -> str:
+def prior_params(model: str, first: dict) -> str:
     """COLMAP camera params string from an EXIF 35 mm focal length, '' when there is none."""
     f35 = first["exif"].get("focal_35mm")
     if not f35:
@@ -36,7 +36,7 @@ def _prior_params(model: str, first: dict) -> str:
     return ""
 
 
-def _extraction_options(cfg, peak_threshold: float | None = None):
+def sift_extraction_options(cfg, peak_threshold: float | None = None):
     import pycolmap
 
     opts = pycolmap.FeatureExtractionOptions()
@@ -125,7 +125,7 @@ def choose_peak_threshold(image_dir: Path, names: list[str], cfg, probes: int = 
     images = [np.ascontiguousarray(cv2.imread(str(image_dir / n), cv2.IMREAD_GRAYSCALE)) for n in pick]
     tried = {}
     for _ in range(cfg.max_threshold_halvings + 1):
-        extractor = pycolmap.FeatureExtractor.create(_extraction_options(cfg, threshold), pycolmap.Device.cpu)
+        extractor = pycolmap.FeatureExtractor.create(sift_extraction_options(cfg, threshold), pycolmap.Device.cpu)
         counts = [len(extractor.extract_from_uint8_array(img)[0]) for img in images]
         tried[f"{threshold:.5f}"] = int(np.median(counts))
         if np.median(counts) >= cfg.min_features_per_photo or len(tried) > cfg.max_threshold_halvings:

@@ -8,8 +8,8 @@ import numpy as np
 
 from stages.base import StageContext, StageError
 
-from .features import _extraction_options, renumber_images_by_name
-from .mapping import _match, deterministic_threads
+from .features import sift_extraction_options, renumber_images_by_name
+from .mapping import run_matching, deterministic_threads
 
 
 def verify_with_known_poses(db_path: Path, c2w_by_name: dict, max_epipolar_px: float, min_matches: int) -> dict:
@@ -59,7 +59,7 @@ def verify_with_known_poses(db_path: Path, c2w_by_name: dict, max_epipolar_px: f
     return {"pairs": pairs, "matches": after, "ransac_matches": before, "max_epipolar_px": max_epipolar_px}
 
 
-def _known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_dir: Path, sparse_dir: Path,
+def known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_dir: Path, sparse_dir: Path,
                       feature_dir: Path | None = None, peak_threshold: float | None = None):
     """Features + matches with the given cameras, then points triangulated for the fixed poses."""
     import pycolmap
@@ -101,10 +101,10 @@ def _known_pose_model(ctx: StageContext, kept: list[dict], db_path: Path, image_
         ropts.existing_camera_id = cid
         pycolmap.extract_features(str(db_path), str(feature_dir or image_dir), image_names=names,
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ropts,
-                                  extraction_options=_extraction_options(ctx.config, peak_threshold),
+                                  extraction_options=sift_extraction_options(ctx.config, peak_threshold),
                                   device=pycolmap.Device.cpu)
     renumber_images_by_name(db_path)
-    matcher, _ = _match(db_path, len(assignments), ctx.config)
+    matcher, _ = run_matching(db_path, len(assignments), ctx.config)
     pose_by_name = {a[1]: a[2] for a in assignments}
     verified = None
     if ctx.config.known_pose_epipolar_px > 0:

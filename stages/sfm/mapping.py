@@ -43,7 +43,7 @@ def build_visual_index(db_path: Path, index_path: Path, seed: int = 0, max_descr
     return {"visual_words": int(opts.num_visual_words), "training_descriptors": int(len(train))}
 
 
-def _match(db_path: Path, n_images: int, cfg) -> tuple[str, dict]:
+def run_matching(db_path: Path, n_images: int, cfg) -> tuple[str, dict]:
     """Match the chosen pairs and verify them; returns the pairing used and what it needed."""
     import pycolmap
 
@@ -88,7 +88,7 @@ def deterministic_threads(cfg) -> int:
     return 1 if cfg.deterministic else cfg.num_threads
 
 
-def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
+def run_mapping(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
     import pycolmap
 
     if cfg.mapper == "incremental":
@@ -110,7 +110,7 @@ def _map(db_path: Path, image_dir: Path, sparse_dir: Path, cfg) -> dict:
     raise StageError(f"sfm.mapper is '{cfg.mapper}'; use 'incremental' or 'global'")
 
 
-def _refine_principal_point(rec, cfg, notes: list) -> float:
+def refine_principal_point_last(rec, cfg, notes: list) -> float:
     """Final bundle adjustment with the principal point free, where the view is wide enough."""
     import pycolmap
 

@@ -3,7 +3,7 @@ render and its backward, the row-sparse Adam step),
 compiled once with g++ at install time (`make` runs ``python -m stages.nerf.kernels``) into the virtual
 environment, and loaded from there.
 
-The pure-torch code in ``stages/nerf/grid.py`` stays the reference: tests/test_kernels.py checks these
+The pure-torch code in ``stages/nerf/grid.py`` stays the reference: tests/stages/nerf/test_kernels.py checks these
 against it, CUDA tensors always take it, and so does any machine where the build fails (the reason is
 in the nerf stage's log and its report, ``kernels``). ``PIPELINE_KERNELS=torch`` forces it.
 
