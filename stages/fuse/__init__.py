@@ -27,7 +27,6 @@ SECTION = "fuse"
 def run(ctx: StageContext) -> dict:
     import open3d as o3d
 
-
     cfg = ctx.config
     rays_dir, depth_dir = ctx.inputs["rays"], ctx.inputs["depth"]
     cams = {c["name"]: c for c in json.loads((rays_dir / "cameras.json").read_text())}

@@ -111,8 +111,7 @@ class MeshConfig:
     despike_angle_deg: float = 180.0
     """A vertex whose faces' corner angles there sum to less than this (a needle tip or a pit, sharper than
     any corner a fused voxel surface resolves: a cube's corner sums 270) is moved to the centroid of its
-    neighbours, after the rest of the cleanup (0: never). Robovision 12_12_50's one such tip, 0.22 mm on
-    0.24 mm edges, was the CAD mesh's whole max deviation."""
+    neighbours, after the rest of the cleanup (0: never; docs/decisions.md: mesh.despike_angle_deg)."""
     planes: PlanesConfig = field(default_factory=PlanesConfig)
     """Planar regions found and snapped flat (mesh.planes.flatten; ``--cad`` turns it on), their keys."""
     target_faces: int = 0

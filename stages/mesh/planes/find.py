@@ -172,7 +172,7 @@ def enclosed_relief(vertices, triangles, plane: dict, near: np.ndarray, max_heig
     wall rising from the face, the next face past an edge) is not relief of this plane. Returns the
     sets' vertex indices, each of ``min_vertices`` or more. A lump fused onto a face (the sample's hole
     walls carry density blobs 3-5 mm proud of them) is one; so is a real boss, which the photos then
-    keep (photo_planes.relief_seen)."""
+    keep (photos.relief_seen)."""
     from scipy import sparse
     from scipy.sparse.csgraph import connected_components
 

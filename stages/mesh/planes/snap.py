@@ -6,7 +6,7 @@ Regions: a plane is proposed from the neighbourhood of seed faces drawn by area;
 ``tol`` of it whose normals are within ``max_angle_deg`` of its normal are split into connected pieces; each piece large enough is
 refitted (area-weighted) and grown over adjacent faces that fit it too. Repeated on the faces left.
 
-Where the photos placed a plane (photo_planes.py) its region is trusted further: grown over what fits
+Where the photos placed a plane (photos.py) its region is trusted further: grown over what fits
 the plane where it now is, and along its edges with other known planes the surface is put onto them
 (a fused groove or a corner fill is not the object's)."""
 from __future__ import annotations
@@ -309,15 +309,14 @@ def flatten_mesh(vertices, triangles, colours, tol: float, max_angle_deg: float,
                  points=None, points_band: float = 0.0, square_deg: float = 0.0, photo=None, edge_band: float = 3.0,
                  photo_reach: float = 1.0, on_ground: bool = False):
     """find_planes, (with ``square_deg``, in a levelled frame) square_planes, (with ``points``)
-    planes_from_points, (with ``photo``, a photo_planes.PhotoPlanes)
-    photo_planes.refine_planes, then for
+    planes_from_points, (with ``photo``, a photos.PhotoPlanes)
+    photos.refine_planes, then for
     the planes the photos placed regrow, reach (within ``photo_reach`` tol), the ``edge_band`` (in tol)
     along the edges between known planes (edge_bands) and corner_fills; flatten, and a cleanup of what
     the snapping collapsed (faces along a sharpened edge can become slivers of zero area). With
     ``on_ground`` (the underside was closed onto z = 0 of a levelled frame) a level region within ``tol``
     of z = 0 goes back onto it. Returns (vertices, triangles, colours, info)."""
     import pymeshlab as ml
-
 
     planes = find_planes(vertices, triangles, tol, max_angle_deg, min_area)
     turned = square_planes(planes, square_deg) if square_deg > 0 else [0.0] * len(planes)

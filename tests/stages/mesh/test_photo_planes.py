@@ -1,5 +1,5 @@
-"""Planes placed by the photos (stages/mesh/photo_planes.py), on images rendered here in closed form: a
-textured plane seen by pinhole cameras, pixel centres at +0.5; and the snapping's reach (planes.py)."""
+"""Planes placed by the photos (stages/mesh/planes/photos.py), on images rendered here in closed form: a
+textured plane seen by pinhole cameras, pixel centres at +0.5; and the snapping's reach (planes/find.py, planes/snap.py)."""
 import numpy as np
 import pytest
 
