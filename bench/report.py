@@ -405,6 +405,34 @@ def batch_table(path: Path | None = None) -> list[str]:
     return L + [""]
 
 
+def depth_prior_table(path: Path | None = None) -> list[str]:
+    """The depth prior nerf-ds supervises with, against the reference clouds, and the field trained
+    without and with each of its sources (bench/depth_prior.json, `python -m bench.depth_prior_error`)."""
+    e = _bench_json(path, "depth_prior.json")
+    if e is None or "captures" not in e:
+        return []
+    L = ["## The depth prior against the reference clouds (robovision suite)", "",
+         f"`python -m bench.depth_prior_error` ({e.get('measured')}; {e.get('config')}): every supervised ray of the "
+         "rays stage's depth prior carried to its point and measured against the capture's reference cloud, "
+         "in % of the reference's diagonal.", "",
+         "| capture | source | rays | median % | 90th pct % | within 1 % | beyond 5 % |", "|---|---|---:|---:|---:|---:|---:|"]
+    for name, r in e["captures"].items():
+        for src in ("photo-consistent", "sfm"):
+            x = r.get(src, {})
+            if not x.get("rays"):
+                continue
+            L.append(f"| {name[3:]} | {src} | {x['rays']} | {x['median_pct']:.2f} | {x['p90_pct']:.2f} | "
+                     f"{100 * x['within_1pct']:.1f} % | {100 * x['beyond_5pct']:.1f} % |")
+    for name, t in e.get("train", {}).items():
+        L += ["", f"`python -m bench.depth_prior_error --train {name} {t['steps']}` ({t['measured']}): the suite's "
+              f"nerf row on a {t['steps']}-step schedule (the same steps for each), without a prior and with each source.", "",
+              "| prior | steps | train s | held-out PSNR dB | train PSNR dB | Chamfer % diag | F@1% |", "|---|---:|---:|---:|---:|---:|---:|"]
+        for variant, x in t["rows"].items():
+            L.append(f"| {variant} | {x['steps']} | {_f(x['train_seconds'], '{:.1f}')} | {_f(x['psnr_heldout_db'])} | "
+                     f"{_f(x['psnr_train_db'])} | {x['chamfer_pct']:.2f} | {x['fscore']:.3f} |")
+    return L + [""]
+
+
 def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
     import os
 
@@ -445,6 +473,7 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
     L += cad_table()
     L += scale_table()
     L += batch_table()
+    L += depth_prior_table()
     for scene in scenes:
         if scene.startswith("rv-"):
             continue  # in the suite's tables

@@ -105,7 +105,7 @@ def run(ctx: StageContext) -> dict:
     checkpoint = ctx.resume_dir / "checkpoint.pt" if ctx.resume_dir is not None else None
     try:
         prior = training_depth_prior(rays_dir / "depth_prior.npz", [by_name[n] for n in train_names],
-                                     mip["train_downscale"]) \
+                                     mip["train_downscale"], cfg.depth_prior_sources) \
             if cfg.depth_weight > 0 else None
         trainer = Trainer(cfg, train, held, [by_name[n] for n in train_names], aabb, has_masks, device, ctx.log,
                           depth_prior=prior,

@@ -124,6 +124,9 @@ class NerfConfig:
     (the rays stage's photo-consistent points and the sparse SfM points, training views only) have their
     weight pulled into one opaque layer at that depth (DS-NeRF). Few views leave a field free to explain
     the photos with the wrong geometry; this ties it to the geometry the photos show."""
+    depth_prior_sources: Literal["all", "sfm", "photo-consistent"] = "all"
+    """Which of the rays stage's prior depths supervise: the SfM points (each from every photo of its
+    track), the box's photo-consistent points (each from the view it was swept in), or both."""
     depth_sigma_voxels: float = 2.0
     """Spread allowed around a supervised depth, in grid voxels."""
     depth_rays: int = 1024

@@ -258,16 +258,24 @@ def read_holdout_file(path) -> list[str]:
     return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
 
 
-def training_depth_prior(path, cams_train: list, downscale: int = 1):
+PRIOR_SOURCES = {"photo-consistent": 0, "sfm": 1}
+"""The rays stage's depth_prior.npz ``source`` codes."""
+
+
+def training_depth_prior(path, cams_train: list, downscale: int = 1, sources: str = "all"):
     """The rays stage's depth prior restricted to the training views, as (indices into the training
     Views' rays, distances): a held-out view's depths never reach training. With ``downscale`` f the
-    training views are f x f blocks: a prior pixel goes to the block that holds it."""
+    training views are f x f blocks: a prior pixel goes to the block that holds it. ``sources``: 'all',
+    or only the 'sfm' or the 'photo-consistent' points."""
     import torch
 
     if not path.exists():
         return None
     with np.load(path) as f:
         g, t = f["ray_index"], f["t"]
+        if sources != "all":
+            keep = f["source"] == PRIOR_SOURCES[sources]
+            g, t = g[keep], t[keep]
     local, dist, start = [], [], 0
     for c in cams_train:
         n = c["width"] * c["height"]

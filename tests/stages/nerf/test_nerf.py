@@ -677,3 +677,15 @@ def test_the_depth_prior_follows_its_pixels_to_their_blocks(tmp_path):
     full_idx, full_t = training_depth_prior(tmp_path / "prior.npz", [by["a"], by["b"]])
     assert dict(zip(full_t.tolist(), full_idx.tolist())) == {1.0: 0, 2.0: 18, 3.0: 9, 4.0: 20 + 9, 5.0: 20 + 5,
                                                              6.0: 20 + 13}
+
+
+def test_the_depth_prior_can_keep_one_source(tmp_path):
+    """nerf.depth_prior_sources: 'sfm' keeps the SfM points' rays only, 'photo-consistent' the others."""
+    from stages.nerf.data import training_depth_prior
+
+    cam = {"name": "a", "width": 4, "height": 2, "offset": 0}
+    np.savez(tmp_path / "prior.npz", ray_index=np.array([0, 3, 5, 6]), t=np.array([1.0, 2.0, 3.0, 4.0], np.float32),
+             source=np.array([0, 1, 1, 0], np.int8))
+    for sources, want in (("all", [1.0, 2.0, 3.0, 4.0]), ("sfm", [2.0, 3.0]), ("photo-consistent", [1.0, 4.0])):
+        idx, t = training_depth_prior(tmp_path / "prior.npz", [cam], sources=sources)
+        assert t.tolist() == want and idx.tolist() == [{1.0: 0, 2.0: 3, 3.0: 5, 4.0: 6}[x] for x in want], sources
