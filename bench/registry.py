@@ -83,6 +83,10 @@ TV_FOR_PSNR = method("tv")
 TV_DIST_FOR_PSNR = method("tv-dist")
 TV_DIST_PX4_FOR_PSNR = method("tv-dist-px4")
 OUTSIDE_FIELD = method("outside")
+METHODS = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY, "ours-tv": TV_FOR_PSNR,
+           "ours-tv-dist": TV_DIST_FOR_PSNR, "ours-tv-dist-px4": TV_DIST_PX4_FOR_PSNR,
+           "outside": OUTSIDE_FIELD, "vanilla": method("vanilla")}
+"""The pipeline methods' overrides on every scene but the suite's (whose rows are SUITE_METHODS)."""
 SUITE_METHODS = {
     "ours": [],
     "nerf": NERF_ON_SUITE,

@@ -39,17 +39,13 @@ ROOT = Path(__file__).resolve().parent.parent
 from scenes.datasets import SHARED_DATA, load_dtu_neus, load_middlebury, load_robovision, load_strecha
 
 from bench.registry import (
-    FIXED_CAPACITY,
     LISTS,
-    OUTSIDE_FIELD,
+    METHODS,
     RESULTS,
     SCENES,
     SUITE_METHODS,
     SUITE_SCENES,
     Scene,
-    TV_DIST_FOR_PSNR,
-    TV_DIST_PX4_FOR_PSNR,
-    TV_FOR_PSNR,
     WORK,
     outputs,
 )
@@ -265,11 +261,7 @@ def run_pipeline_job(scene: Scene, prep: dict, job: dict) -> dict:
     if scene.name in SUITE_SCENES:
         extra = SUITE_METHODS[method]
     else:
-        extra = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY, "ours-tv": TV_FOR_PSNR,
-                 "ours-tv-dist": TV_DIST_FOR_PSNR, "ours-tv-dist-px4": TV_DIST_PX4_FOR_PSNR,
-                 "outside": OUTSIDE_FIELD,
-                 "vanilla": ["nerf.model=vanilla", "nerf.eval_max_views=1",
-                             "nerf.train_probe_views=0"]}[method]
+        extra = METHODS[method]
     cfg, sets = job_config(scene, job, extra)
     ws = WORK / scene.name / f"{method}-{job['preset']}"
     _share_sfm(WORK / scene.name, ws)
