@@ -58,7 +58,9 @@ TRAIN_VARIANTS = {"none": [], "all": ["nerf.depth_weight=0.1"],
                   "photo-consistent": ["nerf.depth_weight=0.1", "nerf.depth_prior_sources=photo-consistent"],
                   "sfm, weight 0.01": ["nerf.depth_weight=0.01", "nerf.depth_prior_sources=sfm"],
                   "sfm, weight 0.001": ["nerf.depth_weight=0.001", "nerf.depth_prior_sources=sfm"],
-                  "all, weight 0.001": ["nerf.depth_weight=0.001"]}
+                  "all, weight 0.001": ["nerf.depth_weight=0.001"],
+                  "all, weight 0.0003": ["nerf.depth_weight=0.0003"],
+                  "all, weight 0.003": ["nerf.depth_weight=0.003"]}
 
 
 def train(name: str, steps: int, variants: list[str] | None = None) -> dict:
