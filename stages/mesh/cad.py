@@ -21,7 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .export import export_cad_mesh, mesh_measures, solid_check, stl_check
+from .planes.find import find_planes
+from .planes.snap import flatten
 from .solid import remove_crossing_faces
+from .topology import face_geometry, surface_area
 
 STEP_UNITS = {"mm": "MM", "cm": "CM", "m": "M"}
 
@@ -66,7 +70,6 @@ def mesh_to_solid(vertices, triangles):
     from OCP.ShapeFix import ShapeFix_Solid
     from OCP.TopoDS import TopoDS_Face, TopoDS_Shell, TopoDS_Wire
 
-    from .topology import face_geometry
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(triangles, np.int64)
@@ -120,10 +123,6 @@ def planar_faces_exact(vertices, triangles, tol: float, max_angle_deg: float = 2
     """The mesh's planar regions (within ``tol``, normals within ``max_angle_deg``, each at least
     ``min_area_fraction`` of the area) with their vertices moved exactly onto their planes, the edges'
     onto the intersections. Returns (vertices, planes, max_move)."""
-    from .planes.find import find_planes
-    from .planes.snap import flatten
-    from .topology import surface_area
-
     v, f = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
     planes = find_planes(v, f, tol, max_angle_deg, min_area_fraction * surface_area(v, f))
     v2, _ = flatten(v, f, planes, tol)
@@ -244,7 +243,6 @@ def decimate(vertices, triangles, colours, target_faces: int, samples: int = 200
     full = ml.Mesh(vertex_matrix=m.vertex_matrix(), face_matrix=m.face_matrix(), v_color_matrix=m.vertex_color_matrix())
     variant, repaired, attempts = None, None, []
     if len(triangles) > target_faces:
-        from .export import solid_check
 
         # the first collapse that comes back from a float32 STL crossing nowhere, manifold, and closed
         # where the input was: neither quadric setting is safe alone (the planar quadric bridged a box's
@@ -307,8 +305,6 @@ def cad_copy(out_dir: Path, vertices, triangles, colours, cfg, units: str, log) 
     """Beside the full mesh, a right-sized copy for CAD (decimate to mesh.target_faces): its files
     (mesh_cad.*), its STL as a CAD program reads it, and mesh.step when it is closed and OCP is there.
     Returns its figures."""
-    from .export import export_cad_mesh, mesh_measures, stl_check
-
     vc, fc, cc, cad = decimate(vertices, triangles, colours, cfg.target_faces)
     cad.update({k: mesh_measures(vc, fc)[k] for k in ("watertight", "edge_manifold", "components", "volume")})
     cad["files"] = export_cad_mesh(out_dir, vc, fc, cc, units)

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from .export import true_crossings
 from .topology import largest_component_faces, surface_area
 
 
 def crossing_face_ids(ms) -> np.ndarray:
     """The faces of the current mesh that cross another: pymeshlab's candidates, checked
     (export.true_crossings; the selection is cleared)."""
-    from .export import true_crossings
-
     ms.compute_selection_by_self_intersections_per_face()
     m = ms.current_mesh()
     flagged = np.nonzero(m.face_selection_array())[0]
