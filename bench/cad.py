@@ -75,7 +75,7 @@ def run_case(scene_name: str, source: str, sets: list[str]) -> dict:
     if src.exists() or not ws.exists():
         shutil.rmtree(ws, ignore_errors=True)
         ws.mkdir(parents=True)
-        for stage in ("sfm", "rays", "nerf", "depth", "fuse", "photos"):
+        for stage in ("sfm", "rays", "mvs", "nerf", "depth", "fuse", "photos"):
             if (src / stage).exists():
                 shutil.copytree(src / stage, ws / stage)
     else:  # no bench workspace to start from: this one's own upstream stages, from its last run

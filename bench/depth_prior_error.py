@@ -60,7 +60,25 @@ TRAIN_VARIANTS = {"none": [], "all": ["nerf.depth_weight=0.1"],
                   "sfm, weight 0.001": ["nerf.depth_weight=0.001", "nerf.depth_prior_sources=sfm"],
                   "all, weight 0.001": ["nerf.depth_weight=0.001"],
                   "all, weight 0.0003": ["nerf.depth_weight=0.0003"],
-                  "all, weight 0.003": ["nerf.depth_weight=0.003"]}
+                  "all, weight 0.003": ["nerf.depth_weight=0.003"],
+                  "mvs, weight 0.001": ["nerf.depth_weight=0.001", "nerf.depth_prior_sources=mvs"],
+                  "mvs, weight 0.003": ["nerf.depth_weight=0.003", "nerf.depth_prior_sources=mvs"],
+                  "mvs, weight 0.01": ["nerf.depth_weight=0.01", "nerf.depth_prior_sources=mvs"],
+                  "mvs+sfm, weight 0.001": ["nerf.depth_weight=0.001", "nerf.depth_prior_sources=mvs+sfm"],
+                  "mvs seeded": ["nerf.seed_from_depths=true", "nerf.depth_prior_sources=mvs"],
+                  "mvs seeded, weight 0.001": ["nerf.seed_from_depths=true", "nerf.depth_weight=0.001",
+                                               "nerf.depth_prior_sources=mvs"],
+                  "mvs seeded, weight 0.01": ["nerf.seed_from_depths=true", "nerf.depth_weight=0.01",
+                                              "nerf.depth_prior_sources=mvs"],
+                  "mvs seeded, weight 0.001, merged": ["nerf.seed_from_depths=true", "nerf.depth_weight=0.001",
+                                                       "nerf.depth_prior_sources=mvs", "depth.merge_mvs=true"],
+                  "mvs seeded, weight 0.01, merged": ["nerf.seed_from_depths=true", "nerf.depth_weight=0.01",
+                                                      "nerf.depth_prior_sources=mvs", "depth.merge_mvs=true"],
+                  "mvs alone, no field": ["nerf.model=none", "depth.source=sweep"],
+                  "mvs alone, no field, full size": ["nerf.model=none", "depth.source=sweep", "rays.downscale=1"],
+                  "mvs seeded, weight 0.001, full size": ["nerf.seed_from_depths=true", "nerf.depth_weight=0.001",
+                                                          "nerf.depth_prior_sources=mvs", "rays.downscale=1",
+                                                          "nerf.train_downscale=4"]}
 
 
 def train(name: str, steps: int, variants: list[str] | None = None) -> dict:

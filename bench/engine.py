@@ -49,7 +49,8 @@ def measure(ws: Path, steps: int, threads: int) -> dict:
 
     from pipeline.config import load_config
     from stages.nerf.kernels import status as kernels_status
-    from stages.nerf.data import holdout_split, load_views
+    from stages.nerf.data import load_views
+    from stages.rays.split import holdout_split
     from stages.nerf.model import render_views
     from stages.nerf.trainer import Trainer
 

@@ -83,7 +83,7 @@ def run_nerfacto_job(scene, prep: dict, job: dict, work: Path) -> dict:
     from pipeline.config import load_config
     from vision.image_metrics import psnr, ssim
     from pipeline.runner import RunInputs, reconstruct
-    from stages.nerf.data import holdout_split
+    from stages.rays.split import holdout_split
 
     if not (NS_VENV / ".installed").exists():
         raise PeerUnavailable(f"{NS_VENV} is not set up: run `bash bench/setup_nerfstudio.sh` (needs pip access "
@@ -93,7 +93,7 @@ def run_nerfacto_job(scene, prep: dict, job: dict, work: Path) -> dict:
     run = RunInputs(image_dir=prep["image_dir"], mask_dir=prep["mask_dir"], poses=prep["poses"])
     reconstruct(run, ws, cfg, until="rays", log=lambda s: None)
     cams = json.loads((ws / "rays" / "cameras.json").read_text())
-    _, held = holdout_split([c["name"] for c in cams], cfg.nerf.holdout_every, None)
+    _, held = holdout_split([c["name"] for c in cams], cfg.rays.holdout_every, None)
     data = ws / "ns-data"
     shutil.rmtree(data, ignore_errors=True)
     names = ns_data_from_rays(ws / "rays", data, set(held))

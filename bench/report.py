@@ -359,7 +359,7 @@ def scale_table(path: Path | None = None) -> list[str]:
     e = _bench_json(path, "scale.json")
     if e is None:
         return []
-    stages = ("sfm", "rays", "nerf", "depth", "fuse", "mesh")
+    stages = ("sfm", "rays", "mvs", "nerf", "depth", "fuse", "mesh")
     L = ["## Growth with the number of photos", "",
          f"`make bench-scale` ({e.get('measured')}): the synthetic turntable at {e['size'][0]}x{e['size'][1]}, "
          f"its true cameras, preset `{e.get('preset')}`, each case in its own process; seconds computed per stage "

@@ -203,7 +203,7 @@ def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
     row = {
         "stage_seconds": stage_s,
         "seconds_total": round(sum(v for v in stage_s.values() if v), 2),
-        "seconds_to_mesh_after_rays": round(sum(stage_s.get(k) or 0 for k in ("nerf", "depth", "fuse", "mesh")), 2),
+        "seconds_to_mesh_after_rays": round(sum(stage_s.get(k) or 0 for k in ("mvs", "nerf", "depth", "fuse", "mesh")), 2),
         "peak_rss_mb": max([s.get("peak_rss_mb") or 0 for s in report.get("stages", {}).values()] or [0]),
         "psnr_heldout_db": nerf.get("holdout_psnr_db"), "ssim_heldout": nerf.get("holdout_ssim"),
         "psnr_train_db": nerf.get("train_psnr_db"), "nerf_model": nerf.get("model"),
@@ -289,7 +289,7 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
     from pipeline.runner import RunInputs, StageContext, reconstruct
     from stages import fuse as fuse_stage
     from stages import mesh as mesh_stage
-    from stages.nerf.data import holdout_split
+    from stages.rays.split import holdout_split
 
     from bench.classical import stereo_depth_maps
 
@@ -302,7 +302,7 @@ def run_sgbm_job(scene: Scene, prep: dict, job: dict) -> dict:
     report = reconstruct(run, ws, cfg, until="rays", log=lambda s: None)
     stage_s = _stage_seconds(report)
     cams = json.loads((ws / "rays" / "cameras.json").read_text())
-    train, _ = holdout_split([c["name"] for c in cams], cfg.nerf.holdout_every, None)
+    train, _ = holdout_split([c["name"] for c in cams], cfg.rays.holdout_every, None)
     def once():
         timings = {}
         for name in ("depth", "fuse", "mesh"):

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 OUT = ROOT / "bench" / "scale.json"
 WORK = ROOT / "bench" / "runs" / "scale"
-STAGES = ("sfm", "rays", "nerf", "depth", "fuse", "mesh")
+STAGES = ("sfm", "rays", "mvs", "nerf", "depth", "fuse", "mesh")
 
 
 def run_one(views: int, size: tuple[int, int], preset: str, sets: list[str]) -> dict:

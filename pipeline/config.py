@@ -1,4 +1,4 @@
-"""Typed configuration: the six stage sections together, loaded and checked before any stage runs.
+"""Typed configuration: the seven stage sections together, loaded and checked before any stage runs.
 
 Each section's defaults live beside its stage (``stages/<name>/config.py``); presets in configs/*.yaml
 override them, then extra files, then ``--set`` overrides. Every key, type and choice is checked here,
@@ -19,6 +19,7 @@ import yaml
 from stages.depth.config import DepthConfig
 from stages.fuse.config import FuseConfig
 from stages.mesh.config import MeshConfig
+from stages.mvs.config import MvsConfig
 from stages.nerf.config import NerfConfig
 from stages.rays.config import RaysConfig
 from stages.sfm.config import SfmConfig
@@ -36,6 +37,15 @@ class ConfigWarning(UserWarning):
 
 RENAMED: dict[str, str | None] = {
     "rays.chunk_rays": None,
+    # the held-out split moved to the rays stage (issue 37: the stereo before the field must know it)
+    "nerf.holdout_every": "rays.holdout_every",
+    # the plane sweep became the mvs stage, before the field (issue 37)
+    "depth.sweep_step_px": "mvs.step_px",
+    "depth.sweep_coarse_factor": "mvs.coarse_factor",
+    "depth.sweep_aggregate_radius": "mvs.aggregate_radius",
+    "depth.sweep_min_score": "mvs.min_score",
+    "depth.texture_noise_factor": "mvs.texture_noise_factor",
+    "depth.max_pixels_across_box": "mvs.max_pixels_across_box",
     # mesh VERSION 23: the plane keys nested under mesh.planes
     "mesh.flatten_planes": "mesh.planes.flatten",
     "mesh.plane_tolerance_voxels": "mesh.planes.tolerance_voxels",
@@ -66,6 +76,7 @@ class Config:
     """'auto' (CUDA when available, else CPU), 'cpu' or 'cuda'."""
     sfm: SfmConfig = field(default_factory=SfmConfig)
     rays: RaysConfig = field(default_factory=RaysConfig)
+    mvs: MvsConfig = field(default_factory=MvsConfig)
     nerf: NerfConfig = field(default_factory=NerfConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     fuse: FuseConfig = field(default_factory=FuseConfig)

@@ -19,7 +19,7 @@ from stages.base import PipelineError, RunInputs, StageContext, StageError
 
 from .config import Config, key_dict, save_config, to_dict
 
-STAGE_ORDER = ("sfm", "rays", "nerf", "depth", "fuse", "mesh")
+STAGE_ORDER = ("sfm", "rays", "mvs", "nerf", "depth", "fuse", "mesh")
 
 
 def resolve_device(name: str) -> str:

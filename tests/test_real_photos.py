@@ -99,7 +99,7 @@ def test_known_poses_with_almost_no_features_still_give_a_box_and_a_mesh(tmp_pat
     assert report["sfm"]["points"] < 300  # few matches: the sparse points could not make a box
     assert report["rays"]["box_source"] == "photo-consistency"
     assert report["nerf"]["model"] == "none" and report["depth"]["source"] == "sweep"
-    assert report["depth"]["consistency_min_views"] == 1
+    assert report["mvs"]["dropped_unconfirmed"] > 0  # the mvs stage confirmed its depths across views
     assert report["mesh"]["watertight"]
     bounds = json.loads((turntable / "scene.json").read_text())["object_bounds_m"]
     lo, hi = np.asarray(report["rays"]["aabb_world"])

@@ -1,5 +1,6 @@
 """Stage `depth`: volume-rendered depth, confidence, colour and normals for every training view,
-then (by default) each depth moved along its ray to where the photos agree best.
+then (by default) each depth moved along its ray to where the photos agree best; where no field was
+trained, the mvs stage's depths as they are.
 
 Artifacts in OUT/depth/:
   <name>.npz      z_depth (H,W) float32, camera z in normalised units, 0 where there is no valid depth
@@ -21,12 +22,14 @@ import numpy as np
 
 from stages.base import StageContext
 
-from .views import DepthViews, colourise
+from vision.depth_maps import colourise
+
+from .views import DepthViews
 from .workers import ray_views
 
 NAME = "depth"
-VERSION = 5
-REQUIRES = ("rays", "nerf")
+VERSION = 6
+REQUIRES = ("rays", "mvs", "nerf")
 SECTION = "depth"
 
 
@@ -37,18 +40,18 @@ def run(ctx: StageContext) -> dict:
     from vision import stereo
 
     cfg = ctx.config
-    rays_dir, nerf_dir = ctx.inputs["rays"], ctx.inputs["nerf"]
+    rays_dir, mvs_dir, nerf_dir = ctx.inputs["rays"], ctx.inputs["mvs"], ctx.inputs["nerf"]
     trained = json.loads((nerf_dir / "model.json").read_text()).get("kind") != "none"
     if cfg.source == "auto":
         import dataclasses
 
         cfg = dataclasses.replace(cfg, source="nerf" if trained else "sweep")
-    args = (rays_dir, nerf_dir, cfg, ctx.device, trained)
+    args = (rays_dir, mvs_dir, nerf_dir, cfg, ctx.device, trained)
     views = DepthViews(*args)
     names, work, by_name, scale, model = views.names, views.work, views.by_name, views.scale, views.model
     if scale < 1.0:
-        ctx.log(f"[depth] depth maps at {100 * scale:.0f} % of the photos' size ({work[0]['width']}x{work[0]['height']}): "
-                f"finer than the box's longest side / {cfg.max_pixels_across_box} is more than fusion resolves")
+        ctx.log(f"[depth] depth maps at {100 * scale:.0f} % of the photos' size ({work[0]['width']}x{work[0]['height']}), "
+                "the mvs stage's size")
     min_std = views.min_std
     (ctx.out_dir / "preview").mkdir()
     selected, selection = list(range(len(names))), None
@@ -60,7 +63,7 @@ def run(ctx: StageContext) -> dict:
                 f"box from up to {cfg.views_per_point} directions {cfg.view_min_angle_deg:g} deg apart); all of "
                 "them serve as photometric neighbours")
     results = None
-    if cfg.ray_workers > 0 and len(selected) > 1:
+    if cfg.ray_workers > 0 and len(selected) > 1 and model is not None:
         results = ray_views(views, args, selected, min(cfg.ray_workers, len(selected)), ctx.log)
         if results is not None:
             ctx.log(f"[depth] {len(selected)} views on {min(cfg.ray_workers, len(selected))} Ray workers")
@@ -68,7 +71,7 @@ def run(ctx: StageContext) -> dict:
         results = (views.compute(index) for index in selected)
     rows, depths, refine_s, refined, rejected, refinable = [], [], 0.0, 0, 0, 0
     for row, z_out, arrays, tally in tqdm(results, total=len(selected), unit="view", leave=False,
-                                          desc=f"[depth] {'rendering' if model else 'plane sweep'}"):
+                                          desc=f"[depth] {'rendering' if model else 'the mvs depths'}"):
         refine_s += tally["refine_s"]
         refined, rejected, refinable = refined + tally["refined"], rejected + tally["rejected"], refinable + tally["refinable"]
         depths.append(z_out)
@@ -79,7 +82,7 @@ def run(ctx: StageContext) -> dict:
     names, work = [names[i] for i in selected], [work[i] for i in selected]
     # depths no other view confirms are dropped (the forward-backward check of COLMAP's fusion)
     n_consistent = 0
-    min_views = cfg.consistency_min_views if cfg.consistency_min_views >= 0 else (0 if model is not None else 1)
+    min_views = cfg.consistency_min_views
     if min_views > 0 and len(names) > 1:
         Ks = [np.asarray(w["K"], np.float64) for w in work]
         c2ws = [np.asarray(by_name[n]["c2w"], np.float64) for n in names]
@@ -120,10 +123,7 @@ def run(ctx: StageContext) -> dict:
               "working_scale": round(scale, 4), "size": [work[0]["width"], work[0]["height"]],
               "texture_min_std_median": round(float(np.median(min_std)), 5),
               "dropped_unconfirmed": n_consistent}
-    if model is None:
-        report["sweep_seconds"] = round(refine_s, 2)
-        ctx.log(f"[depth] plane sweep over the object box: {refine_s:.1f} s")
-    elif cfg.photometric_refine:
+    if model is not None and cfg.photometric_refine:
         report["refined_fraction"] = round(refined / max(refinable, 1), 4)
         report["rejected_fraction"] = round(rejected / max(refinable, 1), 4)
         report["refine_seconds"] = round(refine_s, 2)
@@ -131,6 +131,11 @@ def run(ctx: StageContext) -> dict:
                 f"where the photos agree, {100 * report['rejected_fraction']:.1f} % dropped as disagreeing "
                 f"({refine_s:.1f} s)")
     report["consistency_min_views"] = min_views
+    if model is not None and cfg.merge_mvs:
+        report["merge_mvs"] = True
+        report["from_mvs_fraction"] = round(float(np.mean([r.get("from_mvs_fraction", 0.0) for r in rows])), 4)
+        ctx.log(f"[depth] {100 * report['from_mvs_fraction']:.1f} % of the fused depths are the mvs stage's (the photos "
+                "judge them better than the field's, or the field has none)")
     if selection is not None:
         report["view_selection"] = selection
     if min_views > 0:

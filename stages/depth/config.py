@@ -11,9 +11,9 @@ from stages.base import not_in_key
 class DepthConfig:
     source: Literal["auto", "nerf", "sweep"] = "auto"
     """Where each view's depth comes from: 'nerf' (the radiance field's rendered depth, refined along
-    each ray by the photos), 'sweep' (a plane sweep of the photos over the object box, no radiance
-    field: classical multi-view stereo, the benchmark's `mvs` row), or 'auto': 'nerf' when the nerf
-    stage trained a field, 'sweep' when it did not."""
+    each ray by the photos), 'sweep' (the mvs stage's plane sweep of the photos, as it is: classical
+    multi-view stereo, the benchmark's `mvs` row), or 'auto': 'nerf' when the nerf stage trained a
+    field, 'sweep' when it did not."""
     fused_depth: Literal["median", "expected"] = "median"
     """Which rendered depth the `fuse` stage integrates: 'median' (where the accumulated weight
     crosses 0.5; sharp on bounded objects) or 'expected' (the weight-averaged distance)."""
@@ -34,6 +34,9 @@ class DepthConfig:
     """Move each rendered depth to where the photos agree best along its ray (normalised cross-correlation
     of a patch with nearby views, a plane sweep): against the soft density layer's bias behind walls and
     false floors in regions few rays see (docs/decisions.md: depth.photometric_refine)."""
+    merge_mvs: bool = False
+    """With a field: per pixel, take the mvs stage's confirmed depth where its NCC beats the field's
+    refined depth's, or where the field has none; the report gives the fraction taken."""
     refine_search_px: list[float] = field(default_factory=lambda: [-4.0, 16.0])
     """Sweep range along the ray, from the rendered depth, in pixel footprints at the view's depth
     (negative: towards the camera). Longer behind: a false floor sits in front of the true surface."""
@@ -43,24 +46,11 @@ class DepthConfig:
     """Patch of (2r+1)^2 pixels compared between views (r=2: 5x5). Larger patches see more texture, and
     slanted surfaces stop looking fronto-parallel (docs/decisions.md: depth.refine_patch_radius)."""
     refine_sources: int = 4
-    """Views compared with each view: the nearest in direction, 3 to 60 degrees away."""
+    """Views compared with each view in the refinement: the nearest in direction, 3 to 60 degrees away."""
     refine_top_k: int = 2
     """A depth's score is the mean of its best k sources (the others may not see the point)."""
     refine_min_score: float = 0.5
     """Keep the rendered depth where the best score is below this."""
-    sweep_step_px: float = 1.0
-    """depth.source=sweep: planes one pixel footprint times this apart along each ray."""
-    sweep_coarse_factor: int = 1
-    """depth.source=sweep: the sweep runs on images this many times smaller, then each depth is searched
-    again at full size along its ray (1: one full-size sweep, about 8 times the time)."""
-    sweep_aggregate_radius: int = 2
-    """depth.source=sweep: each plane's score is averaged over this radius before the winner is taken."""
-    sweep_min_score: float = 0.5
-    """depth.source=sweep: a depth is kept where its best NCC (mean of the best ``refine_top_k`` of
-    ``refine_sources`` views, ``refine_patch_radius`` patch) reaches this."""
-    texture_noise_factor: float = 2.5
-    """A patch is textureless (no view can judge it) when its standard deviation is below this many
-    times its photo's noise, estimated per photo: a dark capture is judged against its own noise."""
     view_selection: bool = False
     """Make depth maps only for the views that add coverage (vision/view_selection.py: every part of
     the object box's surface from up to ``views_per_point`` directions ``view_min_angle_deg`` apart; a
@@ -69,14 +59,11 @@ class DepthConfig:
     photo count."""
     views_per_point: int = 3
     view_min_angle_deg: float = 10.0
-    max_pixels_across_box: int = 320
-    """Depth maps are made no finer than the object box's longest side / this at the box centre (the
-    fusion voxel's default cap): a 1280x1024 photo of a small object is worked at the size fusion uses."""
-    consistency_min_views: int = -1
+    consistency_min_views: int = 0
     """A depth is fused only when this many other views confirm it (its point lands on a pixel of theirs
-    whose own point comes back within ``consistency_reprojection_px`` and ``consistency_depth_px``): the
-    check that removes stray matches and floaters; 0 turns it off. -1: 1 for the plane sweep's depths,
-    0 for a field's, which one field already makes consistent (docs/decisions.md: depth.consistency_min_views)."""
+    whose own point comes back within ``consistency_reprojection_px`` and ``consistency_depth_px``); 0
+    turns it off: one field already makes its depths consistent, and the mvs stage confirms its own
+    (mvs.consistency_min_views; docs/decisions.md: depth.consistency_min_views)."""
     consistency_reprojection_px: float = 1.0
     consistency_depth_px: float = 2.0
     """Depth agreement, in pixel footprints (depth / focal length) of the view."""

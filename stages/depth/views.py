@@ -1,5 +1,5 @@
-"""The per-view work: each view's depth rendered from the field (or swept), refined, checked and
-packed for the fuse stage; the helpers that map ray distance to camera z and depth to pictures."""
+"""The per-view work: each view's depth rendered from the field and refined by the photos (or the mvs
+stage's, as it is), checked and packed for the fuse stage."""
 from __future__ import annotations
 
 import json
@@ -9,108 +9,28 @@ from pathlib import Path
 import numpy as np
 
 from stages.base import StageError
-from vision.geometry import pixel_footprint
+from vision.depth_maps import ray_distance_to_z, valid_depth
 
 from .refine import refine_view
-from .sweep import sweep_view
-
-
-def ray_distance_to_z(t: np.ndarray, directions: np.ndarray, c2w: np.ndarray) -> np.ndarray:
-    """Camera-z depth of points at distance ``t`` along rays ``directions`` (N,3) from a camera ``c2w``."""
-    axis = np.asarray(c2w, np.float64)[:3, 2]
-    return np.asarray(t, np.float64) * (np.asarray(directions, np.float64) @ axis)
-
-
-def valid_depth(z: np.ndarray, confidence: np.ndarray, min_opacity: float, far_z: float,
-                mask: np.ndarray | None = None, real: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
-    """Pixels whose depth may be fused, and how many were dropped for which reason. ``mask``: on the
-    object; ``real``: a real photo pixel, not undistortion padding."""
-    finite = np.isfinite(z)
-    zf = np.where(finite, z, 0.0)
-    reasons = {
-        "not_finite": ~finite,
-        "not_positive": finite & (zf <= 0),
-        "beyond_far": finite & (zf > far_z),
-        "low_opacity": ~(confidence >= min_opacity),
-    }
-    if mask is not None:
-        reasons["outside_mask"] = ~mask
-    if real is not None:
-        reasons["padding_pixel"] = ~real
-    bad = np.zeros(z.shape, bool)
-    for r in reasons.values():
-        bad |= r
-    return ~bad, {k: int(v.sum()) for k, v in reasons.items()}
-
-
-def colourise(values: np.ndarray, valid: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    import cv2
-
-    v = values[valid]
-    lo = float(v.min()) if lo is None and v.size else (lo or 0.0)
-    hi = float(v.max()) if hi is None and v.size else (hi or 1.0)
-    scaled = np.clip((values - lo) / max(hi - lo, 1e-12), 0, 1)
-    img = cv2.applyColorMap((255 * (1 - scaled)).astype(np.uint8), cv2.COLORMAP_TURBO)
-    img[~valid] = 0
-    return img
-
-
-def gray_image(rgb_u8: np.ndarray) -> np.ndarray:
-    """(H,W,3) uint8 -> (H,W) float32 luminance in 0..1 (Rec. 601 weights)."""
-    return (np.asarray(rgb_u8, np.float32) / 255.0) @ np.array([0.299, 0.587, 0.114], np.float32)
-
-
-def working_scale(cam: dict, aabb: np.ndarray, max_pixels_across: int) -> float:
-    """Factor (<= 1) for a view's depth map: no finer than the box's longest side / ``max_pixels_across``
-    at the box centre (fusion cannot use more, and every pixel costs rendering and matching time)."""
-    if max_pixels_across <= 0:
-        return 1.0
-    K, c2w = np.asarray(cam["K"], np.float64), np.asarray(cam["c2w"], np.float64)
-    footprint = pixel_footprint(np.linalg.norm(c2w[:3, 3] - aabb.mean(0)), K)
-    needed = float(np.max(aabb[1] - aabb[0])) / max_pixels_across
-    return min(1.0, footprint / needed) if needed > 0 else 1.0
-
-
-def scaled_camera(cam: dict, scale: float) -> dict:
-    """The camera of a view resampled by ``scale``: size rounded, K scaled per axis (exact in the +0.5 frame)."""
-    if scale >= 1.0:
-        return dict(cam)
-    W, H = max(8, round(cam["width"] * scale)), max(8, round(cam["height"] * scale))
-    K = np.diag([W / cam["width"], H / cam["height"], 1.0]) @ np.asarray(cam["K"], np.float64)
-    return dict(cam, width=W, height=H, K=K.tolist())
-
-
-def resize(img: np.ndarray, size: tuple[int, int], all_of_block: bool = False) -> np.ndarray:
-    """Area-average resize to (W, H); with ``all_of_block`` a boolean map stays True only where its whole
-    block was (a padding pixel anywhere under a depth pixel makes it padding)."""
-    import cv2
-
-    if img.shape[1] == size[0] and img.shape[0] == size[1]:
-        return img
-    if img.dtype == bool:
-        out = cv2.resize(img.astype(np.float32), size, interpolation=cv2.INTER_AREA)
-        return out >= (1.0 - 1e-6 if all_of_block else 0.5)
-    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
 
 class DepthViews:
     """What one view's depth needs, loaded once per process (the stage's own, or each Ray worker's):
-    the field, the photos at the working size and their noise levels. ``compute(index)`` is the
-    per-view work (render, photometric refinement or plane sweep); it reads, and writes nothing."""
+    the field, the photos at the mvs stage's working size and their texture thresholds.
+    ``compute(index)`` is the per-view work (render and photometric refinement, or the mvs stage's
+    depth as it is); it reads, and writes nothing."""
 
-    def __init__(self, rays_dir: Path, nerf_dir: Path, cfg, device: str, trained: bool):
-        import cv2
+    def __init__(self, rays_dir: Path, mvs_dir: Path, nerf_dir: Path, cfg, device: str, trained: bool):
         import torch
 
-        from vision import stereo
         from stages.nerf.model import load_model
+        from stages.rays.bundle import WorkingPhotos
+        from stages.rays.split import read_split
 
-        self.cfg, self.rays_dir = cfg, Path(rays_dir)
-        cams = json.loads((self.rays_dir / "cameras.json").read_text())
-        scene = json.loads((self.rays_dir / "scene.json").read_text())
-        self.aabb = np.asarray(scene["aabb_norm"], np.float64)
-        self.centre = self.aabb.mean(0)
-        split = json.loads((Path(nerf_dir) / "split.json").read_text())
+        self.cfg, self.rays_dir, self.mvs_dir = cfg, Path(rays_dir), Path(mvs_dir)
+        mvs = json.loads((self.mvs_dir / "views.json").read_text())
+        self.mvs_rows = {r["name"]: r for r in mvs["views"]}
+        train, held = read_split(self.rays_dir)
         self.device = torch.device(device)
         self.model = spec = self.background = None
         self.exposure_gain = 1.0
@@ -121,37 +41,17 @@ class DepthViews:
             self.model, spec = load_model(Path(nerf_dir), self.device)
             self.background = torch.tensor(spec["background"], dtype=torch.float32, device=self.device)
             self.exposure_gain = float(spec.get("exposure_gain", 1.0))  # the field's colours / the photos
-        # the sweep trains nothing, so nothing is held out from it: every view takes part
-        self.names = split["train"] + (split["holdout"] if cfg.include_holdout or cfg.source == "sweep" else [])
+        # the sweep trains nothing, so nothing is held out from its mesh: every view takes part
+        self.names = train + (held if cfg.include_holdout or cfg.source == "sweep" else [])
+        # the mvs stage's size, so that a field's depth and the photos' own align pixel for pixel
+        self.photos = WorkingPhotos(self.rays_dir, self.names, 0, scale=float(mvs["working_scale"]),
+                                    pixels=self.model is not None)
+        self.scale, self.work, self.by_name = self.photos.scale, self.photos.work, self.photos.by_name
+        self.aabb, self.centre = self.photos.aabb, self.photos.centre
         self.o_all = np.load(self.rays_dir / "rays_o.npy", mmap_mode="r")
         self.d_all = np.load(self.rays_dir / "rays_d.npy", mmap_mode="r")
-        rgb_all = np.load(self.rays_dir / "rgb.npy", mmap_mode="r")
-        valid_path = self.rays_dir / "valid.npy"
-        real_all = np.load(valid_path, mmap_mode="r") if valid_path.exists() else None
-        self.by_name = {c["name"]: c for c in cams}
-        self.scale = min(working_scale(self.by_name[n], self.aabb, cfg.max_pixels_across_box) for n in self.names)
-        self.work = [scaled_camera(self.by_name[n], self.scale) for n in self.names]
-
-        def photo(i):
-            """(rgb uint8, grey float32, real bool or None, mask bool or None) of view i at the working size."""
-            c, wc = self.by_name[self.names[i]], self.work[i]
-            size = (wc["width"], wc["height"])
-            px = np.asarray(rgb_all[c["offset"]:c["offset"] + c["height"] * c["width"]]).reshape(c["height"], c["width"], 3)
-            rgb = resize(px, size)
-            real = None
-            if real_all is not None:
-                r = np.asarray(real_all[c["offset"]:c["offset"] + c["height"] * c["width"]]).reshape(c["height"], c["width"]) > 0
-                real = None if r.all() else resize(r, size, all_of_block=True)
-            mask = None
-            if c.get("has_mask"):
-                m = cv2.imread(str(self.rays_dir / "masks" / (self.names[i] + ".png")), cv2.IMREAD_GRAYSCALE)
-                mask = None if m is None else resize(m, size) > 127
-            return rgb, gray_image(rgb), real, mask
-
-        self.photos = [photo(i) for i in range(len(self.names))]
-        self.grays = [p[1] for p in self.photos]
-        self.grays_t = [torch.from_numpy(g) for g in self.grays]
-        self.min_std = [stereo.textured_threshold(g, cfg.texture_noise_factor) for g in self.grays]
+        self.grays_t = [torch.from_numpy(g) for g in self.photos.grays]
+        self.min_std = [self.mvs_rows[n]["texture_min_std"] for n in self.names]
 
     def compute(self, index: int) -> tuple[dict, np.ndarray, dict, dict]:
         """View ``index``: (its views.json row, z_depth, the arrays of its .npz, seconds and counts)."""
@@ -164,7 +64,7 @@ class DepthViews:
         name = self.names[index]
         c, wc = self.by_name[name], self.work[index]
         H, W = wc["height"], wc["width"]
-        rgb_photo, _, real, mask = self.photos[index]
+        rgb_photo, _, real, mask = self.photos.photos[index] if model is not None else (None,) * 4
         far_z = c["near_far"][1]
         row, arrays, tally = {}, {}, {"refine_s": 0.0, "refined": 0, "rejected": 0, "refinable": 0}
         if model is not None:
@@ -205,14 +105,25 @@ class DepthViews:
                 ok = kept & ~beyond
                 z = z_ref
                 arrays["photometric_score"] = score
+            if cfg.merge_mvs:
+                # per pixel, the depth the photos judge better: the mvs stage's confirmed one where it
+                # out-scores the field's refined depth, or where the field has none
+                with np.load(self.mvs_dir / f"{name}.npz") as f:
+                    z_mvs, s_mvs = f["z_depth"], f["photometric_score"]
+                s_field = arrays.get("photometric_score", np.full(z.shape, -1.0, np.float32))
+                take = (z_mvs > 0) & (~ok | (s_mvs > s_field))
+                row["from_mvs_fraction"] = round(float(take.sum()) / max(int((ok | take).sum()), 1), 4)
+                z = np.where(take, z_mvs, z)
+                ok = ok | take
         else:
-            t0 = time.perf_counter()
-            z, score, row = sweep_view(cfg, index, self.grays, self.work, self.aabb, self.centre, self.min_std[index])
-            tally["refine_s"] = time.perf_counter() - t0
-            conf = np.clip(score, 0.0, 1.0).astype(np.float32)
-            ok, dropped = valid_depth(z, np.ones_like(z), 0.0, far_z, mask, real)
-            dropped["no_photo_agreement"] = dropped.pop("not_positive")
-            dropped.pop("low_opacity")
+            # the mvs stage's depth, already confirmed across views
+            with np.load(self.mvs_dir / f"{name}.npz") as f:
+                z, score, conf, rgb_photo = f["z_depth"], f["photometric_score"], f["confidence"], f["rgb"]
+            m = self.mvs_rows[name]
+            row = {k: v for k, v in m.items() if k not in ("name", "width", "height", "K", "dropped", "valid_fraction",
+                                                           "split", "texture_min_std", "source_views")}
+            dropped = dict(m["dropped"])
+            ok = z > 0
             arrays.update(photometric_score=score, rgb=rgb_photo)
         arrays["confidence"] = np.asarray(conf, np.float32)
         z_out = np.where(ok, z, 0.0).astype(np.float32)

@@ -5,7 +5,7 @@ Artifacts in OUT/nerf/:
   model.json        what the tensors are: kind, resolution, box, SH degree, ...
   curve.json        training curve: step, seconds, training and held-out PSNR, samples per ray
   holdout/<name>.png  rendered | real, for every held-out view
-  split.json        training and held-out view names
+  split.json        training and held-out view names (the rays stage's split, copied: what this field saw)
 
 Steps, in run order: data.py (the views as ray and colour columns, the held-out split, the exposure
 gain), capacity.py (mip level, grid resolution, view dependence), trainer.py (the loop, checkpoints),
@@ -24,16 +24,9 @@ from stages.base import StageContext, StageError
 from .kernels import status as kernels_status
 
 NAME = "nerf"
-VERSION = 4
-REQUIRES = ("rays",)
+VERSION = 5
+REQUIRES = ("rays", "mvs")
 SECTION = "nerf"
-
-
-def key_extra(run) -> dict:
-    from .data import read_holdout_file
-
-    holdout = getattr(run, "holdout", None)
-    return {"holdout": read_holdout_file(holdout)} if holdout else {}
 
 
 def run(ctx: StageContext) -> dict:
@@ -41,8 +34,9 @@ def run(ctx: StageContext) -> dict:
 
     from .field import GridField
     from .capacity import choose_train_downscale
-    from .data import (TrainingError, holdout_split, load_views, read_holdout_file, training_depth_prior,
-                       training_exposure_gain)
+    from stages.rays.split import read_split
+
+    from .data import TrainingError, depth_prior, load_views, training_exposure_gain
     from .evaluate import evaluate_views
     from .trainer import Trainer
 
@@ -50,12 +44,7 @@ def run(ctx: StageContext) -> dict:
     rays_dir = ctx.inputs["rays"]
     cams = json.loads((rays_dir / "cameras.json").read_text())
     scene = json.loads((rays_dir / "scene.json").read_text())
-    names = [c["name"] for c in cams]
-    listed = read_holdout_file(ctx.run.holdout) if getattr(ctx.run, "holdout", None) else None
-    try:
-        train_names, held_names = holdout_split(names, cfg.holdout_every, listed)
-    except TrainingError as e:
-        raise StageError(str(e)) from None
+    train_names, held_names = read_split(rays_dir)
     has_masks = bool(scene.get("has_masks"))
     if cfg.model == "auto":
         import dataclasses
@@ -104,9 +93,8 @@ def run(ctx: StageContext) -> dict:
             f"loaded in {time.perf_counter() - t_load:.1f} s, device {device}")
     checkpoint = ctx.resume_dir / "checkpoint.pt" if ctx.resume_dir is not None else None
     try:
-        prior = training_depth_prior(rays_dir / "depth_prior.npz", [by_name[n] for n in train_names],
-                                     mip["train_downscale"], cfg.depth_prior_sources) \
-            if cfg.depth_weight > 0 else None
+        prior = depth_prior(rays_dir, ctx.inputs["mvs"], [by_name[n] for n in train_names], mip["train_downscale"],
+                            cfg.depth_prior_sources) if cfg.depth_weight > 0 or cfg.seed_from_depths else None
         trainer = Trainer(cfg, train, held, [by_name[n] for n in train_names], aabb, has_masks, device, ctx.log,
                           depth_prior=prior,
                           masks_train=masks, checkpoint=checkpoint)

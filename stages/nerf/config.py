@@ -44,8 +44,6 @@ class NerfConfig:
     of two that still leaves this many pixels across a voxel. A ray through one of many pixels that share
     a voxel is a target the grid cannot fit; their mean is one it can. Fountain at 1600 px, 96 voxels
     (17.5 pixels a voxel): docs/notes. 0: never downscale."""
-    holdout_every: int = 8
-    """Views 0, n, 2n, ... are held out for evaluation (0: none); --holdout FILE overrides."""
     eval_every: int = 100
     """Steps between held-out checks (on ``eval_rays`` fixed held-out rays)."""
     eval_rays: int = 8192
@@ -124,13 +122,19 @@ class NerfConfig:
     (the rays stage's photo-consistent points and the sparse SfM points, training views only) have their
     weight pulled into one opaque layer at that depth (DS-NeRF). Few views leave a field free to explain
     the photos with the wrong geometry; this ties it to the geometry the photos show."""
-    depth_prior_sources: Literal["all", "sfm", "photo-consistent"] = "all"
-    """Which of the rays stage's prior depths supervise: the SfM points (each from every photo of its
-    track), the box's photo-consistent points (each from the view it was swept in), or both."""
+    depth_prior_sources: Literal["all", "sfm", "photo-consistent", "mvs", "mvs+sfm"] = "all"
+    """Which depths supervise: of the rays stage's, the SfM points ('sfm', each from every photo of its
+    track), the box's low-resolution photo-consistent points ('photo-consistent', each from the view it
+    was swept in), or both ('all'); the mvs stage's confirmed depth maps of the training views ('mvs',
+    each ray weighted by its score), or those and the SfM points ('mvs+sfm')."""
     depth_sigma_voxels: float = 2.0
     """Spread allowed around a supervised depth, in grid voxels."""
     depth_rays: int = 1024
     """Supervised rays per training step (beside the ``batch_rays``)."""
+    seed_from_depths: bool = False
+    """Before the first step, make the grid opaque where the prior depths (``depth_prior_sources``) put
+    a surface and clear in front of it along their rays (space carving), instead of a uniform fog:
+    training then refines a surface the photos already agree on (grid model only)."""
     distortion_weight: float = 0.0
     """Weight of the distortion loss (weight spread along a ray, in normalised units: the box spans
     about 2), which pulls each ray's weight into one thin surface: fewer floaters, sharper depth."""

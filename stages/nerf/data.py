@@ -231,44 +231,15 @@ def load_views(rays_dir: Path, cams: list, names: list, device, has_masks: bool,
                  None if everywhere else valid.to(device))
 
 
-def holdout_split(names: list, every: int, listed: list | None = None):
-    """Training and held-out view names: the listed names, else every ``every``-th view (0, n, 2n..)."""
-    if listed:
-        wanted = set(listed)
-        missing = sorted(wanted - set(names))
-        if missing:
-            raise TrainingError(f"held-out images not among the registered views: {', '.join(missing[:5])}")
-        held = [n for n in names if n in wanted]
-    elif every and every > 0 and len(names) > 2:
-        held = names[::every]
-    else:
-        held = []
-    train = [n for n in names if n not in set(held)]
-    if len(train) < 2:
-        raise TrainingError(f"only {len(train)} training views after holding out {len(held)}; "
-                            "lower nerf.holdout_every or shorten the held-out list")
-    return train, held
-
-
-def read_holdout_file(path) -> list[str]:
-    """The image names a --holdout file lists, one a line ('#' starts a comment line)."""
-    p = Path(path)
-    if not p.is_file():
-        raise StageError(f"--holdout file {p} does not exist; give a text file with one image name per line")
-    return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-
-
 PRIOR_SOURCES = {"photo-consistent": 0, "sfm": 1}
 """The rays stage's depth_prior.npz ``source`` codes."""
 
 
 def training_depth_prior(path, cams_train: list, downscale: int = 1, sources: str = "all"):
     """The rays stage's depth prior restricted to the training views, as (indices into the training
-    Views' rays, distances): a held-out view's depths never reach training. With ``downscale`` f the
-    training views are f x f blocks: a prior pixel goes to the block that holds it. ``sources``: 'all',
-    or only the 'sfm' or the 'photo-consistent' points."""
-    import torch
-
+    Views' rays, distances, weights of 1): a held-out view's depths never reach training. With
+    ``downscale`` f the training views are f x f blocks: a prior pixel goes to the block that holds it.
+    ``sources``: 'all', or only the 'sfm' or the 'photo-consistent' points."""
     if not path.exists():
         return None
     with np.load(path) as f:
@@ -287,7 +258,63 @@ def training_depth_prior(path, cams_train: list, downscale: int = 1, sources: st
         local.append(y[inside] * w + x[inside] + start)
         dist.append(t[m][inside])
         start += w * h
-    return torch.from_numpy(np.concatenate(local)), torch.from_numpy(np.concatenate(dist).astype(np.float32))
+    idx, dist = np.concatenate(local), np.concatenate(dist).astype(np.float32)
+    return torch.from_numpy(idx), torch.from_numpy(dist), torch.ones(len(idx))
+
+
+def mvs_depth_prior(mvs_dir, cams_train: list, downscale: int = 1):
+    """The mvs stage's confirmed depths of the training views as supervised rays: each depth pixel's
+    point, carried to the training view's pixel that holds it (the mvs stage works at its own size, the
+    field at the photos' size / ``downscale``), as (indices into the training Views' rays, distances
+    along the rays, weights: the sweep's score in [0.5, 1], so that a depth the photos barely agree on
+    pulls less, as Dense Depth Priors weights by uncertainty)."""
+    mvs_dir = Path(mvs_dir)
+    if not (mvs_dir / "views.json").exists():
+        return None
+    import json
+
+    rows = {r["name"]: r for r in json.loads((mvs_dir / "views.json").read_text())["views"]}
+    local, dist, weight, start = [], [], [], 0
+    for c in cams_train:
+        w, h = c["width"] // downscale, c["height"] // downscale
+        row = rows.get(c["name"])
+        if row is not None:
+            with np.load(mvs_dir / f"{c['name']}.npz") as f:
+                z, conf = f["z_depth"], f["confidence"]
+            v, u = np.nonzero(z > 0)
+            zz = z[v, u].astype(np.float64)
+            K = np.asarray(row["K"], np.float64)
+            # the camera-frame point of each pixel centre, and its distance from the camera
+            x = ((u + 0.5) - K[0, 2]) / K[0, 0] * zz
+            y = ((v + 0.5) - K[1, 2]) / K[1, 1] * zz
+            t = np.sqrt(x * x + y * y + zz * zz)
+            cu = np.floor((u + 0.5) * w / row["width"]).astype(np.int64)
+            cv = np.floor((v + 0.5) * h / row["height"]).astype(np.int64)
+            inside = (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
+            local.append(cv[inside] * w + cu[inside] + start)
+            dist.append(t[inside].astype(np.float32))
+            weight.append(conf[v, u][inside].astype(np.float32))
+        start += w * h
+    if not local:
+        return None
+    return (torch.from_numpy(np.concatenate(local)), torch.from_numpy(np.concatenate(dist)),
+            torch.from_numpy(np.concatenate(weight)))
+
+
+def depth_prior(rays_dir, mvs_dir, cams_train: list, downscale: int, sources: str):
+    """nerf.depth_prior_sources' rays: the rays stage's points ('all', 'sfm', 'photo-consistent'), the mvs
+    stage's depths ('mvs'), or the mvs depths and the SfM points ('mvs+sfm'), as (indices, distances,
+    weights)."""
+    parts = []
+    if sources in ("mvs", "mvs+sfm"):
+        parts.append(mvs_depth_prior(mvs_dir, cams_train, downscale))
+    if sources != "mvs":
+        parts.append(training_depth_prior(Path(rays_dir) / "depth_prior.npz", cams_train, downscale,
+                                          "sfm" if sources == "mvs+sfm" else sources))
+    parts = [p for p in parts if p is not None]
+    if not parts:
+        return None
+    return tuple(torch.cat([p[k] for p in parts]) for k in range(3))
 
 
 def training_exposure_gain(rays_dir, cams: list, names: list, has_masks: bool, cfg) -> float:

@@ -102,7 +102,8 @@ class Trainer:
             self.bg_raw.requires_grad_(False)
         self.depth_prior = None
         if depth_prior is not None and cfg.depth_weight > 0 and len(depth_prior[0]):
-            self.depth_prior = (depth_prior[0].to(device), depth_prior[1].to(device))
+            self.depth_prior = tuple(p.to(device) for p in depth_prior)
+        seed_rays = depth_prior if depth_prior is not None and cfg.seed_from_depths and len(depth_prior[0]) else None
         aabb_t = torch.tensor(aabb, dtype=torch.float32, device=device)
         if cfg.model == "vanilla":
             self.model = VanillaNeRF(aabb_t, cfg.vanilla_coarse_samples, cfg.vanilla_fine_samples,
@@ -133,6 +134,13 @@ class Trainer:
             if self.depth_prior is not None:
                 self.decide(f"depth supervision: {len(self.depth_prior[0])} rays with a photo-consistent depth, weight "
                             f"{cfg.depth_weight:g}, {cfg.depth_rays} a step")
+            if seed_rays is not None:
+                from .seed import seed_density
+
+                di, dt = seed_rays[0].to(device), seed_rays[1].to(device)
+                counts = seed_density(self.model, train.origins[di], train.directions[di], dt)
+                self.decide(f"density seeded from {len(di)} depths: {counts['opaque_vertices']} vertices opaque, "
+                            f"{counts['clear_vertices']} cleared in front of them, of {counts['vertices']}")
             self.visibility = Visibility(cams_train, masks_train, device)
             self.refresh_seen()
         self.step = 0
@@ -279,13 +287,13 @@ class Trainer:
         mse = torch.mean((out["rgb"] - target) ** 2)
         loss = mse
         if grid and self.depth_prior is not None:
-            rays, t_star = self.depth_prior
+            rays, t_star, w_star = self.depth_prior
             pick = torch.randint(0, len(rays), (cfg.depth_rays,), generator=self.gen).to(self.device)
-            di, dt = rays[pick], t_star[pick]
+            di, dt, dw = rays[pick], t_star[pick], w_star[pick]
             dout = render_grid(self.model, tr.origins[di], tr.directions[di], tr.near_far[di, 0], tr.near_far[di, 1],
                                self.background(), jitter=torch.rand(len(di), generator=self.gen).to(self.device),
                                depth_target=dt, depth_sigma=cfg.depth_sigma_voxels * self.model.voxel_size)
-            loss = loss + cfg.depth_weight * dout["depth_loss"].mean() + torch.mean((dout["rgb"] - tr.rgb[di]) ** 2)
+            loss = loss + cfg.depth_weight * (dw * dout["depth_loss"]).mean() + torch.mean((dout["rgb"] - tr.rgb[di]) ** 2)
         if "rgb_coarse" in out:
             loss = loss + torch.mean((out["rgb_coarse"] - target) ** 2)
         if self.has_masks and cfg.opacity_weight > 0:

@@ -13,6 +13,7 @@ Artifacts in OUT/rays/:
   scene.json          norm_from_world / world_from_norm (4x4, float64), object box (both frames),
                       how the box and near/far were chosen
   points.npy          sparse points in the normalised frame (for later stages and plots)
+  split.json          training and held-out view names (``rays.holdout_every`` or --holdout)
 
 The normalised frame is x_norm = scale * (x_world - centre): no rotation, so "up" stays where SfM put
 it, and every output can go back with ``world_from_norm``.
@@ -28,12 +29,18 @@ from vision.geometry import pixel_centers, pixels_to_rays
 
 from .box import normalisation, object_box, transform_c2w
 from .prior import depth_prior
+from .split import holdout_split, read_holdout_file
 from .undistort import read_image, remap_valid, undistort_maps
 
 NAME = "rays"
-VERSION = 3
+VERSION = 4
 REQUIRES = ("sfm",)
 SECTION = "rays"
+
+
+def key_extra(run) -> dict:
+    holdout = getattr(run, "holdout", None)
+    return {"holdout": read_holdout_file(holdout)} if holdout else {}
 
 
 def run(ctx: StageContext) -> dict:
@@ -47,6 +54,8 @@ def run(ctx: StageContext) -> dict:
     image_ids = sorted(rec.reg_image_ids(), key=lambda i: rec.image(i).name)
     if not image_ids:
         raise StageError("the SfM model has no registered images; rerun sfm")
+    listed = read_holdout_file(ctx.run.holdout) if getattr(ctx.run, "holdout", None) else None
+    train_names, held_names = holdout_split([rec.image(i).name for i in image_ids], cfg.holdout_every, listed)
     uopts = pycolmap.UndistortCameraOptions()
     out_img = ctx.out_dir / "images"
     out_img.mkdir()
@@ -179,6 +188,7 @@ def run(ctx: StageContext) -> dict:
     }
     (ctx.out_dir / "scene.json").write_text(json.dumps(scene, indent=2))
     (ctx.out_dir / "cameras.json").write_text(json.dumps(cams, indent=1))
+    (ctx.out_dir / "split.json").write_text(json.dumps({"train": train_names, "holdout": held_names}, indent=1))
     nf = np.array([c["near_far"] for c in cams])
     for n in notes:
         ctx.log(f"[rays] note: {n}")
@@ -192,4 +202,5 @@ def run(ctx: StageContext) -> dict:
         "far_range": [float(nf[:, 1].min()), float(nf[:, 1].max())],
         "has_masks": bool(has_masks), "notes": notes,
         "depth_prior_rays": int(len(prior["ray_index"])),
+        "train_views": len(train_names), "holdout_views": len(held_names),
     }

@@ -6,6 +6,9 @@ from dataclasses import dataclass
 
 @dataclass
 class RaysConfig:
+    holdout_every: int = 8
+    """Views 0, n, 2n, ... are held out to judge the field (0: none); --holdout FILE overrides. No stage
+    after this one lets a held-out photo reach the field's training."""
     downscale: int = 1
     """Integer factor by which undistorted images are shrunk before rays are made (1: full size)."""
     bounds_percentile: float = 2.0

@@ -23,7 +23,7 @@ from pipeline.evaluate import load_geometry
 from pipeline.runner import StageError, reconstruct
 from tests.conftest import POSED_FULL_SETS, ROOT
 
-LATER = ["nerf", "depth", "fuse", "mesh"]
+LATER = ["mvs", "nerf", "depth", "fuse", "mesh"]
 
 
 def _fresh_copy(posed_full_run, tmp_path, drop_from: str) -> Path:
@@ -55,7 +55,7 @@ def _cfg():
 
 # the nerf case retrains the field (~50 s): `make test-all` runs it; a kill during training and its rerun are
 # in test_signal_during_training_then_rerun_gives_the_same_mesh, which `make test` keeps
-@pytest.mark.parametrize("stage", [pytest.param("nerf", marks=pytest.mark.slow)] + LATER[1:])
+@pytest.mark.parametrize("stage", ["mvs", pytest.param("nerf", marks=pytest.mark.slow)] + LATER[2:])
 def test_crash_in_a_stage_keeps_the_finished_ones_and_the_rerun_matches(stage, posed_full_run, tmp_path, monkeypatch):
     import importlib
 

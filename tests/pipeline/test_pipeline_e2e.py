@@ -14,7 +14,7 @@ from pipeline.runner import RunInputs, reconstruct
 
 def test_sample_ends_with_a_watertight_metric_mesh_close_to_the_truth(posed_full_run):
     ws, _, report = posed_full_run
-    assert report["status"] == "ok" and list(report["stages"]) == ["sfm", "rays", "nerf", "depth", "fuse", "mesh"]
+    assert report["status"] == "ok" and list(report["stages"]) == ["sfm", "rays", "mvs", "nerf", "depth", "fuse", "mesh"]
     m = report["mesh"]
     for name in ("mesh.ply", "mesh.obj", "mesh.stl", "transforms.json"):
         assert (ws / "mesh" / name).is_file(), name
@@ -81,7 +81,7 @@ def test_a_changed_fusion_setting_reruns_only_fuse_and_mesh(posed_full_run, tmp_
     cfg = load_config("tiny", overrides=["mesh.marker_size_mm=50", "fuse.truncation_voxels=5"])
     report = reconstruct(run, ws, cfg, log=lambda s: None)
     cached = {k: v["cached"] for k, v in report["stages"].items()}
-    assert cached == {"sfm": True, "rays": True, "nerf": True, "depth": True, "fuse": False, "mesh": False}
+    assert cached == {"sfm": True, "rays": True, "mvs": True, "nerf": True, "depth": True, "fuse": False, "mesh": False}
     assert report["fuse"]["truncation_voxels"] == 5.0
 
 

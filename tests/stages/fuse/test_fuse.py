@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from vision.geometry import look_at, pixel_centers, pixels_to_rays
-from stages.depth.views import ray_distance_to_z, valid_depth
+from vision.depth_maps import ray_distance_to_z, valid_depth
 from stages.fuse.tsdf import auto_voxel_size, fuse_depth_maps
 
 H, W = 120, 160

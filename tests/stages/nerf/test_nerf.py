@@ -130,7 +130,8 @@ def _small_cfg(**kw):
 
 @pytest.fixture(scope="module")
 def views(turntable_posed_run):
-    from stages.nerf.data import holdout_split, load_views
+    from stages.nerf.data import load_views
+    from stages.rays.split import holdout_split
 
     ws, _ = turntable_posed_run
     cams = json.loads((ws / "rays" / "cameras.json").read_text())
@@ -353,15 +354,15 @@ def test_a_too_high_learning_rate_recovers_or_stops_with_a_message(views):
 
 
 def test_holdout_file_names_the_views(turntable, turntable_posed_run, tmp_path):
-    from stages.nerf.data import TrainingError, holdout_split
+    from stages.rays.split import SplitError, holdout_split
 
     names = [f"v{i:02d}.png" for i in range(10)]
     assert holdout_split(names, 8) == (names[1:8] + names[9:], [names[0], names[8]])
     assert holdout_split(names, 0)[1] == []
     assert holdout_split(names, 3, ["v04.png", "v02.png"])[1] == ["v02.png", "v04.png"]
-    with pytest.raises(TrainingError, match="not among the registered views: nope.png"):
+    with pytest.raises(SplitError, match="not among the registered views: nope.png"):
         holdout_split(names, 8, ["nope.png"])
-    with pytest.raises(TrainingError, match="only 1 training views"):
+    with pytest.raises(SplitError, match="only 1 training views"):
         holdout_split(names[:3], 8, names[:2])
     # and through the stage: a bad --holdout file is a clear stage error before any training
     ws = tmp_path / "ws"
@@ -670,11 +671,11 @@ def test_the_depth_prior_follows_its_pixels_to_their_blocks(tmp_path):
     by = {c["name"]: c for c in cams}
     g = [by[v]["offset"] + y * by[v]["width"] + x for v, x, y, _ in prior]
     np.savez(tmp_path / "prior.npz", ray_index=np.array(g), t=np.array([p[3] for p in prior]))
-    idx, t = training_depth_prior(tmp_path / "prior.npz", [by["a"], by["b"]], downscale=2)
+    idx, t, _ = training_depth_prior(tmp_path / "prior.npz", [by["a"], by["b"]], downscale=2)
     # coarse a: 2x2 blocks (20 -> 4 rays); coarse b: 3x1 (starts at 4)
     got = dict(zip(t.tolist(), idx.tolist()))
     assert got == {1.0: 0, 2.0: 1 * 2 + 1, 4.0: 4 + 0 * 3 + 1, 5.0: 4 + 0 * 3 + 2}, got
-    full_idx, full_t = training_depth_prior(tmp_path / "prior.npz", [by["a"], by["b"]])
+    full_idx, full_t, _ = training_depth_prior(tmp_path / "prior.npz", [by["a"], by["b"]])
     assert dict(zip(full_t.tolist(), full_idx.tolist())) == {1.0: 0, 2.0: 18, 3.0: 9, 4.0: 20 + 9, 5.0: 20 + 5,
                                                              6.0: 20 + 13}
 
@@ -687,5 +688,42 @@ def test_the_depth_prior_can_keep_one_source(tmp_path):
     np.savez(tmp_path / "prior.npz", ray_index=np.array([0, 3, 5, 6]), t=np.array([1.0, 2.0, 3.0, 4.0], np.float32),
              source=np.array([0, 1, 1, 0], np.int8))
     for sources, want in (("all", [1.0, 2.0, 3.0, 4.0]), ("sfm", [2.0, 3.0]), ("photo-consistent", [1.0, 4.0])):
-        idx, t = training_depth_prior(tmp_path / "prior.npz", [cam], sources=sources)
+        idx, t, _ = training_depth_prior(tmp_path / "prior.npz", [cam], sources=sources)
         assert t.tolist() == want and idx.tolist() == [{1.0: 0, 2.0: 3, 3.0: 5, 4.0: 6}[x] for x in want], sources
+
+
+def test_the_mvs_prior_carries_each_depth_to_its_training_pixel(tmp_path):
+    """mvs_depth_prior: an mvs depth pixel of a plane z = 2 at half the photo's size lands on the training
+    pixel that holds its centre, at the distance of its point along that pixel's ray (half a training pixel
+    off its centre at most), weighted by its confidence; a view not among the training views, and pixels
+    without a depth, give none."""
+    import json
+
+    from stages.nerf.data import mvs_depth_prior
+
+    W, H, f = 8, 6, 10.0
+    K_full = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    K_half = np.diag([0.5, 0.5, 1.0]) @ K_full
+    z = np.full((H // 2, W // 2), 2.0, np.float32)
+    z[0, 0] = 0.0  # no depth there
+    conf = np.linspace(0.5, 1.0, z.size, dtype=np.float32).reshape(z.shape)
+    rows = []
+    for name in ("a", "held"):
+        np.savez(tmp_path / f"{name}.npz", z_depth=z, confidence=conf)
+        rows.append({"name": name, "width": W // 2, "height": H // 2, "K": K_half.tolist()})
+    (tmp_path / "views.json").write_text(json.dumps({"working_scale": 0.5, "views": rows}))
+    cam = {"name": "a", "width": W, "height": H, "offset": 0, "K": K_full.tolist()}
+    idx, t, w = mvs_depth_prior(tmp_path, [cam])
+    assert len(idx) == z.size - 1  # the held-out view's depths never reach training
+    v, u = np.nonzero(z > 0)
+    assert idx.tolist() == ((2 * v + 1) * W + 2 * u + 1).tolist()
+    # the training pixel's ray through its centre meets the plane z = 2 at this distance
+    cu, cv = (idx.numpy() % W) + 0.5, (idx.numpy() // W) + 0.5
+    t_pixel = 2.0 * np.sqrt(1 + ((cu - W / 2) / f) ** 2 + ((cv - H / 2) / f) ** 2)
+    assert np.all(np.abs(t.numpy() - t_pixel) < 2.0 * 0.5 / f * 1.01 * np.sqrt(2))
+    assert np.allclose(w.numpy(), conf[v, u])
+    # at train_downscale 2 the field's pixel is the mvs pixel: the distance is that pixel's exactly
+    idx2, t2, _ = mvs_depth_prior(tmp_path, [cam], downscale=2)
+    assert idx2.tolist() == (v * (W // 2) + u).tolist()
+    t_exact = 2.0 * np.sqrt(1 + ((u + 0.5 - W / 4) / (f / 2)) ** 2 + ((v + 0.5 - H / 4) / (f / 2)) ** 2)
+    assert np.allclose(t2.numpy(), t_exact, rtol=1e-6)

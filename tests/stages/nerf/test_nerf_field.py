@@ -240,3 +240,48 @@ def test_depth_loss_is_zero_for_an_opaque_layer_at_the_target_and_pulls_towards_
                 depth_target=torch.tensor([3.0]), depth_sigma=0.1)["depth_loss"][0].backward()
     g = f.density.grad.view(41, 41, 41)[:, 20, 20]
     assert g[20] < 0 and g[20] < g[35]  # x = 0 (t = 3) wants more density; x = 0.75 (behind) less so
+
+
+def _sphere_rays(n_cams=6, size=48, radius=0.5, distance=3.0):
+    """Rays of ``n_cams`` cameras on a ring looking at a sphere of ``radius`` at the origin, with each
+    ray's distance to the sphere (inf where it misses)."""
+    o_all, d_all = [], []
+    for k in range(n_cams):
+        a = 2 * math.pi * k / n_cams
+        c = torch.tensor([distance * math.cos(a), distance * math.sin(a), 0.3])
+        fwd = -c / c.norm()
+        right = torch.linalg.cross(fwd, torch.tensor([0.0, 0.0, 1.0]))
+        right = right / right.norm()
+        up = torch.linalg.cross(right, fwd)
+        u = (torch.arange(size) + 0.5) / size * 2 - 1
+        uu, vv = torch.meshgrid(u, u, indexing="xy")
+        d = fwd + 0.3 * (uu.reshape(-1, 1) * right + vv.reshape(-1, 1) * up)
+        d_all.append(d / d.norm(dim=-1, keepdim=True))
+        o_all.append(c.expand(size * size, 3))
+    o, d = torch.cat(o_all), torch.cat(d_all)
+    b = (o * d).sum(-1)
+    disc = b ** 2 - ((o * o).sum(-1) - radius ** 2)
+    t = torch.where(disc > 0, -b - torch.sqrt(disc.clamp_min(0)), torch.full_like(b, math.inf))
+    return o, d, t
+
+
+def test_a_field_seeded_from_depths_renders_them_before_any_step():
+    """seed_density: the median depth rendered from a fresh grid seeded with a sphere's depths lies within
+    a voxel of them (issue 37's test: under one voxel; measured: median 0.52 voxel in front, 98 % within
+    2 voxels) and the seeded rays are opaque, where the fresh grid is fog."""
+    from stages.nerf.seed import seed_density
+
+    o, d, t = _sphere_rays()
+    hit = torch.isfinite(t)
+    field = GridField(torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]), (41, 41, 41))
+    counts = seed_density(field, o[hit], d[hit], t[hit])
+    assert counts["opaque_vertices"] > 0 and counts["clear_vertices"] > counts["opaque_vertices"]
+    near, far = torch.full((len(o),), 0.5), torch.full((len(o),), 6.0)
+    out = render_grid(field, o, d, near, far, torch.zeros(3), want_depth=True)
+    err = (out["depth_median"][hit] - t[hit]).detach().abs() / field.voxel_size
+    assert float(err.median()) < 1.0 and float((err < 2.0).float().mean()) > 0.95, float(err.median())
+    assert float(out["opacity"][hit].detach().min()) > 0.95
+    # an unseeded grid renders no such depth: the test would not pass on the fresh fog
+    fresh = render_grid(GridField(field.aabb, field.res), o[hit], d[hit], near[hit], far[hit], torch.zeros(3),
+                        want_depth=True)
+    assert float(fresh["opacity"].detach().max()) < 0.9
