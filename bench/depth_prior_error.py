@@ -53,6 +53,9 @@ def prior_errors(rays_dir, reference: np.ndarray) -> dict:
     return out
 
 
+DEFAULTS = ["nerf.background=auto", "nerf.depth_weight=0.01", "nerf.depth_prior_sources=auto",
+            "nerf.seed_from_depths=true", "depth.merge_mvs=auto", "depth.unjudged_depths=auto"]
+"""Undoes NERF_ON_SUITE's pins of the field as it was: the product's defaults at the field rows' size."""
 TRAIN_VARIANTS = {"none": [], "all": ["nerf.depth_weight=0.1"],
                   "sfm": ["nerf.depth_weight=0.1", "nerf.depth_prior_sources=sfm"],
                   "photo-consistent": ["nerf.depth_weight=0.1", "nerf.depth_prior_sources=photo-consistent"],
@@ -71,9 +74,33 @@ TRAIN_VARIANTS = {"none": [], "all": ["nerf.depth_weight=0.1"],
                   "mvs seeded, weight 0.01": ["nerf.seed_from_depths=true", "nerf.depth_weight=0.01",
                                               "nerf.depth_prior_sources=mvs"],
                   "mvs seeded, weight 0.001, merged": ["nerf.seed_from_depths=true", "nerf.depth_weight=0.001",
-                                                       "nerf.depth_prior_sources=mvs", "depth.merge_mvs=true"],
+                                                       "nerf.depth_prior_sources=mvs", "depth.merge_mvs=score"],
                   "mvs seeded, weight 0.01, merged": ["nerf.seed_from_depths=true", "nerf.depth_weight=0.01",
-                                                      "nerf.depth_prior_sources=mvs", "depth.merge_mvs=true"],
+                                                      "nerf.depth_prior_sources=mvs", "depth.merge_mvs=score"],
+                  "mvs seeded, weight 0.01, merged, judged only": [
+                      "nerf.seed_from_depths=true", "nerf.depth_weight=0.01", "nerf.depth_prior_sources=mvs",
+                      "depth.merge_mvs=score", "depth.unjudged_depths=drop"],
+                  "mvs seeded, weight 0.01, merged, judged only, confirmed": [
+                      "nerf.seed_from_depths=true", "nerf.depth_weight=0.01", "nerf.depth_prior_sources=mvs",
+                      "depth.merge_mvs=score", "depth.unjudged_depths=drop", "depth.consistency_min_views=1"],
+                  "mvs seeded, weight 0.01, judged only": [
+                      "nerf.seed_from_depths=true", "nerf.depth_weight=0.01", "nerf.depth_prior_sources=mvs",
+                      "depth.unjudged_depths=drop"],
+                  "mvs seeded, weight 0.01, merged, outside grid": [
+                      "nerf.seed_from_depths=true", "nerf.depth_weight=0.01", "nerf.depth_prior_sources=mvs",
+                      "depth.merge_mvs=score", "nerf.background=grid"],
+                  "mvs seeded, weight 0.01, merged, judged only, outside grid": [
+                      "nerf.seed_from_depths=true", "nerf.depth_weight=0.01", "nerf.depth_prior_sources=mvs",
+                      "depth.merge_mvs=score", "depth.unjudged_depths=drop", "nerf.background=grid"],
+                  "mvs seeded, weight 0.01, judged only, outside grid": [
+                      "nerf.seed_from_depths=true", "nerf.depth_weight=0.01", "nerf.depth_prior_sources=mvs",
+                      "depth.unjudged_depths=drop", "nerf.background=grid"],
+                  "defaults": DEFAULTS,
+                  "defaults, merged by score": DEFAULTS + ["depth.merge_mvs=score"],
+                  "defaults, fill anywhere": DEFAULTS + ["depth.fill_radius_px=0"],
+                  "defaults, fill radius 8": DEFAULTS + ["depth.fill_radius_px=8"],
+                  "defaults, outside grid 32": DEFAULTS + ["nerf.outside_resolution=32"],
+                  "defaults, outside grid 16": DEFAULTS + ["nerf.outside_resolution=16"],
                   "mvs alone, no field": ["nerf.model=none", "depth.source=sweep"],
                   "mvs alone, no field, full size": ["nerf.model=none", "depth.source=sweep", "rays.downscale=1"],
                   "mvs seeded, weight 0.001, full size": ["nerf.seed_from_depths=true", "nerf.depth_weight=0.001",

@@ -89,6 +89,8 @@ METHODS = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY, "ours-tv": TV_FO
 """The pipeline methods' overrides on every scene but the suite's (whose rows are SUITE_METHODS)."""
 SUITE_METHODS = {
     "ours": [],
+    "field": method("field-on-suite"),
+    "mvs-320": method("mvs-on-suite"),
     "nerf": NERF_ON_SUITE,
     "nerf-ds": NERF_ON_SUITE + method("depth-prior"),
     "fixed": NERF_ON_SUITE + FIXED_CAPACITY,
@@ -97,9 +99,11 @@ SUITE_METHODS = {
     "abl-tv": NERF_ON_SUITE + method("abl-tv"),
     "abl-distortion": NERF_ON_SUITE + method("abl-distortion"),
 }
-"""Rows of the suite table. Without masks `ours` trains no field (nerf.model=auto -> none): the plane sweep
-over the object box fused like every other depth; the nerf rows put the field back (nerf-ds: with the
-sparse and photo-consistent points as depth supervision; fixed: the field at a fixed 192^3)."""
+"""Rows of the suite table. `ours`: the defaults at full size (since issue 37 a field on every capture;
+its rows before that are the plane sweep alone); `field`: the same defaults at 320x256 on 500 steps;
+`mvs-320`: the mvs stage's depths alone at that size; the nerf rows are the field as it was before the
+mvs stage fed it (nerf-ds: with the sparse and photo-consistent points as depth supervision; fixed: the
+field at a fixed 192^3)."""
 ABLATION_SCENES = ["rv-2016_10_24__17_43_02", "rv-2016_10_24__18_26_46", "rv-2016_10_25__12_12_50",
                    "rv-2016_10_25__12_57_06"]
 """Four of the eight (two walnuts, the worst granule capture, one textured object): three field runs
@@ -134,6 +138,7 @@ LISTS = {
     ],
 }
 SUITE_JOBS = ([J(s, "ours", 0) for s in SUITE_SCENES] + [J(s, "sgbm", 0) for s in SUITE_SCENES]
+                       + [J(s, "mvs-320", 0) for s in SUITE_SCENES] + [J(s, "field", 0) for s in SUITE_SCENES]
                        + [J(s, "nerf", 60) for s in SUITE_SCENES] + [J(s, "nerf-ds", 60) for s in SUITE_SCENES]
                        + [J(s, "fixed", 60) for s in SUITE_SCENES]
                        + [J(s, m, 60) for s in ABLATION_SCENES for m in ("abl-none", "abl-tv", "abl-distortion")])

@@ -145,7 +145,7 @@ def _short_error(text: str) -> str:
     return last.replace("|", "/")[:300]
 
 
-SUITE_METHOD_ORDER = ["ours", "sgbm", "nerf", "nerf-ds", "fixed"]
+SUITE_METHOD_ORDER = ["ours", "field", "mvs-320", "sgbm", "nerf", "nerf-ds", "fixed"]
 
 
 def _median(xs):
@@ -168,8 +168,9 @@ def suite_tables(res: dict) -> list[str]:
              f"`{m}`: {' '.join(SUITE_METHODS[m]) or 'the defaults'}" for m in SUITE_METHODS if m != "fixed")
          + "; `fixed`: the nerf row with a fixed 192³ grid; `sgbm`: OpenCV semi-global matching on rectified "
          "neighbour pairs at 320x256, fused the same way (it finds no depth on this ring: neighbouring cameras "
-         "are 30° apart, so at the object's distance the disparities exceed the image width). Without masks `ours` trains no field (`nerf.model=auto`): it is "
-         "the `mvs` row, the plane sweep from the object box. Chamfer is % of the reference's diagonal over the "
+         "are 30° apart, so at the object's distance the disparities exceed the image width). The `ours` rows were "
+         "measured when `nerf.model=auto` trained no field without masks: they are the plane sweep alone, at full "
+         "size (the defaults now train a field on every capture: the `field` rows, at 320x256). Chamfer is % of the reference's diagonal over the "
          "mesh surface some camera sees (the reference cloud has only what PMVS saw); `all` counts every part of "
          "the mesh. `to mesh` is nerf + depth + fuse + mesh seconds. Gap = training-view PSNR − held-out PSNR.", ""]
     methods = [m for m in SUITE_METHOD_ORDER if any(r["method"] == m for r in runs)]

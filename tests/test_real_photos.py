@@ -77,10 +77,11 @@ def test_a_dark_noisy_capture_registers_and_meshes_like_a_normal_one(tmp_path):
     assert _chamfer(dark) <= 1.5 * _chamfer(normal), (_chamfer(dark), _chamfer(normal))
 
 
-@pytest.mark.slow  # the whole pipeline's plane sweep without masks (~90 s); `make test-all` runs it
+@pytest.mark.slow  # the whole pipeline without masks, a field included (~3 min); `make test-all` runs it
 def test_known_poses_with_almost_no_features_still_give_a_box_and_a_mesh(tmp_path, turntable):
     """The photos blurred until SIFT finds next to nothing, no masks: the box comes from what the photos
-    agree on (not from points) and holds the object, and the plane sweep still makes a closed mesh whose
+    agree on (not from points) and holds the object, and the field (seeded and supervised by the mvs
+    depths, which the depth stage keeps where the photos judge them better) still makes a closed mesh whose
     surface covers the object. Without masks the textured turntable it stands on is part of what the
     photos agree on, so it is in the mesh too (the accuracy against the object alone is not asserted).
     Measured: 150 points, completeness median 0.98 mm (0.6 % of the object's diagonal)."""
@@ -98,7 +99,7 @@ def test_known_poses_with_almost_no_features_still_give_a_box_and_a_mesh(tmp_pat
                       "chamfer": _chamfer(report), "fscore": report["mesh"]["error"]["fscore"]}))
     assert report["sfm"]["points"] < 300  # few matches: the sparse points could not make a box
     assert report["rays"]["box_source"] == "photo-consistency"
-    assert report["nerf"]["model"] == "none" and report["depth"]["source"] == "sweep"
+    assert report["nerf"]["model"] == "grid" and report["depth"]["source"] == "nerf" and report["depth"]["merge_mvs"] == "fill"
     assert report["mvs"]["dropped_unconfirmed"] > 0  # the mvs stage confirmed its depths across views
     assert report["mesh"]["watertight"]
     bounds = json.loads((turntable / "scene.json").read_text())["object_bounds_m"]

@@ -43,3 +43,13 @@ def colourise(values: np.ndarray, valid: np.ndarray, lo: float | None = None, hi
     img = cv2.applyColorMap((255 * (1 - scaled)).astype(np.uint8), cv2.COLORMAP_TURBO)
     img[~valid] = 0
     return img
+
+
+def merge_by_score(z_a: np.ndarray, ok_a: np.ndarray, score_a: np.ndarray, z_b: np.ndarray,
+                   score_b: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel, depth map b where it has a depth (> 0) and either a has none (``ok_a`` False) or b's
+    photo-consistency score beats a's; a elsewhere. Without ``score_b``, b wherever it has a depth (a
+    fills b's holes). Returns (z, ok, taken_from_b)."""
+    better = np.ones(z_b.shape, bool) if score_b is None else (score_b > score_a)
+    take = (z_b > 0) & (~ok_a | better)
+    return np.where(take, z_b, z_a), ok_a | take, take

@@ -131,11 +131,13 @@ def run(ctx: StageContext) -> dict:
                 f"where the photos agree, {100 * report['rejected_fraction']:.1f} % dropped as disagreeing "
                 f"({refine_s:.1f} s)")
     report["consistency_min_views"] = min_views
-    if model is not None and cfg.merge_mvs:
-        report["merge_mvs"] = True
+    merge = cfg.merge_mvs if cfg.merge_mvs != "auto" else ("off" if views.has_masks else "fill")
+    report["merge_mvs"] = merge if model is not None else "off"
+    if model is not None and merge != "off":
         report["from_mvs_fraction"] = round(float(np.mean([r.get("from_mvs_fraction", 0.0) for r in rows])), 4)
-        ctx.log(f"[depth] {100 * report['from_mvs_fraction']:.1f} % of the fused depths are the mvs stage's (the photos "
-                "judge them better than the field's, or the field has none)")
+        ctx.log(f"[depth] {100 * report['from_mvs_fraction']:.1f} % of the fused depths are the mvs stage's ("
+                + ("the field's where the photos judge it better" if merge == "score" else
+                   "the field fills the holes") + ")")
     if selection is not None:
         report["view_selection"] = selection
     if min_views > 0:

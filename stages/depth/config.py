@@ -34,9 +34,22 @@ class DepthConfig:
     """Move each rendered depth to where the photos agree best along its ray (normalised cross-correlation
     of a patch with nearby views, a plane sweep): against the soft density layer's bias behind walls and
     false floors in regions few rays see (docs/decisions.md: depth.photometric_refine)."""
-    merge_mvs: bool = False
-    """With a field: per pixel, take the mvs stage's confirmed depth where its NCC beats the field's
-    refined depth's, or where the field has none; the report gives the fraction taken."""
+    unjudged_depths: Literal["auto", "keep", "drop"] = "auto"
+    """A rendered depth that no photo can judge (a textureless patch, or seen by no source view): 'keep'
+    (the field's fill where the photos say nothing), 'drop' (only depths the photos confirmed are
+    fused), 'auto': keep within object masks, which bound the fill to the object, drop without them,
+    where it is mostly background (docs/decisions.md: depth.unjudged_depths)."""
+    merge_mvs: Literal["auto", "off", "fill", "score"] = "auto"
+    """With a field, per pixel: 'fill' the mvs stage's confirmed depth wherever it has one and the
+    field's where it has none, 'score' the one whose NCC is higher (the refinement's best NCC over a range
+    runs higher than the sweep's aggregated one), 'off' the field's alone; 'auto': 'fill' without masks,
+    'off' with them (the masked field alone is as good: the sample's F 0.981 off, 0.980 filled). The
+    report gives the fraction taken from the mvs stage (docs/decisions.md: depth.merge_mvs)."""
+    fill_radius_px: int = 4
+    """merge_mvs 'fill', without masks: the field fills only the holes of the mvs depth map that a disk
+    of this radius closes (pixels at the working size), not the field's extension beyond what the photos
+    confirmed, which without masks is mostly background (0: every hole; with masks, which bound the field
+    to the object, every hole; docs/decisions.md: depth.merge_mvs)."""
     refine_search_px: list[float] = field(default_factory=lambda: [-4.0, 16.0])
     """Sweep range along the ray, from the rendered depth, in pixel footprints at the view's depth
     (negative: towards the camera). Longer behind: a false floor sits in front of the true surface."""

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from stages.base import StageError
-from vision.depth_maps import ray_distance_to_z, valid_depth
+from vision.depth_maps import merge_by_score, ray_distance_to_z, valid_depth
 
 from .refine import refine_view
 
@@ -52,6 +52,9 @@ class DepthViews:
         self.d_all = np.load(self.rays_dir / "rays_d.npy", mmap_mode="r")
         self.grays_t = [torch.from_numpy(g) for g in self.photos.grays]
         self.min_std = [self.mvs_rows[n]["texture_min_std"] for n in self.names]
+        has_masks = bool(json.loads((self.rays_dir / "scene.json").read_text()).get("has_masks"))
+        self.has_masks = has_masks
+        self.drop_unjudged = cfg.unjudged_depths == "drop" or (cfg.unjudged_depths == "auto" and not has_masks)
 
     def compute(self, index: int) -> tuple[dict, np.ndarray, dict, dict]:
         """View ``index``: (its views.json row, z_depth, the arrays of its .npz, seconds and counts)."""
@@ -103,18 +106,32 @@ class DepthViews:
                 beyond = kept & (z_ref > far_z)  # the sweep may step past the far bound
                 dropped["beyond_far"] += int(beyond.sum())
                 ok = kept & ~beyond
+                if self.drop_unjudged:
+                    unjudged = ok & (score <= -1.0 + 1e-6)
+                    dropped["unjudged_by_the_photos"] = int(unjudged.sum())
+                    ok = ok & ~unjudged
                 z = z_ref
                 arrays["photometric_score"] = score
-            if cfg.merge_mvs:
-                # per pixel, the depth the photos judge better: the mvs stage's confirmed one where it
-                # out-scores the field's refined depth, or where the field has none
+            merge = cfg.merge_mvs if cfg.merge_mvs != "auto" else ("off" if self.has_masks else "fill")
+            if merge != "off":
+                # 'fill': the mvs stage's confirmed depth wherever it has one, the field's in its holes;
+                # 'score': the one with the higher NCC (the refinement's best-of-a-range NCC runs higher
+                # than the sweep's aggregated one, so this leans to the field)
                 with np.load(self.mvs_dir / f"{name}.npz") as f:
                     z_mvs, s_mvs = f["z_depth"], f["photometric_score"]
                 s_field = arrays.get("photometric_score", np.full(z.shape, -1.0, np.float32))
-                take = (z_mvs > 0) & (~ok | (s_mvs > s_field))
-                row["from_mvs_fraction"] = round(float(take.sum()) / max(int((ok | take).sum()), 1), 4)
-                z = np.where(take, z_mvs, z)
-                ok = ok | take
+                if merge == "fill" and cfg.fill_radius_px > 0 and not self.has_masks:
+                    import cv2
+
+                    # holes inside what the photos confirmed, not the field's extension beyond it (where,
+                    # without masks, it is mostly background)
+                    r = int(cfg.fill_radius_px)
+                    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+                    inner = cv2.morphologyEx((z_mvs > 0).astype(np.uint8), cv2.MORPH_CLOSE, disk) > 0
+                    dropped["outside_the_mvs_holes"] = int((ok & ~inner & ~(z_mvs > 0)).sum())
+                    ok = ok & (inner | (z_mvs > 0))
+                z, ok, take = merge_by_score(z, ok, s_field, z_mvs, s_mvs if merge == "score" else None)
+                row["from_mvs_fraction"] = round(float(take.sum()) / max(int(ok.sum()), 1), 4)
         else:
             # the mvs stage's depth, already confirmed across views
             with np.load(self.mvs_dir / f"{name}.npz") as f:

@@ -24,7 +24,7 @@ from stages.base import StageContext, StageError
 from .kernels import status as kernels_status
 
 NAME = "nerf"
-VERSION = 5
+VERSION = 6
 REQUIRES = ("rays", "mvs")
 SECTION = "nerf"
 
@@ -49,10 +49,10 @@ def run(ctx: StageContext) -> dict:
     if cfg.model == "auto":
         import dataclasses
 
-        cfg = dataclasses.replace(cfg, model="grid" if has_masks else "none")
+        cfg = dataclasses.replace(cfg, model="grid")
         why = ("object masks: the background is known" if has_masks else
-               "no object masks: the depth stage sweeps the photos instead (nerf.model=grid trains a field anyway)")
-        ctx.log(f"[nerf] nerf.model auto: {cfg.model} ({why})")
+               "no object masks: the outside grid takes what lies beyond the box, the mvs depths seed the field")
+        ctx.log(f"[nerf] nerf.model auto: grid ({why})")
     if cfg.model == "none":
         # no field: the split is still written, so that later stages know which views are which
         (ctx.out_dir / "model.json").write_text(json.dumps({"kind": "none"}))
@@ -93,8 +93,9 @@ def run(ctx: StageContext) -> dict:
             f"loaded in {time.perf_counter() - t_load:.1f} s, device {device}")
     checkpoint = ctx.resume_dir / "checkpoint.pt" if ctx.resume_dir is not None else None
     try:
+        sources = cfg.depth_prior_sources if cfg.depth_prior_sources != "auto" else ("none" if has_masks else "mvs")
         prior = depth_prior(rays_dir, ctx.inputs["mvs"], [by_name[n] for n in train_names], mip["train_downscale"],
-                            cfg.depth_prior_sources) if cfg.depth_weight > 0 or cfg.seed_from_depths else None
+                            sources) if sources != "none" and (cfg.depth_weight > 0 or cfg.seed_from_depths) else None
         trainer = Trainer(cfg, train, held, [by_name[n] for n in train_names], aabb, has_masks, device, ctx.log,
                           depth_prior=prior,
                           masks_train=masks, checkpoint=checkpoint)

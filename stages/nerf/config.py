@@ -11,9 +11,10 @@ from stages.base import not_in_key
 class NerfConfig:
     model: Literal["auto", "grid", "vanilla", "none"] = "auto"
     """'grid' (dense density + spherical-harmonics colour grids, sized by the scene), 'vanilla'
-    (the seed's positional-encoding MLP, the benchmark baseline), 'none' (train nothing: the depth
-    stage's plane sweep alone), or 'auto': 'grid' when the photos come with object masks, 'none'
-    without (docs/decisions.md: nerf.model)."""
+    (the seed's positional-encoding MLP, the benchmark baseline), 'none' (train nothing: the mvs
+    stage's depths alone), or 'auto': 'grid' on every capture; without masks the field starts from the
+    mvs depths, is supervised by them and has the outside grid behind it, and the depth stage keeps,
+    per pixel, the depth the photos judge better (docs/decisions.md: nerf.model)."""
     seed: int = 0
     """Random seed for ray batches and initialisation."""
     max_steps: int = 2000
@@ -102,11 +103,11 @@ class NerfConfig:
     The depth stage takes the field's colours back to the photos' exposure."""
     exposure_target: float = 0.9
     exposure_max_gain: float = 8.0
-    background: Literal["auto", "constant", "envmap", "grid"] = "constant"
+    background: Literal["auto", "constant", "envmap", "grid"] = "auto"
     """What is behind the box: 'constant' (one learnt colour) or 'envmap' (a colour per ray direction,
     ``env_resolution``; without masks only), 'grid': a coarse density and colour grid over the box's
-    contracted surroundings (field.OutsideGrid; without masks only). 'auto' is 'constant'
-    (docs/decisions.md: nerf.background)."""
+    contracted surroundings (field.OutsideGrid; without masks only). 'auto': 'grid' without masks,
+    where the photos show more than the object, 'constant' with them (docs/decisions.md: nerf.background)."""
     env_resolution: list[int] = field(default_factory=lambda: [64, 128])
     """Latitude x longitude texels of the environment map."""
     env_lr: float = 0.05
@@ -117,24 +118,26 @@ class NerfConfig:
     """background 'grid': samples a ray from where it leaves the box out to infinity
     (docs/decisions.md: nerf.outside_samples)."""
     outside_lr: float = 0.05
-    depth_weight: float = 0.0
+    depth_weight: float = 0.01
     """Weight of the depth supervision (0: none): rays through pixels whose depth the photos agree on
-    (the rays stage's photo-consistent points and the sparse SfM points, training views only) have their
-    weight pulled into one opaque layer at that depth (DS-NeRF). Few views leave a field free to explain
-    the photos with the wrong geometry; this ties it to the geometry the photos show."""
-    depth_prior_sources: Literal["all", "sfm", "photo-consistent", "mvs", "mvs+sfm"] = "all"
-    """Which depths supervise: of the rays stage's, the SfM points ('sfm', each from every photo of its
-    track), the box's low-resolution photo-consistent points ('photo-consistent', each from the view it
-    was swept in), or both ('all'); the mvs stage's confirmed depth maps of the training views ('mvs',
-    each ray weighted by its score), or those and the SfM points ('mvs+sfm')."""
+    (``depth_prior_sources``, training views only) have their weight pulled into one opaque layer at that
+    depth (DS-NeRF). Few views leave a field free to explain the photos with the wrong geometry; this ties
+    it to the geometry the photos show (docs/decisions.md: nerf.depth_weight)."""
+    depth_prior_sources: Literal["auto", "none", "all", "sfm", "photo-consistent", "mvs", "mvs+sfm"] = "auto"
+    """Which depths supervise (and seed, ``seed_from_depths``): of the rays stage's, the SfM points
+    ('sfm', each from every photo of its track), the box's low-resolution photo-consistent points
+    ('photo-consistent', each from the view it was swept in), or both ('all'); the mvs stage's confirmed
+    depth maps of the training views ('mvs', each ray weighted by its score), or those and the SfM points
+    ('mvs+sfm'); 'none'. 'auto': 'mvs' without object masks, 'none' with them, where the masks already
+    say where the object is (docs/decisions.md: nerf.depth_prior_sources)."""
     depth_sigma_voxels: float = 2.0
     """Spread allowed around a supervised depth, in grid voxels."""
     depth_rays: int = 1024
     """Supervised rays per training step (beside the ``batch_rays``)."""
-    seed_from_depths: bool = False
-    """Before the first step, make the grid opaque where the prior depths (``depth_prior_sources``) put
-    a surface and clear in front of it along their rays (space carving), instead of a uniform fog:
-    training then refines a surface the photos already agree on (grid model only)."""
+    seed_from_depths: bool = True
+    """Before the first step, make the grid opaque where the prior depths (``depth_prior_sources``, when
+    there are any) put a surface and clear in front of it along their rays (space carving), instead of a
+    uniform fog: training then refines a surface the photos already agree on (grid model only)."""
     distortion_weight: float = 0.0
     """Weight of the distortion loss (weight spread along a ray, in normalised units: the box spans
     about 2), which pulls each ray's weight into one thin surface: fewer floaters, sharper depth."""

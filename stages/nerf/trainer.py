@@ -96,7 +96,7 @@ class Trainer:
         self.gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
         self.bg_raw = torch.zeros(3, device=device, requires_grad=not has_masks)
         use_env = cfg.model == "grid" and not has_masks and cfg.background == "envmap"
-        use_outside = cfg.model == "grid" and not has_masks and cfg.background == "grid"
+        use_outside = cfg.model == "grid" and not has_masks and cfg.background in ("grid", "auto")
         env_res = tuple(cfg.env_resolution) if use_env else None
         if use_env or use_outside:
             self.bg_raw.requires_grad_(False)
