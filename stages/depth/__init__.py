@@ -1,16 +1,18 @@
 """Stage `depth`: volume-rendered depth, confidence, colour and normals for every training view,
-then (by default) each depth moved along its ray to where the photos agree best; where no field was
-trained, the mvs stage's depths as they are.
+then (by default) each depth moved along its ray to where the photos agree best, and (without masks)
+the mvs stage's depth wherever it has one, the field's filling its small holes (``depth.merge_mvs``);
+where no field was trained, the mvs stage's depths as they are.
 
 Artifacts in OUT/depth/:
   <name>.npz      z_depth (H,W) float32, camera z in normalised units, 0 where there is no valid depth
-                  (the one `fuse` integrates); z_depth_rendered (H,W) float32, the same before the
+                  (the one `fuse` integrates, merged with the mvs depth); z_depth_rendered (H,W) float32, the same before the
                   photometric refinement; photometric_score (H,W) float32, the winning NCC (-1: not
                   judged); ray_depth_median / ray_depth_expected (H,W) float32 ray distances;
                   confidence (H,W) float32 accumulated opacity; rgb (H,W,3) uint8; normals (H,W,3)
                   float16 (scene frame)
   preview/<name>.png   colour-mapped depth | confidence, for people
-  views.json      per view: name, valid pixel fraction, why pixels were dropped, refinement figures
+  views.json      per view: name, valid pixel fraction, why pixels were dropped, refinement figures, the
+                  fraction of its fused depths that are the mvs stage's
 
 Open3D's TSDF compares camera z, not distance along the ray: z = t * (d . optical axis).
 """
