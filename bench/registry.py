@@ -90,6 +90,7 @@ METHODS = {"ours": [], "ours-sfm": [], "fixed": FIXED_CAPACITY, "ours-tv": TV_FO
 SUITE_METHODS = {
     "ours": [],
     "field": method("field-on-suite"),
+    "field-fill4": method("field-on-suite") + method("fill-4"),
     "mvs-320": method("mvs-on-suite"),
     "nerf": NERF_ON_SUITE,
     "nerf-ds": NERF_ON_SUITE + method("depth-prior"),
@@ -101,6 +102,7 @@ SUITE_METHODS = {
 }
 """Rows of the suite table. `ours`: the defaults at full size (since issue 37 a field on every capture;
 its rows before that are the plane sweep alone); `field`: the same defaults at 320x256 on 500 steps;
+`field-fill4`: the same with the field filling the mvs maps' small holes;
 `mvs-320`: the mvs stage's depths alone at that size; the nerf rows are the field as it was before the
 mvs stage fed it (nerf-ds: with the sparse and photo-consistent points as depth supervision; fixed: the
 field at a fixed 192^3)."""
@@ -139,6 +141,7 @@ LISTS = {
 }
 SUITE_JOBS = ([J(s, "ours", 0) for s in SUITE_SCENES] + [J(s, "sgbm", 0) for s in SUITE_SCENES]
                        + [J(s, "mvs-320", 0) for s in SUITE_SCENES] + [J(s, "field", 0) for s in SUITE_SCENES]
+                       + [J(s, "field-fill4", 0) for s in SUITE_SCENES]
                        + [J(s, "nerf", 60) for s in SUITE_SCENES] + [J(s, "nerf-ds", 60) for s in SUITE_SCENES]
                        + [J(s, "fixed", 60) for s in SUITE_SCENES]
                        + [J(s, m, 60) for s in ABLATION_SCENES for m in ("abl-none", "abl-tv", "abl-distortion")])

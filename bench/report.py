@@ -145,7 +145,7 @@ def _short_error(text: str) -> str:
     return last.replace("|", "/")[:300]
 
 
-SUITE_METHOD_ORDER = ["ours", "field", "mvs-320", "sgbm", "nerf", "nerf-ds", "fixed"]
+SUITE_METHOD_ORDER = ["ours", "field", "field-fill4", "mvs-320", "sgbm", "nerf", "nerf-ds", "fixed"]
 
 
 def _median(xs):

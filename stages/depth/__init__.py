@@ -134,6 +134,10 @@ def run(ctx: StageContext) -> dict:
                 f"({refine_s:.1f} s)")
     report["consistency_min_views"] = min_views
     merge = cfg.merge_mvs if cfg.merge_mvs != "auto" else ("off" if views.has_masks else "fill")
+    if not views.mvs_swept and merge != "off":
+        ctx.log(f"[depth] warning: depth.merge_mvs is '{merge}' but the mvs stage swept no depth (mvs.sweep auto "
+                "on a capture with masks): the field's depths alone; set mvs.sweep=always to merge")
+        merge = "off"
     report["merge_mvs"] = merge if model is not None else "off"
     if model is not None and merge != "off":
         report["from_mvs_fraction"] = round(float(np.mean([r.get("from_mvs_fraction", 0.0) for r in rows])), 4)

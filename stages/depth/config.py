@@ -19,8 +19,12 @@ class DepthConfig:
     crosses 0.5; sharp on bounded objects) or 'expected' (the weight-averaged distance)."""
     min_opacity: float = 0.5
     """Pixels whose accumulated opacity (the confidence) is below this get no depth."""
-    include_holdout: bool = False
-    """Also render depth for the views held out from NeRF training."""
+    include_holdout: Literal["auto", "always", "never"] = "auto"
+    """Also make depth maps for the views held out from the field's training, so that the mesh uses every
+    photo: 'auto' does without masks, where the fused depths are the mvs stage's (which saw every photo),
+    and does not with them (the field's renders of views it never saw). On robovision 17_44_51 the mvs
+    depths of the training views alone give Chamfer 1.80 % against 0.67 % with all twelve
+    (docs/decisions.md: depth.merge_mvs)."""
     normals: bool = True
     """Also render normals (the density gradient where each ray meets the surface); costs rendering
     time (docs/decisions.md: depth.normals)."""
@@ -45,11 +49,11 @@ class DepthConfig:
     runs higher than the sweep's aggregated one), 'off' the field's alone; 'auto': 'fill' without masks,
     'off' with them (the masked field alone is as good: the sample's F 0.981 off, 0.980 filled). The
     report gives the fraction taken from the mvs stage (docs/decisions.md: depth.merge_mvs)."""
-    fill_radius_px: int = 4
+    fill_radius_px: int = 0
     """merge_mvs 'fill', without masks: the field fills only the holes of the mvs depth map that a disk
-    of this radius closes (pixels at the working size), not the field's extension beyond what the photos
-    confirmed, which without masks is mostly background (0: every hole; with masks, which bound the field
-    to the object, every hole; docs/decisions.md: depth.merge_mvs)."""
+    of this radius closes (pixels at the working size); 0: none, the mvs depths alone are fused (the
+    field's depths lose to them on every real capture measured: docs/decisions.md: depth.merge_mvs); -1:
+    every hole. With masks, which bound the field to the object, every hole."""
     refine_search_px: list[float] = field(default_factory=lambda: [-4.0, 16.0])
     """Sweep range along the ray, from the rendered depth, in pixel footprints at the view's depth
     (negative: towards the camera). Longer behind: a false floor sits in front of the true surface."""

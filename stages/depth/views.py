@@ -29,6 +29,10 @@ class DepthViews:
 
         self.cfg, self.rays_dir, self.mvs_dir = cfg, Path(rays_dir), Path(mvs_dir)
         mvs = json.loads((self.mvs_dir / "views.json").read_text())
+        self.mvs_swept = bool(mvs.get("swept", True))
+        if cfg.source == "sweep" and not self.mvs_swept:
+            raise StageError("depth.source is 'sweep' (no field was trained, or it was asked) but the mvs stage swept "
+                             "no depth (mvs.sweep auto skips the sweep on a capture with masks): set mvs.sweep=always")
         self.mvs_rows = {r["name"]: r for r in mvs["views"]}
         train, held = read_split(self.rays_dir)
         self.device = torch.device(device)
@@ -42,7 +46,9 @@ class DepthViews:
             self.background = torch.tensor(spec["background"], dtype=torch.float32, device=self.device)
             self.exposure_gain = float(spec.get("exposure_gain", 1.0))  # the field's colours / the photos
         # the sweep trains nothing, so nothing is held out from its mesh: every view takes part
-        self.names = train + (held if cfg.include_holdout or cfg.source == "sweep" else [])
+        self.has_masks = bool(json.loads((self.rays_dir / "scene.json").read_text()).get("has_masks"))
+        with_held = cfg.include_holdout == "always" or (cfg.include_holdout == "auto" and not self.has_masks)
+        self.names = train + (held if with_held or cfg.source == "sweep" else [])
         # the mvs stage's size, so that a field's depth and the photos' own align pixel for pixel
         self.photos = WorkingPhotos(self.rays_dir, self.names, 0, scale=float(mvs["working_scale"]),
                                     pixels=self.model is not None)
@@ -52,9 +58,7 @@ class DepthViews:
         self.d_all = np.load(self.rays_dir / "rays_d.npy", mmap_mode="r")
         self.grays_t = [torch.from_numpy(g) for g in self.photos.grays]
         self.min_std = [self.mvs_rows[n]["texture_min_std"] for n in self.names]
-        has_masks = bool(json.loads((self.rays_dir / "scene.json").read_text()).get("has_masks"))
-        self.has_masks = has_masks
-        self.drop_unjudged = cfg.unjudged_depths == "drop" or (cfg.unjudged_depths == "auto" and not has_masks)
+        self.drop_unjudged = cfg.unjudged_depths == "drop" or (cfg.unjudged_depths == "auto" and not self.has_masks)
 
     def compute(self, index: int) -> tuple[dict, np.ndarray, dict, dict]:
         """View ``index``: (its views.json row, z_depth, the arrays of its .npz, seconds and counts)."""
@@ -113,6 +117,8 @@ class DepthViews:
                 z = z_ref
                 arrays["photometric_score"] = score
             merge = cfg.merge_mvs if cfg.merge_mvs != "auto" else ("off" if self.has_masks else "fill")
+            if not self.mvs_swept:
+                merge = "off"  # nothing to merge: the depth stage's report says so
             if merge != "off":
                 # 'fill': the mvs stage's confirmed depth wherever it has one, the field's in its holes;
                 # 'score': the one with the higher NCC (the refinement's best-of-a-range NCC runs higher
@@ -120,16 +126,18 @@ class DepthViews:
                 with np.load(self.mvs_dir / f"{name}.npz") as f:
                     z_mvs, s_mvs = f["z_depth"], f["photometric_score"]
                 s_field = arrays.get("photometric_score", np.full(z.shape, -1.0, np.float32))
-                if merge == "fill" and cfg.fill_radius_px > 0 and not self.has_masks:
+                if merge == "fill" and cfg.fill_radius_px >= 0 and not self.has_masks:
                     import cv2
 
                     # holes inside what the photos confirmed, not the field's extension beyond it (where,
-                    # without masks, it is mostly background)
+                    # without masks, it is mostly background); radius 0: no hole at all
                     r = int(cfg.fill_radius_px)
-                    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-                    inner = cv2.morphologyEx((z_mvs > 0).astype(np.uint8), cv2.MORPH_CLOSE, disk) > 0
-                    dropped["outside_the_mvs_holes"] = int((ok & ~inner & ~(z_mvs > 0)).sum())
-                    ok = ok & (inner | (z_mvs > 0))
+                    inner = z_mvs > 0
+                    if r > 0:
+                        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+                        inner = cv2.morphologyEx(inner.astype(np.uint8), cv2.MORPH_CLOSE, disk) > 0
+                    dropped["outside_the_mvs_holes"] = int((ok & ~inner).sum())
+                    ok = ok & inner
                 z, ok, take = merge_by_score(z, ok, s_field, z_mvs, s_mvs if merge == "score" else None)
                 row["from_mvs_fraction"] = round(float(take.sum()) / max(int(ok.sum()), 1), 4)
         else:

@@ -9,8 +9,9 @@ Artifacts in OUT/mvs/:
                   judged); confidence (H,W) float32 the score clipped to [0, 1]; rgb (H,W,3) uint8 the
                   photo at the working size
   preview/<name>.png   colour-mapped depth | score, for people
-  views.json      the working size and scale; per view: name, split, K, texture threshold, sources,
-                  why pixels were dropped, valid fraction
+  views.json      the working size and scale, whether it swept (``mvs.sweep``: not on a capture with
+                  masks, by default); per view: name, split, K, texture threshold, sources, why pixels
+                  were dropped, valid fraction
 
 Steps: sweep.py (one view), then the confirmation across views (vision.stereo.consistent_views).
 Every photo is a neighbour of every view by default, as every photo serves SfM; with
@@ -56,6 +57,18 @@ def run(ctx: StageContext) -> dict:
                 f"{work[0]['height']}): finer than the box's longest side / {cfg.max_pixels_across_box} is more "
                 "than fusion resolves")
     min_std = [stereo.textured_threshold(g, cfg.texture_noise_factor) for g in photos.grays]
+    has_masks = bool(json.loads((rays_dir / "scene.json").read_text()).get("has_masks"))
+    if cfg.sweep == "auto" and has_masks:
+        rows = [{"name": n, "split": "train" if i < len(train) else "holdout", "width": w["width"],
+                 "height": w["height"], "K": w["K"], "texture_min_std": float(m)}
+                for i, (n, w, m) in enumerate(zip(names, work, min_std))]
+        (ctx.out_dir / "views.json").write_text(json.dumps(
+            {"working_scale": photos.scale, "size": [work[0]["width"], work[0]["height"]], "swept": False,
+             "views": rows}, indent=1))
+        ctx.log("[mvs] object masks: no sweep (the masked field uses none of it; mvs.sweep=always sweeps anyway)")
+        return {"views": len(names), "swept": False, "working_scale": round(photos.scale, 4),
+                "size": [work[0]["width"], work[0]["height"]],
+                "texture_min_std_median": round(float(np.median(min_std)), 5)}
     everyone = list(range(len(names)))
     training = list(range(len(train)))
 
@@ -113,13 +126,13 @@ def run(ctx: StageContext) -> dict:
         if not ok.any():
             ctx.log(f"[mvs] warning: view {name}: the photos agree on no depth ({rows[i]['dropped']})")
     (ctx.out_dir / "views.json").write_text(json.dumps(
-        {"working_scale": photos.scale, "size": [work[0]["width"], work[0]["height"]],
+        {"working_scale": photos.scale, "size": [work[0]["width"], work[0]["height"]], "swept": True,
          "holdout_photos": cfg.holdout_photos, "views": rows}, indent=1))
     valid = total_valid / max(total_px, 1)
     ctx.log(f"[mvs] {len(names)} views swept in {sweep_s:.1f} s: {100 * valid:.1f} % of pixels with a depth the "
             f"photos agree on; {n_unconfirmed} dropped as confirmed by fewer than {cfg.consistency_min_views} "
             "other views")
-    return {"views": len(names), "valid_fraction": round(valid, 4), "sweep_seconds": round(sweep_s, 2),
+    return {"views": len(names), "swept": True, "valid_fraction": round(valid, 4), "sweep_seconds": round(sweep_s, 2),
             "working_scale": round(photos.scale, 4), "size": [work[0]["width"], work[0]["height"]],
             "dropped_unconfirmed": n_unconfirmed, "holdout_photos": cfg.holdout_photos,
             "texture_min_std_median": round(float(np.median(min_std)), 5),

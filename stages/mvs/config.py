@@ -2,10 +2,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass
 class MvsConfig:
+    sweep: Literal["auto", "always"] = "auto"
+    """'always': sweep every view. 'auto': sweep when the capture has no object masks, where the field is
+    seeded and supervised by these depths and the depth stage fills from them; with masks the masked
+    field uses none of them (docs/decisions.md: nerf.depth_prior_sources), so the stage records only the
+    working size and the photos' texture thresholds, and costs a second instead of the sweep."""
     max_pixels_across_box: int = 320
     """Depth maps are made no finer than the object box's longest side / this at the box centre (the
     fusion voxel's default cap): a 1280x1024 photo of a small object is worked at the size fusion uses.

@@ -96,6 +96,10 @@ def run(ctx: StageContext) -> dict:
         sources = cfg.depth_prior_sources if cfg.depth_prior_sources != "auto" else ("none" if has_masks else "mvs")
         prior = depth_prior(rays_dir, ctx.inputs["mvs"], [by_name[n] for n in train_names], mip["train_downscale"],
                             sources) if sources != "none" and (cfg.depth_weight > 0 or cfg.seed_from_depths) else None
+        mvs_swept = json.loads((ctx.inputs["mvs"] / "views.json").read_text()).get("swept", True)
+        if sources in ("mvs", "mvs+sfm") and not mvs_swept:
+            ctx.log("[nerf] warning: the mvs stage swept no depth (mvs.sweep auto on a capture with masks): no mvs "
+                    "depth prior; set mvs.sweep=always for one")
         trainer = Trainer(cfg, train, held, [by_name[n] for n in train_names], aabb, has_masks, device, ctx.log,
                           depth_prior=prior,
                           masks_train=masks, checkpoint=checkpoint)

@@ -273,7 +273,10 @@ def mvs_depth_prior(mvs_dir, cams_train: list, downscale: int = 1):
         return None
     import json
 
-    rows = {r["name"]: r for r in json.loads((mvs_dir / "views.json").read_text())["views"]}
+    listing = json.loads((mvs_dir / "views.json").read_text())
+    if not listing.get("swept", True):
+        return None
+    rows = {r["name"]: r for r in listing["views"]}
     local, dist, weight, start = [], [], [], 0
     for c in cams_train:
         w, h = c["width"] // downscale, c["height"] // downscale

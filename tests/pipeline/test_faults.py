@@ -148,7 +148,7 @@ def test_disk_full_while_writing_fails_that_stage_cleanly(posed_full_run, tmp_pa
         return real_savez(path, **arrays)
 
     monkeypatch.setattr(depth.np, "savez_compressed", filling_disk)
-    with pytest.raises(StageError, match=r"\[depth\] the disk is full .*Finished stages are kept \(sfm, rays, nerf\)"
+    with pytest.raises(StageError, match=r"\[depth\] the disk is full .*Finished stages are kept \(sfm, rays, mvs, nerf\)"
                                          r".*run the same command again"):
         reconstruct(posed_full_run[1], ws, _cfg(), log=lambda s: None)
     assert not (ws / "depth").exists() and not list(ws.glob(".tmp-*"))

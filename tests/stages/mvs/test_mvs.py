@@ -18,7 +18,7 @@ from vision.geometry import pixel_centers, pixels_to_rays
 def test_mvs_depths_lie_on_the_true_surface_and_can_keep_the_held_out_photos_away(turntable, turntable_posed_run, tmp_path):
     ws = tmp_path / "ws"
     shutil.copytree(turntable_posed_run[0], ws)
-    report = reconstruct(posed_full_inputs(turntable), ws, load_config("tiny", overrides=["mvs.holdout_photos=false"]), until="mvs", log=lambda s: None)
+    report = reconstruct(posed_full_inputs(turntable), ws, load_config("tiny", overrides=["mvs.holdout_photos=false", "mvs.sweep=always"]), until="mvs", log=lambda s: None)
     assert report["status"] == "ok"
     listing = json.loads((ws / "mvs" / "views.json").read_text())
     split = json.loads((ws / "rays" / "split.json").read_text())
@@ -52,3 +52,24 @@ def test_mvs_depths_lie_on_the_true_surface_and_can_keep_the_held_out_photos_awa
     # 90 % within 2.76, 5.8 % beyond 4; 8.2 % of the pixels have a depth (the object is small in the frame)
     assert np.median(e) < 1.0 and np.percentile(e, 90) < 3.5 and np.mean(e > 4) < 0.1, (np.median(e), np.percentile(e, 90))
     assert np.mean(valid) > 0.05, valid
+
+
+def test_with_masks_the_sweep_is_skipped_and_a_sweep_only_run_says_how_to_get_it(turntable, turntable_posed_run,
+                                                                                 tmp_path):
+    """mvs.sweep auto on a masked capture: no depth maps (the masked field uses none), but the working size
+    and each photo's texture threshold for the depth stage; asking for the sweep's depths then fails
+    before any work, naming the key that makes them."""
+    import pytest
+
+    from stages.base import StageError
+
+    ws = tmp_path / "ws"
+    shutil.copytree(turntable_posed_run[0], ws)
+    report = reconstruct(posed_full_inputs(turntable), ws, load_config("tiny"), until="mvs", log=lambda s: None)
+    assert report["mvs"]["swept"] is False
+    listing = json.loads((ws / "mvs" / "views.json").read_text())
+    assert listing["swept"] is False and not list((ws / "mvs").glob("*.npz"))
+    assert all(r["texture_min_std"] > 0 for r in listing["views"]) and listing["working_scale"] > 0
+    with pytest.raises(StageError, match="mvs.sweep=always"):
+        reconstruct(posed_full_inputs(turntable), ws, load_config("tiny", overrides=["nerf.model=none"]),
+                    log=lambda s: None)
