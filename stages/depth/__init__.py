@@ -143,7 +143,8 @@ def run(ctx: StageContext) -> dict:
         report["from_mvs_fraction"] = round(float(np.mean([r.get("from_mvs_fraction", 0.0) for r in rows])), 4)
         ctx.log(f"[depth] {100 * report['from_mvs_fraction']:.1f} % of the fused depths are the mvs stage's ("
                 + ("the field's where the photos judge it better" if merge == "score" else
-                   "the field fills the holes") + ")")
+                   "the field fills none of their holes: depth.fill_radius_px 0" if cfg.fill_radius_px == 0 and
+                   not views.has_masks else "the field fills their holes") + ")")
     if selection is not None:
         report["view_selection"] = selection
     if min_views > 0:
