@@ -434,6 +434,37 @@ def depth_prior_table(path: Path | None = None) -> list[str]:
     return L + [""]
 
 
+def texture_table(path: Path | None = None) -> list[str]:
+    """The textured copy on finished workspaces (bench/texture.json, `python -m bench.texture_study`)."""
+    e = _bench_json(path, "texture.json")
+    if e is None or "variants" not in e:
+        return []
+    L = ["## Texture (the mesh stage's textured copy)", "",
+         "`python -m bench.texture_study NAME=WORKSPACE ... --set mesh.texture.KEY=VALUE`: each workspace's exported "
+         "mesh textured again by the mesh stage's step. Held-out PSNR (dB) on the held-out photos' pixels the mesh "
+         "covers, the atlas judged there baked from the training photos alone. *vertex, same photos*: per-vertex "
+         "colour blended from those photos the same way (the fair comparison); *fused vertex*: mesh.ply's colours "
+         "(marked * where the fusion saw the held-out photos); *field*: the nerf stage's held-out render on the same "
+         "pixels. Seconds: unwrap (xatlas) + bake + judge, on this machine.", ""]
+    for label, rows in e["variants"].items():
+        if not rows:
+            continue
+        L += [f"**{label}** ({min(r['measured'] for r in rows.values())} onwards)", "",
+              "| scene | photos px | faces | atlas | unwrap s | bake s | all s | unseen % | textured | vertex, same photos | "
+              "fused vertex | field | textured - fused vertex |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for name, r in rows.items():
+            mark = "*" if r.get("fusion_saw_holdout") else ""
+            gain = (r["holdout_psnr_textured_db"] - r["holdout_psnr_vertex_db"]
+                    if "holdout_psnr_textured_db" in r and "holdout_psnr_vertex_db" in r else None)
+            L.append(f"| {name} | {r['photo_size'][0]}x{r['photo_size'][1]} | {r['faces']} | {r['atlas_size']} | "
+                     f"{r['unwrap_seconds']:.1f} | {r['bake_seconds']:.1f} | {r['seconds']:.1f} | "
+                     f"{100 * r['unseen_face_area_fraction']:.1f} | {_f(r.get('holdout_psnr_textured_db'))} | "
+                     f"{_f(r.get('holdout_psnr_vertex_photos_db'))} | {_f(r.get('holdout_psnr_vertex_db'))}{mark} | "
+                     f"{_f(r.get('holdout_psnr_field_db'))} | {_f(gain, '{:+.2f}')} |")
+        L.append("")
+    return L
+
+
 def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
     import os
 
@@ -475,6 +506,7 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
     L += scale_table()
     L += batch_table()
     L += depth_prior_table()
+    L += texture_table()
     for scene in scenes:
         if scene.startswith("rv-"):
             continue  # in the suite's tables

@@ -125,7 +125,10 @@ def merge(obj, data: dict, where: str = ""):
             changes[key] = merge(current, value or {}, path)
         else:
             changes[key] = _check_type(value, hints[key], path)
-    return dataclasses.replace(obj, **changes)
+    try:
+        return dataclasses.replace(obj, **changes)
+    except ValueError as e:  # a section's own check (__post_init__) of a value in range
+        raise ConfigError(f"{where or 'config'}: {e}") from None
 
 
 def _renamed(data: dict, source: str) -> dict:

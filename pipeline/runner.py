@@ -110,6 +110,11 @@ def reconstruct(run: RunInputs, workspace: Path, cfg: Config, force: tuple = (),
             raise PipelineError(f"unknown stage '{s}' (stages: {', '.join(STAGE_ORDER)})")
     order = list(STAGE_ORDER[: STAGE_ORDER.index(until) + 1] if until else STAGE_ORDER)
     start_forced = STAGE_ORDER.index(from_stage) if from_stage else len(STAGE_ORDER)
+    if cfg.mesh.frame == "input" and run.poses is None:
+        from .config import ConfigError
+
+        raise ConfigError("mesh.frame=input keeps the frame of the cameras given with --poses, and none were given: "
+                          "pass --poses, or use mesh.frame=auto (levelled without --poses)")
     device = resolve_device(cfg.device)
     old_handler = signal.getsignal(signal.SIGTERM)
     if threading.current_thread() is threading.main_thread():

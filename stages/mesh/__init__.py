@@ -8,6 +8,12 @@ Artifacts in OUT/mesh/:
   mesh_cad.*, mesh.step  with mesh.target_faces: the decimated copy and its STEP solid
   mesh.json       figures, units, scale source, and output_from_world (4x4 similarity: SfM frame -> file)
   transforms.json the cameras in the mesh's frame and units (nerfstudio convention, undistorted images)
+  textured/       with mesh.texture.enabled: mesh.obj + mesh.mtl + mesh_albedo.png (UVs by xatlas,
+                  colours from the photos), mesh.glb with the same texture; holdout/<stem>.png the
+                  mesh textured from the training photos alone | the held-out photo
+
+The frame: with --poses the files stay in those cameras' frame (mesh.frame auto), scaled to mesh.units;
+without, levelled (the marker or ground plane z = 0, else the principal axes).
 
 Scale, in order of preference: metric --poses; ArUco markers of known size, triangulated with the
 recovered cameras; a known distance between two markers or two pixel points. Without one the mesh stays
@@ -15,7 +21,8 @@ in SfM units.
 
 The steps, in run order, one module each: scale.py (metric scale), frame.py (levelling), repair.py,
 closing.py (Poisson, onto the ground (ground.py), holes), planes/ (find, square, photos, snap, passes),
-solid.py (the re-extraction as a solid), export.py (files and measures), cad.py (the CAD copy, STEP);
+solid.py (the re-extraction as a solid), export.py (files and measures), texture.py (the
+textured copy, judged on the held-out photos), cad.py (the CAD copy, STEP);
 topology.py holds the face geometry and connectivity they share.
 """
 from __future__ import annotations
@@ -38,11 +45,12 @@ from .planes.photos import load_views
 from .repair import despike, repair, smooth_and_budget
 from .scale import metric_scale, steps_in_units
 from .solid import reextract
+from .texture import textured_export
 from .topology import boundary_loops
 
 NAME = "mesh"
-VERSION = 23
-REQUIRES = ("sfm", "rays", "fuse")
+VERSION = 24
+REQUIRES = ("sfm", "rays", "nerf", "fuse")
 SECTION = "mesh"
 
 
@@ -151,8 +159,14 @@ def run(ctx: StageContext) -> dict:
         raise StageError("cleanup removed every face (the fused surface was only small pieces); "
                          "lower mesh.min_component_fraction or check the depth previews")
 
-    # 5. the output frame: levelled (or by the principal axes), in the exported units
-    if cfg.level and levelled_by == "none":
+    # 5. the output frame: the given cameras' (mesh.frame input) or levelled (or by the principal axes), in
+    # the exported units
+    frame = cfg.frame if cfg.frame != "auto" else ("input" if pose_source != "sfm" else "levelled")
+    if frame == "input" and pose_source == "sfm":
+        raise StageError("mesh.frame=input needs the cameras given with --poses; these were recovered by SfM")
+    if frame == "input":  # the cleanup may have levelled by a ground; the files do not move
+        frame_from_world = np.eye(4)
+    elif cfg.level and levelled_by == "none":
         frame_from_world, levelled_by = level_by_principal_axes(v, centres), "principal axes"
     output_from_world = np.diag([unit_scale] * 3 + [1.0]) @ frame_from_world
     v_out = apply_transform(output_from_world, v)
@@ -169,11 +183,31 @@ def run(ctx: StageContext) -> dict:
             f"manifold edges {c['edge_manifold']}, vertices {c['vertex_manifold']}, "
             f"{c['self_intersecting_faces']} self-intersecting faces)")
 
-    # 7. the CAD copy
+    # 7. the textured copy, judged on the held-out photos
+    if cfg.texture.enabled:
+        from stages.rays.split import read_split
+
+        from .export import units_note
+
+        _, held = read_split(rays_dir)
+        field_dir = ctx.inputs["nerf"] / "holdout" if "nerf" in ctx.inputs else None
+        files_m = 1.0 / UNIT_PER_METRE[units] if units in UNIT_PER_METRE else 1.0
+        try:
+            figures["texture"] = textured_export(ctx.out_dir, v, v_out, f, col, cams, rays_dir, held, field_dir,
+                                                 cfg.texture, files_m, units_note(units), log)
+        except Exception as e:  # noqa: BLE001 - the texture is a copy: its failure must not cost the mesh
+            import shutil
+
+            shutil.rmtree(ctx.out_dir / "textured", ignore_errors=True)
+            log(f"[mesh] warning: no textured copy ({type(e).__name__}: {e}); the vertex-coloured files are complete")
+            figures["texture"] = {"skipped": f"{type(e).__name__}: {e}"}
+        files.update(figures["texture"].get("files", {}))
+
+    # 8. the CAD copy
     if cfg.target_faces > 0:  # a right-sized copy for CAD; the full mesh stays beside it
         figures["cad"] = cad_copy(ctx.out_dir, v_out, f, col, cfg, units, log)
     figures.update({"units": units, "scale_source": scale_source, "metres_per_sfm_unit": metres_per_unit,
-                    "levelled_by": levelled_by, "cleanup": steps, "files": files,
+                    "frame": frame, "levelled_by": levelled_by, "cleanup": steps, "files": files,
                     "markers": {str(k): m["views"] for k, m in markers.items()},
                     "output_from_world": output_from_world.tolist(), **scale_info})
     (ctx.out_dir / "mesh.json").write_text(json.dumps(figures, indent=1))

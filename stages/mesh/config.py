@@ -73,6 +73,37 @@ class PlanesConfig:
     mesh.planes.photo_tilt_deg)."""
 
 
+TEXTURE_SIZE_LIMIT = 8192
+"""The largest atlas side mesh.texture.texture_size may ask for: 8192^2 RGB is 200 MB in memory and
+beyond what many viewers load."""
+
+
+@dataclass
+class TextureConfig:
+    """mesh.texture: the textured copy beside the vertex-coloured files (stages/mesh/texture.py)."""
+
+    enabled: bool = True
+    """Write OUT/mesh/textured/ (mesh.obj + mesh.mtl + mesh_albedo.png, and mesh.glb) from the photos."""
+    texture_size: int = 4096
+    """The atlas's largest side in texels: the side is the power of two that gives each face about the
+    pixels its best photo has of it, capped here (at most 8192, checked when the config loads)."""
+    charts_per_mesh: int = 1000
+    """xatlas charts are capped at 1/this of the mesh's area: many small charts unwrap in seconds where
+    a few large ones took a minute on a 200 k-face mesh."""
+    view_power: float = 2.0
+    """Each view's weight at a texel (photo pixels per unit of surface) is raised to this power before
+    the views are blended: larger takes the best view alone (sharper, harder seams)."""
+    exposure_match: bool = True
+    """One brightness gain per photo, matched to the views' consensus on the surface, before blending."""
+    judge: bool = True
+    """Also bake from the training views alone and score that atlas, the vertex colours and the field on
+    the held-out photos' pixels the mesh covers (mesh.json ``texture.holdout``)."""
+
+    def __post_init__(self):
+        if not 16 <= self.texture_size <= TEXTURE_SIZE_LIMIT:
+            raise ValueError(f"texture_size {self.texture_size} is outside 16 .. {TEXTURE_SIZE_LIMIT} texels")
+
+
 @dataclass
 class MeshConfig:
     units: Literal["m", "cm", "mm"] = "mm"
@@ -114,6 +145,8 @@ class MeshConfig:
     neighbours, after the rest of the cleanup (0: never; docs/decisions.md: mesh.despike_angle_deg)."""
     planes: PlanesConfig = field(default_factory=PlanesConfig)
     """Planar regions found and snapped flat (mesh.planes.flatten; ``--cad`` turns it on), their keys."""
+    texture: TextureConfig = field(default_factory=TextureConfig)
+    """The textured copy (mesh.texture.enabled), its keys."""
     target_faces: int = 0
     """Beside the full mesh, a decimated one for CAD with about this many faces (mesh_cad.stl / .ply;
     quadric edge collapse keeping boundaries, normals and topology), and its deviation from the full mesh
@@ -124,6 +157,11 @@ class MeshConfig:
     mesh.step_plane_tolerance)."""
     level: bool = True
     """Level the mesh: the marker/ground plane (when found) becomes z = 0, else principal axes."""
+    frame: Literal["auto", "input", "levelled"] = "auto"
+    """The exported files' frame: 'input' keeps the frame of the cameras given with --poses (metres, then
+    ``units``: the mesh lies where the user's cameras and CAD models are), 'levelled' the frame of
+    ``level``; 'auto': input with --poses, levelled without. 'input' without --poses is refused before
+    any stage runs."""
     marker_dictionary: str = "DICT_4X4_50"
     """ArUco dictionary of the scale markers (cv2.aruco name)."""
     marker_size_mm: float = 0.0

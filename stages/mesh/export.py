@@ -37,7 +37,7 @@ def mesh_measures(vertices, triangles) -> dict:
 UNIT_PER_METRE = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
 
 
-def _units_note(units: str) -> str:
+def units_note(units: str) -> str:
     return f"units: {units}" if units != "sfm" else "units: arbitrary (SfM scale; no metric scale was found)"
 
 
@@ -76,7 +76,7 @@ def export_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict
     mesh = _o3d_mesh(vertices, triangles, colours)
     mesh.compute_vertex_normals()
     paths = {k: out_dir / f"mesh.{k}" for k in ("ply", "obj", "stl")}
-    note = _units_note(units)
+    note = units_note(units)
     _write_ply(paths["ply"], mesh, f"{note}; made by the photogrammetry pipeline")
     o3d.io.write_triangle_mesh(str(paths["obj"]), mesh, write_vertex_normals=True, write_vertex_colors=False)
     text = paths["obj"].read_text()
@@ -124,7 +124,7 @@ def _solid_check(ms) -> dict:
 def export_cad_mesh(out_dir: Path, vertices, triangles, colours, units: str) -> dict:
     """The decimated mesh for CAD: mesh_cad.stl (binary, units in the header) and mesh_cad.ply."""
     mesh = _o3d_mesh(vertices, triangles, colours)
-    note = _units_note(units)
+    note = units_note(units)
     paths = {k: out_dir / f"mesh_cad.{k}" for k in ("stl", "ply")}
     _write_ply(paths["ply"], mesh, f"{note}; decimated for CAD")
     _write_stl(paths["stl"], mesh, f"binary STL, {note}, decimated for CAD")
