@@ -136,6 +136,11 @@ def view_data(ws: Path, max_faces: int = VIEW_MAX_FACES) -> dict | None:
     col = np.asarray(m.vertex_colors) if m.has_vertex_colors() else np.full((len(v), 3), 0.7)
     out = {"mesh": {"positions": _b64(v), "indices": _b64(np.asarray(m.triangles, np.uint32)),
                     "colors": _b64(np.clip(np.round(col * 255), 0, 255).astype(np.uint8))}}
+    preview, atlas = ws / "mesh" / "textured" / "preview.npz", ws / "mesh" / "textured" / "preview_albedo.png"
+    if preview.is_file() and atlas.is_file():  # the mesh stage's light textured copy (stages/mesh/texture.py)
+        with np.load(preview) as p:
+            out["mesh"] = {"positions": _b64(p["positions"].astype(np.float32)), "indices": _b64(p["indices"].astype(np.uint32)),
+                           "uvs": _b64(p["uvs"].astype(np.float32)), "texture": _png_uri(atlas.read_bytes())}
     info = json.loads((ws / "mesh" / "mesh.json").read_text())
     pts_path, scene_path = ws / "rays" / "points.npy", ws / "rays" / "scene.json"
     if pts_path.is_file() and scene_path.is_file() and "output_from_world" in info:
@@ -259,6 +264,56 @@ def cad_rows(mesh: dict) -> list[tuple]:
     return rows
 
 
+def summary_html(ws: Path, report: dict) -> str:
+    """The top of the page: what was made, how good it is, what to do next (pipeline/summary.py)."""
+    from . import summary
+
+    centres = centre = None
+    cams_path = ws / "rays" / "cameras.json"
+    box = (report.get("rays") or {}).get("aabb_world")
+    if cams_path.is_file() and box:
+        centres = [np.asarray(c["c2w_world"])[:3, 3] for c in json.loads(cams_path.read_text())]
+        centre = np.mean(np.asarray(box, np.float64), 0)
+    out = ""
+    for title, rows in (("What was made", summary.made(report)), ("How good it is", summary.quality(report))):
+        if rows:
+            out += f"<h3>{title}</h3>" + _table(rows)
+    tips = summary.advice(report, centres, centre)
+    out += "<h3>What to do next</h3>" + ("<ul>" + "".join(f'<li data-advice="{k}">{html.escape(t)}</li>' for k, t in tips)
+                                         + "</ul>" if tips else "<p>Nothing: no measured figure asks for more photos "
+                                         "or settings.</p>")
+    return '<section id="summary"><h2>Summary</h2>' + out + "</section>"
+
+
+def texture_html(ws: Path, t: dict) -> str:
+    """The textured copy: its files, atlas and cost, and the held-out photos' PSNR of the textured mesh
+    beside the vertex colours and the field, with the renders."""
+    if "skipped" in t:
+        return f"<h3>Textured mesh</h3><p>Not made: {html.escape(str(t['skipped']))}. The vertex-coloured files are complete.</p>"
+    rows = [("files", ", ".join(str(x) for x in t.get("files", {}).values())),
+            ("atlas", f"{t['atlas_size']} x {t['atlas_size']} texels, {t['charts']} charts"),
+            ("surface no photo sees (colour filled in from its neighbours)", f"{100 * t['unseen_face_area_fraction']:.1f} %"),
+            ("seconds (unwrap, bake, judge)", f"{t['unwrap_seconds']:.1f}, {t['bake_seconds']:.1f}, {t.get('judge_seconds', 0):.1f}")]
+    out = "<h3>Textured mesh</h3>" + _table(rows)
+    held = t.get("holdout") or []
+    if held:
+        def db(r, k):
+            return f"{r[k]:.2f}" if k in r else "-"
+
+        out += ("<p>Held-out photos, PSNR in dB on the pixels the mesh covers. The atlas judged here is baked "
+                "from the training photos alone; the vertex colours from the same photos are the fair "
+                "comparison; the fused vertex colours are those of mesh.ply.</p>")
+        out += _table([(r["name"], f"{100 * r['covered_fraction']:.0f} %", db(r, "psnr_textured_db"),
+                        db(r, "psnr_vertex_photos_db"), db(r, "psnr_vertex_db"), db(r, "psnr_field_db")) for r in held],
+                      ("photo", "covered", "textured", "vertex colours, same photos", "fused vertex colours", "field"))
+        pics = sorted((ws / "mesh" / "textured" / "holdout").glob("*.png")) if (ws / "mesh" / "textured" / "holdout").is_dir() else []
+        if pics:
+            out += "<h4>Textured mesh | held-out photo</h4><div class=grid>" + "".join(
+                f'<figure><img src="{_file_uri(p, 480)}" alt="{html.escape(p.name)}"><figcaption>'
+                f"{html.escape(p.name)}</figcaption></figure>" for p in pics[:8]) + "</div>"
+    return out
+
+
 def write_report_html(workspace: Path) -> Path:
     import matplotlib
 
@@ -269,7 +324,8 @@ def write_report_html(workspace: Path) -> Path:
     report = json.loads((ws / "report.json").read_text())
     parts = [f"<h1>Reconstruction report</h1><p>{html.escape(str(report.get('photos')))} &rarr; "
              f"{html.escape(str(report.get('workspace')))} &middot; status <b>{html.escape(report.get('status', '?'))}</b>"
-             f" &middot; device {html.escape(str(report.get('device')))} &middot; {report.get('seconds_total', 0):.1f} s</p>"]
+             f" &middot; device {html.escape(str(report.get('device')))} &middot; {report.get('seconds_total', 0):.1f} s</p>",
+             summary_html(ws, report)]
 
     # stage table
     # a cached stage shows what it cost when it was computed, and is marked cached
@@ -300,9 +356,7 @@ def write_report_html(workspace: Path) -> Path:
             kp = refinement["keypoints"]
             rows += [("keypoints refined", f"{kp['refined']} of {kp['observations'] - kp['references']}"),
                      ("reprojection_error_px before refinement", refinement.get("reprojection_error_px_before"))]
-        parts.append(_table(rows))
-        if "pose_error" in sfm:
-            parts.append("<h3>Pose error against the truth</h3>" + _table(list(sfm["pose_error"].items())))
+        parts.append("<details><summary>SfM's figures</summary>" + _table(rows) + "</details>")
 
     # cameras and sparse points
     cams_path = ws / "rays" / "cameras.json"
@@ -328,7 +382,8 @@ def write_report_html(workspace: Path) -> Path:
     if nerf:
         keys = ("model", "steps", "max_steps", "train_seconds", "stopped_by", "converged", "stop_reason", "params",
                 "param_mb", "samples_per_ray", "resolution", "sh_degree", "holdout_psnr_db", "holdout_ssim", "train_psnr_db", "device")
-        parts.append("<h2>Radiance field</h2>" + _table([(k, nerf.get(k)) for k in keys if k in nerf]))
+        parts.append("<h2>Radiance field</h2><details><summary>its settings and figures</summary>"
+                     + _table([(k, nerf.get(k)) for k in keys if k in nerf]) + "</details>")
         parts.append("<ul>" + "".join(f"<li>{html.escape(d)}</li>" for d in nerf.get("decisions", [])) + "</ul>")
         curve_path = ws / "nerf" / "curve.json"
         if curve_path.is_file():
@@ -371,11 +426,14 @@ def write_report_html(workspace: Path) -> Path:
             parts.append(viewer_html(ws))
         keys = ("units", "scale_source", "vertices", "faces", "watertight", "edge_manifold", "vertex_manifold",
                 "components", "boundary_loops", "area", "volume", "bbox_size", "levelled_by")
-        parts.append(_table([(k, mesh.get(k)) for k in keys if k in mesh]))
+        parts.append("<details><summary>the mesh's figures</summary>" + _table([(k, mesh.get(k)) for k in keys if k in mesh])
+                     + "</details>")
+        if mesh.get("texture"):
+            parts.append(texture_html(ws, mesh["texture"]))
         if "cad" in mesh:
             parts.append("<h3>CAD deliverable</h3>" + _table(cad_rows(mesh)))
-        if "error" in mesh:
-            parts.append("<h3>Mesh error against the truth</h3>" + _table(list(mesh["error"].items())))
+    parts.append("<details><summary>All figures (report.json)</summary><pre>"
+                 + html.escape(json.dumps(report, indent=1, default=str)) + "</pre></details>")
     style = ("body{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}table{border-collapse:collapse;"
              "margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;text-align:left}.grid{display:flex;"
              "flex-wrap:wrap;gap:6px}figure{margin:0;font-size:11px}.rejected{outline:3px solid #d33}"

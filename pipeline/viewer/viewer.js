@@ -11,13 +11,25 @@ function decode(b64, Type) {
   return new Type(bytes.buffer);
 }
 
-function meshObject(m) {
+// the textured copy when the page carries one (uvs + an atlas as a data URI), else the vertex colours;
+// ``onReady`` runs once the atlas is decoded (at once without one)
+function meshObject(m, onReady) {
   const geo = new THREE.BufferGeometry();
   geo.setAttribute("position", new THREE.BufferAttribute(decode(m.positions, Float32Array), 3));
-  geo.setAttribute("color", new THREE.BufferAttribute(decode(m.colors, Uint8Array), 3, true));
   geo.setIndex(new THREE.BufferAttribute(decode(m.indices, Uint32Array), 1));
   geo.computeVertexNormals();
-  const mat = new THREE.MeshStandardMaterial({ vertexColors: true, side: THREE.DoubleSide, roughness: 0.8 });
+  let mat;
+  if (m.uvs && m.texture) {
+    geo.setAttribute("uv", new THREE.BufferAttribute(decode(m.uvs, Float32Array), 2));
+    const map = new THREE.TextureLoader().load(m.texture, () => onReady(true));
+    map.colorSpace = THREE.SRGBColorSpace;
+    map.flipY = true;  // OBJ's convention: v = 0 at the bottom of the atlas
+    mat = new THREE.MeshStandardMaterial({ map: map, side: THREE.DoubleSide, roughness: 0.9 });
+  } else {
+    geo.setAttribute("color", new THREE.BufferAttribute(decode(m.colors, Uint8Array), 3, true));
+    mat = new THREE.MeshStandardMaterial({ vertexColors: true, side: THREE.DoubleSide, roughness: 0.8 });
+    setTimeout(() => onReady(false), 0);
+  }
   return new THREE.Mesh(geo, mat);
 }
 
@@ -53,7 +65,8 @@ function start(el) {
   el.appendChild(renderer.domElement);
 
   const scene = new THREE.Scene();
-  const mesh = meshObject(data.mesh);
+  let draw = () => {};
+  const mesh = meshObject(data.mesh, (textured) => { draw(); measure(textured); });
   scene.add(mesh);
   const box = new THREE.Box3().setFromObject(mesh);
   const size = box.getSize(new THREE.Vector3()).length();
@@ -73,7 +86,7 @@ function start(el) {
 
   const controls = new OrbitControls(camera, renderer.domElement);
   controls.target.copy(centre);
-  const draw = () => renderer.render(scene, camera);
+  draw = () => renderer.render(scene, camera);
   controls.addEventListener("change", draw);
   controls.update();
 
@@ -84,13 +97,22 @@ function start(el) {
     box.addEventListener("change", () => { layers[k].visible = box.checked; draw(); });
   }
   draw();
-  // for the page test: how many pixels the first frame drew differ from the background
-  const gl = renderer.getContext();
-  const px = new Uint8Array(gl.drawingBufferWidth * gl.drawingBufferHeight * 4);
-  gl.readPixels(0, 0, gl.drawingBufferWidth, gl.drawingBufferHeight, gl.RGBA, gl.UNSIGNED_BYTE, px);
-  let drawn = 0;
-  for (let i = 0; i < px.length; i += 4) drawn += (Math.abs(px[i] - 242) + Math.abs(px[i + 1] - 242) + Math.abs(px[i + 2] - 242)) > 12;
-  el.dataset.drawnPixels = String(drawn);
+  // for the page test: how many pixels the frame drew differ from the background, and how many of
+  // those are coloured (an untextured white material lit by white light draws only greys)
+  function measure(textured) {
+    const gl = renderer.getContext();
+    const px = new Uint8Array(gl.drawingBufferWidth * gl.drawingBufferHeight * 4);
+    gl.readPixels(0, 0, gl.drawingBufferWidth, gl.drawingBufferHeight, gl.RGBA, gl.UNSIGNED_BYTE, px);
+    let drawn = 0, coloured = 0;
+    for (let i = 0; i < px.length; i += 4) {
+      const d = (Math.abs(px[i] - 242) + Math.abs(px[i + 1] - 242) + Math.abs(px[i + 2] - 242)) > 12;
+      drawn += d;
+      coloured += d && (Math.max(px[i], px[i + 1], px[i + 2]) - Math.min(px[i], px[i + 1], px[i + 2])) > 24;
+    }
+    el.dataset.textured = textured ? "1" : "0";
+    el.dataset.colouredPixels = String(coloured);
+    el.dataset.drawnPixels = String(drawn);
+  }
 }
 
 document.querySelectorAll(".view3d").forEach((el) => {

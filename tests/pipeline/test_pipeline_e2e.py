@@ -40,6 +40,38 @@ def test_sample_ends_with_a_watertight_metric_mesh_close_to_the_truth(posed_full
     assert abs(m["volume"] / 407250 - 1) < 0.1, m["volume"]
 
 
+def test_with_poses_the_files_stay_in_the_cameras_frame(posed_full_run, turntable):
+    """--poses in metres: mesh.ply in mm is the truth's frame after the unit change alone. Its Chamfer
+    against the truth mesh taken that way equals the figure the evaluation gets after aligning."""
+    from pipeline.evaluate import load_geometry, mesh_errors
+    from vision.cameras import load_transforms_json
+
+    ws, _, report = posed_full_run
+    m = report["mesh"]
+    assert m["frame"] == "input"
+    np.testing.assert_allclose(m["output_from_world"], np.diag([1000.0, 1000.0, 1000.0, 1.0]), atol=1e-12)
+    v, f = load_geometry(ws / "mesh" / "mesh.ply")
+    ref_v, ref_f = load_geometry(turntable / "ground_truth.ply")
+    frames = load_transforms_json(turntable / "transforms.json")
+    views = [{"K": fr.K, "c2w": fr.c2w, "width": fr.width, "height": fr.height} for fr in frames]
+    direct = mesh_errors(v / 1000.0, f, ref_v, ref_f, cameras=views)
+    diag = float(np.linalg.norm(np.ptp(ref_v, axis=0)))
+    assert abs(direct["chamfer"] - m["error"]["chamfer"]) <= 1e-4 * diag, (direct["chamfer"], m["error"]["chamfer"])
+    # and the textured copy is in the same frame
+    obj = (ws / "mesh" / "textured" / "mesh.obj").read_text().splitlines()
+    tv = np.array([[float(x) for x in line.split()[1:4]] for line in obj if line.startswith("v ")])
+    np.testing.assert_allclose(tv, v, atol=1e-4)
+
+
+def test_input_frame_without_poses_is_refused_before_any_stage(turntable, tmp_path):
+    from pipeline.config import ConfigError
+
+    with pytest.raises(ConfigError, match="mesh.frame=input"):
+        reconstruct(RunInputs(image_dir=turntable / "images"), tmp_path / "ws",
+                    load_config("tiny", overrides=["mesh.frame=input"]), log=lambda s: None)
+    assert not (tmp_path / "ws" / "sfm").exists()
+
+
 def test_exported_files_reload_with_the_same_counts(posed_full_run):
     import pymeshlab as ml
 
@@ -207,7 +239,8 @@ def test_cad_run_reports_its_step_solid_and_planes_on_the_page(posed_full_run, t
 
 def test_report_3d_view_draws_the_mesh_in_headless_chromium(posed_full_run, tmp_path):
     """The report's turnable view (three.js, inlined): the page needs no network, its canvas draws the
-    mesh (pixels unlike the background), and nothing reaches the console as an error."""
+    mesh (pixels unlike the background) with its texture (coloured pixels, where an untextured white
+    material under white light draws only greys), and nothing reaches the console as an error."""
     import re
     import shutil as sh
     import subprocess
@@ -227,7 +260,8 @@ def test_report_3d_view_draws_the_mesh_in_headless_chromium(posed_full_run, tmp_
     catch = ("<script>window.__errs=[];addEventListener('error',e=>__errs.push(String(e.message)));"
              "const __ce=console.error;console.error=(...a)=>{__errs.push(a.join(' '));__ce(...a)};"
              "addEventListener('load',()=>setTimeout(()=>{const v=document.querySelector('.view3d');"
-             "document.title='drawn:'+(v&&v.dataset.drawnPixels)+';errors:'+__errs.length+':'+__errs.join('|')},300))"
+             "document.title='drawn:'+(v&&v.dataset.drawnPixels)+';coloured:'+(v&&v.dataset.colouredPixels)+';textured:'"
+             "+(v&&v.dataset.textured)+';errors:'+__errs.length+':'+__errs.join('|')},300))"
              "</script>")
     probe.write_text(page.replace("<body>", "<body>" + catch, 1))
     out = subprocess.run([browser, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
@@ -235,11 +269,13 @@ def test_report_3d_view_draws_the_mesh_in_headless_chromium(posed_full_run, tmp_
                           "--disable-component-update", "--disable-sync", "--window-size=1100,900",
                           f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000", "--dump-dom",
                           probe.as_uri()], capture_output=True, text=True, timeout=180)
-    title = re.search(r"<title>drawn:(\d+);errors:(\d+):(.*?)</title>", out.stdout)
+    title = re.search(r"<title>drawn:(\d+);coloured:(\d+);textured:(\d);errors:(\d+):(.*?)</title>", out.stdout)
     assert title, out.stderr[-800:]
-    drawn, errors = int(title.group(1)), int(title.group(2))
-    assert errors == 0, title.group(3)
+    drawn, coloured, textured, errors = (int(title.group(k)) for k in (1, 2, 3, 4))
+    assert errors == 0, title.group(5)
     assert drawn > 0.05 * 1100 * 520, drawn  # the mesh fills a fair part of the 520 px high canvas
+    assert textured == 1
+    assert coloured > 0.2 * drawn, (coloured, drawn)
 
 def test_robovision_mesh_against_its_reference_cloud(tmp_path):
     """The real object with its calibrated cameras (metres) as --poses: the exported mesh, mapped back to
