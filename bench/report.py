@@ -465,6 +465,62 @@ def texture_table(path: Path | None = None) -> list[str]:
     return L
 
 
+def formats_table(path: Path | None = None) -> list[str]:
+    """HEIC, RAW and video against the runs they stand for (bench/formats.json, `python -m bench.formats`)."""
+    e = _bench_json(path, "formats.json")
+    if not e:
+        return []
+    L = ["## The photos people have: HEIC, RAW, video", "",
+         "`python -m bench.formats`: each input against the JPEG/PNG run it stands for, on this machine.", ""]
+    if "heic" in e:
+        h = e["heic"]
+        L += [f"**HEIC** ({h['measured']}): kermit's {h['photos']} JPEGs as HEIC (quality 90, EXIF kept), the sfm stage "
+              "on both; rotation between the two runs' cameras after aligning their centres.", "",
+              "| input | registered | rotation to the JPEG run, median deg | max deg |", "|---|---:|---:|---:|",
+              f"| JPEG (as shot) | {h['registered_jpeg']} | 0 | 0 |",
+              f"| HEIC, quality 90 | {h['registered_heic']} | {h['rotation_deg_median']:.3f} | {h['rotation_deg_max']:.3f} |"]
+        if "jpeg_q90_rotation_deg_median" in h:
+            L.append(f"| JPEG saved again at quality 90 | {h['registered_jpeg']} | {h['jpeg_q90_rotation_deg_median']:.3f} | "
+                     f"{h['jpeg_q90_rotation_deg_max']:.3f} |")
+        L.append("")
+    if "dng" in e:
+        d = e["dng"]
+        L += [f"**RAW** ({d['measured']}): the built-in sample's photos as Bayer-mosaiced DNGs (RGGB, 12-bit linear), the "
+              "whole pipeline (balanced) on both, against the sample's truth mesh.", "",
+              "| input | registered | F-score | Chamfer % diag | seconds |", "|---|---:|---:|---:|---:|"]
+        for k, name in (("png", "the photos as rendered (JPEG)"), ("dng", "DNG")):
+            r = d.get(k, {})
+            L.append(f"| {name} | {r.get('registered')} of {r.get('views')} | {_f(r.get('fscore'), '{:.3f}')} | "
+                     f"{_f(r.get('chamfer_pct'), '{:.3f}')} | {_f(r.get('seconds'), '{:.0f}')} |")
+        L.append("")
+    if "video-sample" in e:
+        v = e["video-sample"]
+        L += [f"**Video of the sample** ({v['measured']}): {v['clip_frames']} frames at 30 fps ({v['clip_seconds']} s) on one "
+              f"shaky ring, {v['blurred_frames']} of them motion-blurred in three stretches; the whole pipeline (balanced, "
+              "no masks) on the clip and on the sample's 24 photos.", "",
+              "| input | frames or photos used | blurred frames kept | registered | F-score | Chamfer % diag | seconds |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+        for k, name in (("photos", "the 24 photos"), ("video", "the clip")):
+            r = v.get(k, {})
+            L.append(f"| {name} | {r.get('kept_frames', r.get('views'))} | {r.get('blurred_kept', '-')} | "
+                     f"{r.get('registered')} | {_f(r.get('fscore'), '{:.3f}')} | {_f(r.get('chamfer_pct'), '{:.3f}')} | "
+                     f"{_f(r.get('seconds'), '{:.0f}')} |")
+        L.append("")
+    if "video-speed" in e:
+        v = e["video-speed"]
+        L += [f"**Video** ({v['measured']}): a synthetic 1080p H.264 clip at 30 fps (a pan across a texture, x264 "
+              "ultrafast), decoding and choosing frames.", "",
+              "| clip | frames | kept | seconds | seconds per minute of video | peak memory growth MB |",
+              "|---|---:|---:|---:|---:|---:|"]
+        for k in ("20s", "60s"):
+            if k in v:
+                r = v[k]
+                L.append(f"| {k} | {r['frames']} | {r['kept']} | {r['seconds']:.1f} | {r['seconds_per_minute']:.1f} | "
+                         f"{r['peak_rss_growth_mb']:.0f} |")
+        L.append("")
+    return L
+
+
 def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None = None) -> Path:
     import os
 
@@ -507,6 +563,7 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
     L += batch_table()
     L += depth_prior_table()
     L += texture_table()
+    L += formats_table()
     for scene in scenes:
         if scene.startswith("rv-"):
             continue  # in the suite's tables

@@ -51,7 +51,8 @@ def cmd_reconstruct(args) -> int:
         photos = Path(args.photos)
         resolved = photos.resolve()
         # "scan/images" is named after "scan", not after "images"
-        name = resolved.parent.name if resolved.name.lower() == "images" else resolved.name
+        name = (resolved.stem if resolved.is_file() else  # a video: runs/clip, not runs/clip.mp4
+                resolved.parent.name if resolved.name.lower() == "images" else resolved.name)
         out = Path(args.out or Path("runs") / name)
     cfg = load_config(args.preset, args.config or [], sets)
     image_dir, mask_dir = photo_inputs(photos)

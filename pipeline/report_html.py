@@ -358,6 +358,21 @@ def write_report_html(workspace: Path) -> Path:
                      ("reprojection_error_px before refinement", refinement.get("reprojection_error_px_before"))]
         parts.append("<details><summary>SfM's figures</summary>" + _table(rows) + "</details>")
 
+    # videos: the sharpness curve with the kept frames marked
+    video_path = ws / "sfm" / "video.json"
+    for v in (json.loads(video_path.read_text()).get("videos", []) if video_path.is_file() else []):
+        t, s = np.asarray(v["time_s"]), np.asarray(v["sharpness"])
+        fig, ax = plt.subplots(figsize=(7, 2.6))
+        ax.plot(t, s, lw=0.8, c="0.4", label="sharpness (variance of the Laplacian)")
+        k = np.asarray(v["kept_frames"], int)
+        ax.scatter(t[k], s[k], c="tab:red", s=14, zorder=3, label=f"kept ({len(k)} of {v['frames']})")
+        ax.set_xlabel("seconds into the clip")
+        ax.legend(fontsize=8)
+        parts.append(f"<h3>Video {html.escape(v['file'])}: {len(k)} of {v['frames']} frames kept</h3>"
+                     f"<p>{v['sharp_frames']} sharp against their neighbours, {v.get('repeated_frames', 0)} repeats; "
+                     f"the camera travelled {v['travel_widths']:.2f} frame widths in {v['duration_s']:.1f} s.</p>"
+                     f'<img src="{_figure_uri(fig)}" alt="sharpness of {html.escape(v["file"])}">')
+
     # cameras and sparse points
     cams_path = ws / "rays" / "cameras.json"
     if cams_path.is_file():

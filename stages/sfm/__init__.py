@@ -97,7 +97,7 @@ def run(ctx: StageContext) -> dict:
         n_kp = {im.name: db.num_keypoints_for_image(im.image_id) for im in db.read_all_images()}
         db.close()
         t = time.perf_counter()
-        matcher, retrieval = run_matching(db_path, len(kept), cfg)
+        matcher, retrieval = run_matching(db_path, len(kept), cfg, from_video=any(k.get("video") for k in kept))
         db = pycolmap.Database.open(str(db_path))
         n_pairs = db.num_verified_image_pairs()
         db.close()

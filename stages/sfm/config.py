@@ -39,6 +39,11 @@ class SfmConfig:
     """'auto' matches every pair up to this many images."""
     sequential_overlap: int = 10
     """Neighbours matched per image in sequential matching."""
+    video_frames: int = 0
+    """Frames taken from each video among the photos (0: one each time the view travels 8 % of the
+    frame's width, from the clip's own motion), the sharp ones, evenly spread over the camera's travel."""
+    video_max_frames: int = 150
+    """At most this many frames from one video."""
     retrieval_neighbours: int = 30
     """Most alike photos matched per photo in retrieval matching."""
     mapper: Literal["incremental", "global"] = "incremental"

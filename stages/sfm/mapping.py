@@ -43,8 +43,10 @@ def build_visual_index(db_path: Path, index_path: Path, seed: int = 0, max_descr
     return {"visual_words": int(opts.num_visual_words), "training_descriptors": int(len(train))}
 
 
-def run_matching(db_path: Path, n_images: int, cfg) -> tuple[str, dict]:
-    """Match the chosen pairs and verify them; returns the pairing used and what it needed."""
+def run_matching(db_path: Path, n_images: int, cfg, from_video: bool = False) -> tuple[str, dict]:
+    """Match the chosen pairs and verify them; returns the pairing used and what it needed. With
+    ``from_video`` (frames in time order) 'auto' matches sequentially, with loop detection by the
+    photos' own visual index once the clip is longer than the overlap."""
     import pycolmap
 
     mopts = pycolmap.FeatureMatchingOptions()
@@ -56,7 +58,8 @@ def run_matching(db_path: Path, n_images: int, cfg) -> tuple[str, dict]:
     vopts.ransac.random_seed = cfg.seed
     pairing = cfg.pairing
     if pairing == "auto":
-        pairing = "exhaustive" if n_images <= cfg.exhaustive_max_images else "retrieval"
+        pairing = ("sequential" if from_video else
+                   "exhaustive" if n_images <= cfg.exhaustive_max_images else "retrieval")
     info: dict = {}
     if pairing == "exhaustive":
         pycolmap.match_exhaustive(str(db_path), matching_options=mopts, verification_options=vopts,
@@ -64,6 +67,15 @@ def run_matching(db_path: Path, n_images: int, cfg) -> tuple[str, dict]:
     elif pairing == "sequential":
         popts = pycolmap.SequentialPairingOptions()
         popts.overlap = cfg.sequential_overlap
+        if from_video and n_images > 2 * cfg.sequential_overlap:  # coming back to where the clip began
+            t = time.perf_counter()
+            index_path = db_path.parent / "visual_index.bin"
+            info = build_visual_index(db_path, index_path, cfg.seed)
+            info["index_seconds"] = round(time.perf_counter() - t, 3)
+            popts.loop_detection = True
+            popts.vocab_tree_path = str(index_path)
+            popts.loop_detection_period = max(1, cfg.sequential_overlap // 2)
+            popts.num_threads = cfg.num_threads
         pycolmap.match_sequential(str(db_path), matching_options=mopts, pairing_options=popts,
                                   verification_options=vopts, device=pycolmap.Device.cpu)
     elif pairing == "retrieval":
