@@ -194,7 +194,7 @@ def run(ctx: StageContext) -> dict:
         files_m = 1.0 / UNIT_PER_METRE[units] if units in UNIT_PER_METRE else 1.0
         try:
             figures["texture"] = textured_export(ctx.out_dir, v, v_out, f, col, cams, rays_dir, held, field_dir,
-                                                 cfg.texture, files_m, units_note(units), log)
+                                                 cfg.texture, files_m, units_note(units), log, ctx.device)
         except Exception as e:  # noqa: BLE001 - the texture is a copy: its failure must not cost the mesh
             import shutil
 

@@ -90,6 +90,11 @@ class TextureConfig:
     charts_per_mesh: int = 1000
     """xatlas charts are capped at 1/this of the mesh's area: many small charts unwrap in seconds where
     a few large ones took a minute on a 200 k-face mesh."""
+    source: Literal["photos", "field"] = "photos"
+    """Where the texels' colours come from: 'photos' (the views that see each texel, blended), or
+    'field' (the trained radiance field rendered along each texel's inward normal, as nerfstudio's
+    exporter does; the photos' colour where the field has no surface there; docs/decisions.md:
+    mesh.texture.source)."""
     view_power: float = 2.0
     """Each view's weight at a texel (photo pixels per unit of surface) is raised to this power before
     the views are blended: larger takes the best view alone (sharper, harder seams)."""

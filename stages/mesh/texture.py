@@ -15,6 +15,7 @@ for the three sources.
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -198,6 +199,42 @@ def atlas_image(colour, seen, flat, face_index, triangles, size: int, adjacency)
     return atlas, face_seen
 
 
+FIELD_REACH_VOXELS = 4.0
+"""A texel's field ray starts this many of the field's voxels outside the mesh and ends as far inside."""
+FIELD_MIN_OPACITY = 0.5
+"""Below this accumulated opacity along its short ray the field has no surface there: the texel keeps
+its colour from the photos."""
+
+
+def field_colours(nerf_dir: Path, rays_dir: Path, points, normals, device: str = "cpu", chunk: int = 65536):
+    """Each point's colour as the trained field renders it, looking at it along the inward normal
+    (nerfstudio's exporter's way): (T,3) in the photos' exposure, with the background the field saw
+    through taken out, and (T,) the opacity along the ray."""
+    import torch
+
+    from stages.nerf.model import load_model, render_view_outputs
+    from vision.geometry import apply_transform
+
+    model, spec = load_model(Path(nerf_dir), device)
+    world_from_norm = np.asarray(json.loads((Path(rays_dir) / "scene.json").read_text())["world_from_norm"], np.float64)
+    norm_from_world = np.linalg.inv(world_from_norm)
+    p = apply_transform(norm_from_world, np.asarray(points, np.float64))
+    n = np.asarray(normals, np.float64) @ norm_from_world[:3, :3].T
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    aabb = np.asarray(spec["aabb"], np.float64)
+    voxel = float(np.min((aabb[1] - aabb[0]) / np.asarray(spec["res"], np.float64)))
+    reach = FIELD_REACH_VOXELS * voxel
+    o = torch.from_numpy((p + reach * n).astype(np.float32)).to(device)
+    d = torch.from_numpy((-n).astype(np.float32)).to(device)
+    nf = torch.tensor([0.0, 2.0 * reach], dtype=torch.float32, device=device).expand(len(p), 2)
+    bg = torch.tensor(spec["background"], dtype=torch.float32, device=device)
+    out = render_view_outputs(model, o, d, nf, bg, chunk, normals=False)
+    op = np.asarray(out["opacity"], np.float64)
+    rgb = np.asarray(out["rgb"], np.float64)
+    surface = (rgb - (1.0 - op)[:, None] * np.asarray(spec["background"], np.float64)) / np.maximum(op, 1e-6)[:, None]
+    return np.clip(surface / float(spec.get("exposure_gain", 1.0)), 0.0, 1.0), op
+
+
 # ------------------------------------------------------------------------------------------ write
 
 
@@ -354,7 +391,7 @@ def vertex_colours(scene, origin, vertices, triangles, views: list, offset: floa
 
 def textured_export(out_dir: Path, v_world, v_out, triangles, colours, cams: list, rays_dir: Path,
                     held_names: list, field_dir: Path | None, cfg, metres_per_output_unit: float, note: str,
-                    log=print) -> dict:
+                    log=print, device: str = "cpu") -> dict:
     """The whole step: unwrap, bake from every view (exported) and from the training views (judged), write
     OUT/mesh/textured/, judge on the held-out views. Returns the figures for mesh.json."""
     t0 = time.perf_counter()
@@ -377,6 +414,18 @@ def textured_export(out_dir: Path, v_world, v_out, triangles, colours, cams: lis
     samples = view_samples(scene, origin, points, normals, views, 0.5 * edge)
     adjacency = tex.face_adjacency(f)
     colour, seen, gains = blend(samples, len(flat), cfg.view_power, cfg.exposure_match)
+    field_figures, field_colour = {}, None
+    if cfg.source == "field":
+        if field_dir is None or not (field_dir.parent / "model.pt").is_file():
+            log("[mesh] warning: mesh.texture.source is 'field' but no field was trained: the texture is from the photos")
+        else:
+            t_field = time.perf_counter()
+            field_colour, op = field_colours(field_dir.parent, rays_dir, points, normals, device)
+            field_ok = op >= FIELD_MIN_OPACITY
+            colour = np.where(field_ok[:, None], field_colour, colour)
+            seen = seen | field_ok
+            field_figures = {"field_texels_fraction": round(float(field_ok.mean()), 4),
+                             "field_seconds": round(time.perf_counter() - t_field, 2)}
     atlas, _ = atlas_image(colour, seen, flat, face_index, f, size, adjacency)
     atlas_u8 = (np.clip(atlas, 0, 1) * 255 + 0.5).astype(np.uint8)
     t_bake = time.perf_counter() - t0 - t_unwrap
@@ -399,7 +448,8 @@ def textured_export(out_dir: Path, v_world, v_out, triangles, colours, cams: lis
                                   0.5 * edge):
         face_seen[idx] = True
     unseen_area = float(area[~face_seen].sum() / max(area.sum(), 1e-300))
-    figures = {"files": files, "atlas_size": size, "preview_seconds": round(t_preview, 2),
+    figures = {"files": files, "source": cfg.source if field_colour is not None else "photos", **field_figures,
+               "atlas_size": size, "preview_seconds": round(t_preview, 2),
                "photo_pixels_on_surface": int(pixels), **charts,
                "texels_covered_fraction": round(len(flat) / size ** 2, 4),
                "unseen_face_area_fraction": round(unseen_area, 4),
@@ -416,6 +466,9 @@ def textured_export(out_dir: Path, v_world, v_out, triangles, colours, cams: lis
         t1 = time.perf_counter()
         train = [i for i in range(len(views)) if i not in held]
         c, s, _ = blend([samples[i] for i in train], len(flat), cfg.view_power, cfg.exposure_match)
+        if field_colour is not None:  # the field saw the training photos only: its colours stand as they are
+            c = np.where(field_ok[:, None], field_colour, c)
+            s = s | field_ok
         judged, _ = atlas_image(c, s, flat, face_index, f, size, adjacency)
         judged = (np.clip(judged, 0, 1) * 255 + 0.5).astype(np.uint8).astype(np.float64) / 255.0
         photo_colours = vertex_colours(scene, origin, v_world, f, [views[i] for i in train], 0.5 * edge, cfg)

@@ -165,3 +165,26 @@ def test_a_failed_unwrap_leaves_the_mesh_and_says_why(tmp_path, monkeypatch):
     assert any("vertex-coloured files are complete" in s for s in said)
     assert not (tmp_path / "mesh" / "textured").exists()
     json.dumps(out)
+
+
+def test_the_field_seen_along_the_inward_normal_gives_the_surface_colour(posed_full_run):
+    """mesh.texture.source=field's lookup on the sample's trained field: at the mesh's own vertices the
+    field has a surface (opacity along the short ray) and its colour is the fused one (a wrong frame, a
+    flipped normal or the background left in would miss both)."""
+    import open3d as o3d
+
+    from stages.mesh.texture import FIELD_MIN_OPACITY, field_colours
+    from vision.geometry import apply_transform
+
+    ws, _, report = posed_full_run
+    m = o3d.io.read_triangle_mesh(str(ws / "mesh" / "mesh.ply"))
+    m.compute_vertex_normals()
+    back = np.linalg.inv(np.asarray(report["mesh"]["output_from_world"]))
+    v = apply_transform(back, np.asarray(m.vertices))
+    n = np.asarray(m.vertex_normals) @ back[:3, :3].T
+    pick = np.random.default_rng(0).choice(len(v), 4000, replace=False)
+    colour, opacity = field_colours(ws / "nerf", ws / "rays", v[pick], n[pick])
+    seen = opacity >= FIELD_MIN_OPACITY
+    assert seen.mean() > 0.8, seen.mean()
+    fused = np.asarray(m.vertex_colors)[pick]
+    assert np.median(np.abs(colour[seen] - fused[seen])) < 0.06
