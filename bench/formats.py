@@ -8,7 +8,7 @@
 - dng: the built-in sample's photos written as Bayer-mosaiced DNGs (RGGB, linear 12-bit); the whole
   pipeline (balanced) on both, F-score and Chamfer against the sample's truth mesh.
 - video-sample: the sample filmed on a shaky ring with motion-blurred stretches, against its photos
-  (both without masks): registered frames, blurred frames kept, F-score.
+  (both with the renderer's masks): registered frames, blurred frames kept, F-score.
 - video-speed: a synthetic 1080p H.264 clip (a pan across a textured image) of 20 s and of 60 s at 30 fps;
   the frame choice's seconds and peak memory (the process's RSS growth) for each.
 """
@@ -118,7 +118,8 @@ def dng(tmp: Path) -> dict:
 def video_sample(tmp: Path) -> dict:
     """The sample filmed: 240 views on one shaky ring (the renderer's jitter: +-3 deg, +-5 % radius) at
     30 fps, three stretches of 20 frames motion-blurred (each the mean of 5 neighbouring views); the
-    whole pipeline on the clip and on the sample's 24 photos, both without masks, the same settings."""
+    whole pipeline on the clip and on the sample's 24 photos, both with the renderer's masks (the truth is
+    the object alone), the same settings."""
     import av
     from PIL import Image
 
@@ -144,17 +145,23 @@ def video_sample(tmp: Path) -> dict:
                 c.mux(pkt)
         for pkt in s.encode():
             c.mux(pkt)
-    # the true cameras under the frames' names (frame i is view i)
+    # the true cameras and the renderer's masks under the frames' names (frame i is view i): the sample's
+    # truth is the object alone, so both runs take its masks (without, the floor counts as error)
     truth = json.loads((ring / "transforms.json").read_text())
-    for i, fr in enumerate(truth["frames"]):
+    clip_masks = tmp / "clip_masks"
+    clip_masks.mkdir()
+    for i, (fr, m) in enumerate(zip(truth["frames"], sorted((ring / "masks").iterdir()))):
         fr["file_path"] = f"clip_{i:06d}.jpg"
+        (clip_masks / f"clip_{i:06d}.png").write_bytes(m.read_bytes())
     (tmp / "clip_truth.json").write_text(json.dumps(truth))
     sets = [f"mesh.marker_size_mm={SynthOptions().marker_size_m * 1000:g}"]
     out = {"clip_frames": len(views), "clip_seconds": round(len(views) / 30.0, 1), "blurred_frames": len(blurred)}
-    for kind, image_dir, truth_path in (("photos", photos / "images", photos / "transforms.json"),
-                                        ("video", clip, tmp / "clip_truth.json")):
+    for kind, image_dir, mask_dir, truth_path in (
+            ("photos", photos / "images", photos / "masks", photos / "transforms.json"),
+            ("video", clip, clip_masks, tmp / "clip_truth.json")):
         t = time.perf_counter()
-        rep = reconstruct(RunInputs(image_dir=image_dir, truth=truth_path, truth_mesh=photos / "ground_truth.ply"),
+        rep = reconstruct(RunInputs(image_dir=image_dir, mask_dir=mask_dir, truth=truth_path,
+                                    truth_mesh=photos / "ground_truth.ply"),
                           tmp / f"ws_{kind}", load_config("balanced", overrides=sets), log=lambda s: None)
         err = rep.get("mesh", {}).get("error", {})
         out[kind] = {"registered": rep["sfm"]["images_registered"], "views": rep["sfm"]["images_total"],

@@ -497,7 +497,7 @@ def formats_table(path: Path | None = None) -> list[str]:
         v = e["video-sample"]
         L += [f"**Video of the sample** ({v['measured']}): {v['clip_frames']} frames at 30 fps ({v['clip_seconds']} s) on one "
               f"shaky ring, {v['blurred_frames']} of them motion-blurred in three stretches; the whole pipeline (balanced, "
-              "no masks) on the clip and on the sample's 24 photos.", "",
+              "the renderer's masks) on the clip and on the sample's 24 photos.", "",
               "| input | frames or photos used | blurred frames kept | registered | F-score | Chamfer % diag | seconds |",
               "|---|---:|---:|---:|---:|---:|---:|"]
         for k, name in (("photos", "the 24 photos"), ("video", "the clip")):

@@ -207,8 +207,6 @@ def ingest_photo(src: Path, max_side: int, raw_brightness: float = 1.0) -> dict:
         return _ingest_raw(src, max_side, raw_brightness)
     if src.suffix.lower() in HEIF_EXTENSIONS:
         _register_heif()
-    if src.stat().st_size == 0:
-        raise ValueError("empty file (0 bytes)")
     with warnings.catch_warnings():
         warnings.simplefilter("error", Image.DecompressionBombWarning)
         try:
