@@ -206,6 +206,20 @@ def run(ctx: StageContext) -> dict:
     # 8. the CAD copy
     if cfg.target_faces > 0:  # a right-sized copy for CAD; the full mesh stays beside it
         figures["cad"] = cad_copy(ctx.out_dir, v_out, f, col, cfg, units, log)
+        if cfg.texture.enabled and "files" in figures.get("texture", {}):
+            import open3d as o3d
+
+            from .export import units_note
+            from .texture import textured_cad_copy
+
+            cad = o3d.io.read_triangle_mesh(str(ctx.out_dir / "mesh_cad.ply"))
+            try:  # its own atlas: the decimation made new faces
+                figures["cad"]["texture"] = textured_cad_copy(
+                    ctx.out_dir, np.asarray(cad.vertices, np.float64), np.asarray(cad.triangles, np.int64),
+                    np.linalg.inv(output_from_world), cams, rays_dir, cfg.texture, units_note(units))
+                files.update({f"cad_{k}": v for k, v in figures["cad"]["texture"]["files"].items()})
+            except Exception as e:  # noqa: BLE001 - the CAD copy's files are complete without it
+                log(f"[mesh] warning: no texture for the CAD copy ({type(e).__name__}: {e})")
     figures.update({"units": units, "scale_source": scale_source, "metres_per_sfm_unit": metres_per_unit,
                     "frame": frame, "levelled_by": levelled_by, "cleanup": steps, "files": files,
                     "markers": {str(k): m["views"] for k, m in markers.items()},

@@ -238,25 +238,26 @@ def field_colours(nerf_dir: Path, rays_dir: Path, points, normals, device: str =
 # ------------------------------------------------------------------------------------------ write
 
 
-def write_obj(out_dir: Path, vertices, triangles, vt, ft, atlas_u8: np.ndarray, note: str) -> dict:
-    """mesh.obj (vertices shared as in the untextured mesh, corners indexing vt), mesh.mtl, mesh_albedo.png."""
+def write_obj(out_dir: Path, vertices, triangles, vt, ft, atlas_u8: np.ndarray, note: str, stem: str = "mesh") -> dict:
+    """<stem>.obj (vertices shared as in the untextured mesh, corners indexing vt), <stem>.mtl,
+    <stem>_albedo.png."""
     import cv2
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    png = out_dir / "mesh_albedo.png"
+    png = out_dir / f"{stem}_albedo.png"
     cv2.imwrite(str(png), atlas_u8[..., ::-1])
-    (out_dir / "mesh.mtl").write_text(
+    (out_dir / f"{stem}.mtl").write_text(
         "# made by the photogrammetry pipeline\nnewmtl textured\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\n"
         f"map_Kd {png.name}\n")
     f = np.asarray(triangles, np.int64) + 1
     t = np.asarray(ft, np.int64) + 1
-    lines = [f"# {note}", "mtllib mesh.mtl"]
+    lines = [f"# {note}", f"mtllib {stem}.mtl"]
     lines += [f"v {a:.9g} {b:.9g} {c:.9g}" for a, b, c in np.asarray(vertices, np.float64)]
     lines += [f"vt {a:.7f} {b:.7f}" for a, b in np.asarray(vt, np.float64)]
     lines.append("usemtl textured")
     lines += [f"f {a}/{x} {b}/{y} {c}/{z}" for (a, b, c), (x, y, z) in zip(f, t)]
-    (out_dir / "mesh.obj").write_text("\n".join(lines) + "\n")
-    return {"obj": "textured/mesh.obj", "mtl": "textured/mesh.mtl", "png": "textured/mesh_albedo.png"}
+    (out_dir / f"{stem}.obj").write_text("\n".join(lines) + "\n")
+    return {"obj": f"textured/{stem}.obj", "mtl": f"textured/{stem}.mtl", "png": f"textured/{stem}_albedo.png"}
 
 
 def write_glb(path: Path, vertices_m, triangles, vt, ft, vmapping, atlas_u8: np.ndarray) -> None:
@@ -278,6 +279,21 @@ PREVIEW_MAX_FACES = 40000
 PREVIEW_ATLAS = 1024
 
 
+def bake(v_world, triangles, views: list, cfg, size: int):
+    """Unwrap and colour a mesh from the photos at ``size`` texels: (ft, vt, vmapping, atlas uint8)."""
+    v_world = np.asarray(v_world, np.float64)
+    f = np.asarray(triangles, np.int64)
+    ft, vt, vmapping, _ = unwrap(v_world, f, size, cfg.charts_per_mesh)
+    face_index, bary = tex.rasterize_uv(vt[ft], size)
+    points, normals, flat = tex.texel_points(v_world, f, face_index, bary)
+    origin = v_world.mean(0)
+    edge = float(np.median(np.linalg.norm(v_world[f[:, 1]] - v_world[f[:, 0]], axis=1)))
+    samples = view_samples(_scene(v_world, f, origin), origin, points, normals, views, 0.5 * edge)
+    colour, seen, _ = blend(samples, len(flat), cfg.view_power, cfg.exposure_match)
+    atlas, _ = atlas_image(colour, seen, flat, face_index, f, size, tex.face_adjacency(f))
+    return ft, vt, vmapping, (np.clip(atlas, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
 def preview(out_dir: Path, v_world, v_out, triangles, views: list, cfg) -> None:
     """preview.npz (positions in the files' frame, indices, uvs) + preview_albedo.png: the mesh decimated
     to PREVIEW_MAX_FACES and textured the same way at PREVIEW_ATLAS texels, for the report's 3-D view."""
@@ -295,17 +311,25 @@ def preview(out_dir: Path, v_world, v_out, triangles, views: list, cfg) -> None:
         m = m.simplify_quadric_decimation(PREVIEW_MAX_FACES)
         v_out, f = np.asarray(m.vertices, np.float64), np.asarray(m.triangles, np.int64)
         v_world = np.c_[v_out, np.ones(len(v_out))] @ world_from_out
-    ft, vt, vmapping, _ = unwrap(v_world, f, PREVIEW_ATLAS, cfg.charts_per_mesh)
-    face_index, bary = tex.rasterize_uv(vt[ft], PREVIEW_ATLAS)
-    points, normals, flat = tex.texel_points(v_world, f, face_index, bary)
-    origin = v_world.mean(0)
-    edge = float(np.median(np.linalg.norm(v_world[f[:, 1]] - v_world[f[:, 0]], axis=1)))
-    samples = view_samples(_scene(v_world, f, origin), origin, points, normals, views, 0.5 * edge)
-    colour, seen, _ = blend(samples, len(flat), cfg.view_power, cfg.exposure_match)
-    atlas, _ = atlas_image(colour, seen, flat, face_index, f, PREVIEW_ATLAS, tex.face_adjacency(f))
-    cv2.imwrite(str(out_dir / "preview_albedo.png"), (np.clip(atlas[..., ::-1], 0, 1) * 255 + 0.5).astype(np.uint8))
+    ft, vt, vmapping, atlas = bake(v_world, f, views, cfg, PREVIEW_ATLAS)
+    cv2.imwrite(str(out_dir / "preview_albedo.png"), atlas[..., ::-1])
     np.savez_compressed(out_dir / "preview.npz", positions=v_out[vmapping].astype(np.float32),
                         indices=ft.astype(np.uint32), uvs=vt.astype(np.float32))
+
+
+def textured_cad_copy(out_dir: Path, v_out, triangles, world_from_output, cams: list, rays_dir: Path, cfg,
+                      note: str) -> dict:
+    """The CAD copy's own atlas (its decimated faces need their own UVs): textured/mesh_cad.obj + .mtl +
+    mesh_cad_albedo.png, the atlas sized as the full mesh's is."""
+    from vision.geometry import apply_transform
+
+    t0 = time.perf_counter()
+    views = load_photos(cams, rays_dir / "images")
+    v_world = apply_transform(np.asarray(world_from_output, np.float64), np.asarray(v_out, np.float64))
+    size, _ = atlas_size(v_world, triangles, views, cfg.texture_size)
+    ft, vt, _, atlas = bake(v_world, triangles, views, cfg, size)
+    files = write_obj(out_dir / "textured", v_out, triangles, vt, ft, atlas, note, stem="mesh_cad")
+    return {"files": files, "atlas_size": size, "seconds": round(time.perf_counter() - t0, 2)}
 
 
 # ------------------------------------------------------------------------------------------ judge

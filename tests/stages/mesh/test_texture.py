@@ -188,3 +188,30 @@ def test_the_field_seen_along_the_inward_normal_gives_the_surface_colour(posed_f
     assert seen.mean() > 0.8, seen.mean()
     fused = np.asarray(m.vertex_colors)[pick]
     assert np.median(np.abs(colour[seen] - fused[seen])) < 0.06
+
+
+def test_the_cad_copy_gets_an_atlas_of_its_own(posed_full_run, tmp_path):
+    """mesh.target_faces: the decimated copy has new faces, so new UVs and its own atlas, beside its files."""
+    import shutil
+
+    import open3d as o3d
+
+    from conftest import POSED_FULL_SETS, posed_full_inputs
+    from pipeline.config import load_config
+    from pipeline.runner import reconstruct
+
+    ws = tmp_path / "ws"
+    shutil.copytree(posed_full_run[0], ws)
+    turntable = posed_full_run[1].image_dir.parent
+    report = reconstruct(posed_full_inputs(turntable), ws,
+                         load_config("tiny", overrides=POSED_FULL_SETS + ["mesh.target_faces=3000"]), log=lambda s: None)
+    assert [n for n, e in report["stages"].items() if not e.get("cached")] == ["mesh"]
+    cad = report["mesh"]["cad"]
+    assert cad["texture"]["files"]["obj"] == "textured/mesh_cad.obj"
+    obj = o3d.io.read_triangle_mesh(str(ws / "mesh" / "textured" / "mesh_cad.obj"), enable_post_processing=True)
+    ply = o3d.io.read_triangle_mesh(str(ws / "mesh" / "mesh_cad.ply"))
+    assert len(obj.triangles) == len(ply.triangles) and obj.has_textures() and len(obj.triangle_uvs) == 3 * len(obj.triangles)
+    # the same corners (open3d's OBJ reader gives each face its own three)
+    got = np.unique(np.round(np.asarray(obj.vertices), 4), axis=0)
+    want = np.unique(np.round(np.asarray(ply.vertices), 4), axis=0)
+    assert len(got) == len(want) and np.abs(got - want).max() < 1e-3
