@@ -446,8 +446,18 @@ def texture_table(path: Path | None = None) -> list[str]:
          "colour blended from those photos the same way (the fair comparison); *fused vertex*: mesh.ply's colours "
          "(marked * where the fusion saw the held-out photos); *field*: the nerf stage's held-out render on the same "
          "pixels. Seconds: unwrap (xatlas) + bake + judge, on this machine.", ""]
+    # the defaults in full; every other variant as one line of medians (the study itself is in docs/notes/)
+    default = "view_power 2.0"
+    others = []
     for label, rows in e["variants"].items():
         if not rows:
+            continue
+        if label != default:
+            tex = [r["holdout_psnr_textured_db"] for r in rows.values() if r.get("holdout_psnr_textured_db")]
+            base = [e["variants"].get(default, {}).get(n, {}).get("holdout_psnr_textured_db") for n in rows]
+            base = [b for b in base if b] if not label.startswith("defaults") else []  # other workspaces
+            others.append(f"| {label} | {len(rows)} | {_f(_median(tex))} | {_f(_median(base))} | "
+                          f"{_f(_median([r['seconds'] for r in rows.values()]), '{:.1f}')} |")
             continue
         L += [f"**{label}** ({min(r['measured'] for r in rows.values())} onwards)", "",
               "| scene | photos px | faces | atlas | unwrap s | bake s | all s | unseen % | textured | vertex, same photos | "
@@ -462,6 +472,11 @@ def texture_table(path: Path | None = None) -> list[str]:
                      f"{_f(r.get('holdout_psnr_vertex_photos_db'))} | {_f(r.get('holdout_psnr_vertex_db'))}{mark} | "
                      f"{_f(r.get('holdout_psnr_field_db'))} | {_f(gain, '{:+.2f}')} |")
         L.append("")
+    if others:
+        L += ["Other settings on the same workspaces (medians over the scenes each ran on; "
+              "docs/notes/2026-12-24-the-textured-copy.md):", "",
+              f"| variant | scenes | textured dB | {default} on those scenes, dB | seconds |",
+              "|---|---:|---:|---:|---:|", *others, ""]
     return L
 
 
