@@ -125,25 +125,35 @@ def view_weight(points: np.ndarray, normals: np.ndarray, K: np.ndarray, c2w: np.
     return w, np.stack([u, v], 1)
 
 
-def exposure_gains(samples: list, weights: list, min_texels: int = 100) -> np.ndarray:
-    """(V,) one brightness gain per view that brings its samples to the weighted consensus of all views
-    (the median ratio on the points it sees; the gains' geometric mean is 1).
+def blend_views(samples: list, n_points: int, gains=None):
+    """The weighted mean colour of sparse per-view samples: (T,C) colour (0 where unseen) and (T,) seen.
 
-    samples[i]: (T,3) view i's colour at every texel (any value where weights[i] is 0); weights[i]: (T,).
-    A view that sees fewer than ``min_texels`` points keeps gain 1."""
+    samples[i]: (idx (K,), weight (K,), colour (K,C)) of the points view i sees; gains: (V,) factors on
+    each view's colours (default 1)."""
+    C = samples[0][2].shape[1] if samples and samples[0][2].ndim == 2 else 3
+    num = np.zeros((n_points, C))
+    den = np.zeros(n_points)
+    for i, (idx, w, c) in enumerate(samples):
+        g = 1.0 if gains is None else float(gains[i])
+        np.add.at(num, idx, np.asarray(w, np.float64)[:, None] * np.asarray(c, np.float64) * g)
+        np.add.at(den, idx, np.asarray(w, np.float64))
+    seen = den > 0
+    return np.where(seen[:, None], num / np.where(seen, den, 1.0)[:, None], 0.0), seen
+
+
+def exposure_gains(samples: list, n_points: int, min_points: int = 100) -> np.ndarray:
+    """(V,) one brightness gain per view that brings its samples to the weighted consensus of all views
+    (the median ratio on the points it sees; the gains' geometric mean is 1). ``samples`` as for
+    blend_views. A view that sees fewer than ``min_points`` points keeps gain 1."""
     V = len(samples)
     gains = np.ones(V)
     for _ in range(2):  # the consensus moves with the gains; a second pass settles it
-        num = sum(w[:, None] * g * s for w, g, s in zip(weights, gains, samples))
-        den = sum(weights)
-        seen = den > 0
-        consensus = np.where(seen[:, None], num / np.where(seen, den, 1.0)[:, None], 0.0).mean(1)
-        for i in range(V):
-            m = (weights[i] > 0) & seen
-            lum = samples[i][m].mean(1)
+        consensus = blend_views(samples, n_points, gains)[0].mean(1)
+        for i, (idx, _, c) in enumerate(samples):
+            lum = np.asarray(c, np.float64).mean(1)
             ok = lum > 1e-3
-            if ok.sum() >= min_texels:
-                gains[i] = float(np.median(consensus[m][ok] / lum[ok]))
+            if ok.sum() >= min_points:
+                gains[i] = float(np.median(consensus[idx][ok] / lum[ok]))
         gains /= np.exp(np.mean(np.log(np.maximum(gains, 1e-6))))
     return gains
 

@@ -161,20 +161,9 @@ def blend(samples: list, n_texels: int, power: float, exposure_match: bool):
     """(T,3) the weighted mean colour of the views' samples, (T,) whether any view saw the texel, and
     the views' gains."""
     V = len(samples)
-    dense_w = [np.zeros(n_texels, np.float64) for _ in range(V)]
-    dense_c = [np.zeros((n_texels, 3), np.float64) for _ in range(V)]
-    for i, (idx, w, rgb) in enumerate(samples):
-        dense_w[i][idx] = w.astype(np.float64) ** power
-        dense_c[i][idx] = rgb
-    # normalise the weights per texel before the gains: a texel's best view counts as much anywhere
-    gains = tex.exposure_gains(dense_c, dense_w) if exposure_match and V > 1 else np.ones(V)
-    num = np.zeros((n_texels, 3))
-    den = np.zeros(n_texels)
-    for i in range(V):
-        num += dense_w[i][:, None] * dense_c[i] * gains[i]
-        den += dense_w[i]
-    seen = den > 0
-    colour = np.where(seen[:, None], num / np.where(seen, den, 1.0)[:, None], 0.0)
+    weighted = [(idx, np.asarray(w, np.float64) ** power, rgb) for idx, w, rgb in samples]
+    gains = tex.exposure_gains(weighted, n_texels) if exposure_match and V > 1 else np.ones(V)
+    colour, seen = tex.blend_views(weighted, n_texels, gains)
     return np.clip(colour, 0.0, 1.0), seen, gains
 
 

@@ -61,14 +61,25 @@ def test_exposure_gains_recover_a_darker_view():
     rng = np.random.default_rng(0)
     truth = rng.uniform(0.2, 0.8, (500, 3))
     gains_true = np.array([1.0, 0.5, 1.25])
-    samples = [truth * g for g in gains_true]
-    weights = [np.ones(500)] * 3
-    gains = tex.exposure_gains(samples, weights)
-    corrected = [s * g for s, g in zip(samples, gains)]
+    # each view sees its own part of the points, overlapping the others
+    idx = [np.arange(0, 400), np.arange(100, 500), np.arange(50, 450)]
+    samples = [(i, np.ones(len(i)), truth[i] * g) for i, g in zip(idx, gains_true)]
+    gains = tex.exposure_gains(samples, 500)
     # after the gains every view agrees, up to one common factor
-    np.testing.assert_allclose(corrected[1], corrected[0], rtol=1e-9)
-    np.testing.assert_allclose(corrected[2], corrected[0], rtol=1e-9)
+    np.testing.assert_allclose(gains * gains_true, (gains * gains_true)[0], rtol=1e-9)
     assert np.exp(np.mean(np.log(gains))) == pytest.approx(1.0)
+    colour, seen = tex.blend_views(samples, 500, gains)
+    assert seen.all()
+    np.testing.assert_allclose(colour, truth * (gains * gains_true)[0], rtol=1e-9)
+
+
+def test_blend_views_weights_and_unseen_points():
+    samples = [(np.array([0, 1]), np.array([1.0, 3.0]), np.array([[0.0] * 3, [1.0] * 3])),
+               (np.array([1]), np.array([1.0]), np.array([[0.0] * 3]))]
+    colour, seen = tex.blend_views(samples, 3)
+    np.testing.assert_array_equal(seen, [True, True, False])
+    np.testing.assert_allclose(colour[1], 0.75)
+    np.testing.assert_allclose(colour[2], 0.0)
 
 
 def test_unseen_faces_take_their_neighbours_colour():
