@@ -95,6 +95,12 @@ SUITE_METHODS = {
     "nerf": NERF_ON_SUITE,
     "nerf-ds": NERF_ON_SUITE + method("depth-prior"),
     "fixed": NERF_ON_SUITE + FIXED_CAPACITY,
+    # issue 37's ablation, at the field row's size and steps: the field alone, then one lever at a time
+    "abl37-field": method("field-on-suite") + method("abl37-field"),
+    "abl37-masks": method("field-on-suite") + method("abl37-field") + method("abl37-masks"),
+    "abl37-seed": method("field-on-suite") + method("abl37-field") + method("abl37-seed"),
+    "abl37-prior": method("field-on-suite") + method("abl37-field") + method("abl37-seed") + method("abl37-prior"),
+    "field-masks": method("field-on-suite") + method("abl37-all-masks"),
     # the regulariser ablation: the nerf row again, side by side in one run, then with each regulariser
     "abl-none": NERF_ON_SUITE,
     "abl-tv": NERF_ON_SUITE + method("abl-tv"),
@@ -144,7 +150,9 @@ SUITE_JOBS = ([J(s, "ours", 0) for s in SUITE_SCENES] + [J(s, "sgbm", 0) for s i
                        + [J(s, "field-fill4", 0) for s in SUITE_SCENES]
                        + [J(s, "nerf", 60) for s in SUITE_SCENES] + [J(s, "nerf-ds", 60) for s in SUITE_SCENES]
                        + [J(s, "fixed", 60) for s in SUITE_SCENES]
-                       + [J(s, m, 60) for s in ABLATION_SCENES for m in ("abl-none", "abl-tv", "abl-distortion")])
+                       + [J(s, m, 60) for s in ABLATION_SCENES for m in ("abl-none", "abl-tv", "abl-distortion")]
+                       + [J(s, m, 0) for m in ("abl37-field", "abl37-masks", "abl37-seed", "abl37-prior", "field-masks")
+                          for s in SUITE_SCENES])
 """Cheapest rows first, so a cut-short run still fills the suite's main columns."""
 LISTS["standard"] = LISTS["standard"] + SUITE_JOBS
 LISTS["full"] = LISTS["standard"] + [

@@ -50,6 +50,9 @@ class SynthOptions:
     baseline_m: float = 0.0
     exposure: float = 1.0
     """Scales the rendered radiance before 8-bit quantisation (0.15: a dark, low-contrast capture)."""
+    ground_palette: str = "own"
+    """'own' (blue-grey, unlike the object) or 'object' (the object's own colours: a background that a
+    colour model alone cannot tell from the object)."""
     noise_sigma: float = 0.0
     """Standard deviation of Gaussian sensor noise added before quantisation, in 8-bit grey levels."""
 
@@ -287,7 +290,8 @@ def render_view(scene, spec: SceneSpec, frame: Frame, opts: SynthOptions, marker
     else:
         albedo[obj] = np.array([0.7, 0.7, 0.72])
     if gnd.any():
-        gnd_palette = np.array([[0.2, 0.25, 0.3], [0.75, 0.8, 0.8]])
+        gnd_palette = np.array([[0.2, 0.25, 0.3], [0.75, 0.8, 0.8]]) if opts.ground_palette == "own" else \
+            np.array([[0.75, 0.35, 0.15], [0.95, 0.9, 0.7]])
         albedo[gnd] = stripe_texture(p[gnd], gnd_palette) if opts.texture == "stripes" else \
             solid_texture(p[gnd], opts.seed + 2, gnd_palette)
         for mid, corners in markers:

@@ -2,7 +2,9 @@
 
 Artifacts in OUT/rays/:
   images/<name>.png   undistorted (and optionally downscaled) RGB views
-  masks/<name>.png    the same for masks, when the photos had any
+  masks/<name>.png    the same for masks: the user's, or made here (``rays.mask_source: auto``)
+  rays.json           where the masks came from (user | auto | none), per photo what the automatic
+                      masking did (seeds, GrabCut's share, agreement with the visual hull, why dropped)
   rays_o.npy, rays_d.npy  (N,3) float32 origins and unit directions in the normalised frame (the depth
                       stage reads them; training makes the same rays from cameras.json per batch)
   rgb.npy (N,3) uint8, mask.npy (N,) uint8 (255 = object, or everywhere when there are no masks)
@@ -33,7 +35,7 @@ from .split import holdout_split, read_holdout_file
 from .undistort import read_image, remap_valid, undistort_maps
 
 NAME = "rays"
-VERSION = 4
+VERSION = 5
 REQUIRES = ("sfm",)
 SECTION = "rays"
 
@@ -59,9 +61,7 @@ def run(ctx: StageContext) -> dict:
     uopts = pycolmap.UndistortCameraOptions()
     out_img = ctx.out_dir / "images"
     out_img.mkdir()
-    has_masks = (sfm / "masks").is_dir()
-    if has_masks:
-        (ctx.out_dir / "masks").mkdir()
+    has_masks = (sfm / "masks").is_dir() and cfg.mask_source != "none"
 
     # 1. undistort every view (world frame, float64 cameras)
     views = []
@@ -117,6 +117,24 @@ def run(ctx: StageContext) -> dict:
     good = np.array([p.xyz for p in pts_all.values() if p.track.length() >= cfg.min_track_length]).reshape(-1, 3)
     lo, hi, box_source, box_info, notes = object_box(cfg, views, good, has_masks, ctx.log)
     consistent_points = box_info.pop("_points", None)
+    mask_record = {"source": "user" if has_masks else "none"}
+    if has_masks:
+        mask_record["photos_with_mask"] = sum(v["mask"] is not None for v in views)
+    elif (sfm / "masks").is_dir():
+        mask_record["reason"] = "rays.mask_source=none: the photos' masks are ignored"
+    if cfg.mask_source == "auto" and not has_masks:
+        from .masks import auto_masks
+
+        seen = [np.array([pts_all[i].xyz for i in v["point_ids"] if pts_all[i].track.length() >= cfg.min_track_length])
+                .reshape(-1, 3) for v in views]
+        made, mask_record = auto_masks(cfg, views, lo, hi, consistent_points, seen, ctx.log)
+        if made is not None:
+            has_masks = True
+            for v, m in zip(views, made):
+                # padding has no photo behind it: no evidence of background (as for the user's masks)
+                v["mask"] = np.where(v["valid"] == 0, 255, m).astype(np.uint8)
+    if has_masks:
+        (ctx.out_dir / "masks").mkdir()
     centre, scale, norm_from_world, half = normalisation(lo, hi, cfg.box_margin, cfg.scene_radius)
     world_from_norm = np.linalg.inv(norm_from_world)
     aabb_norm = np.stack([-half * scale, half * scale])
@@ -182,12 +200,14 @@ def run(ctx: StageContext) -> dict:
         "norm_from_world": norm_from_world.tolist(), "world_from_norm": world_from_norm.tolist(),
         "scale": scale, "centre_world": centre.tolist(),
         "aabb_norm": aabb_norm.tolist(), "aabb_world": [lo.tolist(), hi.tolist()],
-        "box_source": box_source, "box": box_info, "has_masks": bool(has_masks), "rays": int(total),
+        "box_source": box_source, "box": box_info, "has_masks": bool(has_masks),
+        "mask_source": mask_record["source"], "rays": int(total),
         "views": len(cams),
         "notes": notes,
     }
     (ctx.out_dir / "scene.json").write_text(json.dumps(scene, indent=2))
     (ctx.out_dir / "cameras.json").write_text(json.dumps(cams, indent=1))
+    (ctx.out_dir / "rays.json").write_text(json.dumps({"masks": mask_record}, indent=1))
     (ctx.out_dir / "split.json").write_text(json.dumps({"train": train_names, "holdout": held_names}, indent=1))
     nf = np.array([c["near_far"] for c in cams])
     for n in notes:
@@ -200,7 +220,7 @@ def run(ctx: StageContext) -> dict:
         "aabb_world": [lo.tolist(), hi.tolist()],
         "near_range": [float(nf[:, 0].min()), float(nf[:, 0].max())],
         "far_range": [float(nf[:, 1].min()), float(nf[:, 1].max())],
-        "has_masks": bool(has_masks), "notes": notes,
+        "has_masks": bool(has_masks), "mask_source": mask_record["source"], "notes": notes,
         "depth_prior_rays": int(len(prior["ray_index"])),
         "train_views": len(train_names), "holdout_views": len(held_names),
     }

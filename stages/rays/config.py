@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass
@@ -45,6 +46,26 @@ class RaysConfig:
     """The box is the densest connected cluster of photo-consistent points: cells of a 40^3 grid over the
     cones' region holding at least this fraction of the 99th-percentile cell count (stray matches on the
     background scatter thinly; percentile bounds stretched to them)."""
+    mask_source: Literal["auto", "user", "none"] = "user"
+    """Where the object masks come from. 'user': the photos' own masks when the user gave them, else
+    none. 'auto': the user's masks when given (they always win), else masks made here without learned
+    weights (stages/rays/masks.py: GrabCut seeded by the object box and the photos' confirmed depths, cut
+    to the masks' visual hull). 'none': no masks even when given."""
+    mask_max_side: int = 400
+    """Longest image side at which the automatic masks are made (then resized to the views)."""
+    mask_seed_sharpness: float = 1.0
+    """A confirmed depth seeds the object only where the photo is at least this fraction as sharp as at
+    the median seed (0: every confirmed depth in the box seeds it)."""
+    mask_support_plane: bool = True
+    """Look for a plane the object stands on among the photo-consistent points (holding a fifth of
+    them, the cameras and the rest on one side of it) and make it background."""
+    mask_plane_tolerance: float = 0.01
+    """A point within this fraction of the box's diagonal of that plane lies on it."""
+    mask_grabcut_iterations: int = 5
+    """GrabCut's rounds of colour model and cut per photo."""
+    mask_min_hull_iou: float = 0.5
+    """An automatic mask overlapping the other photos' visual hull outline by less than this IoU is
+    dropped (the hull's outline is used for that photo instead)."""
     texture_noise_factor: float = 2.5
     """A patch is textureless when its standard deviation is below this many times the image's noise
     (estimated per photo), so dark and flat-lit photos are judged against their own noise."""
