@@ -196,6 +196,35 @@ def _error_fields(err: dict) -> dict:
     return {k: err.get(k) for k in ERROR_FIELDS}
 
 
+def object_psnr(workspace: Path, reference: Path) -> dict:
+    """Held-out PSNR on the object alone: the pixels inside the reference cloud's outline in each held-out
+    photo (bench.masks_iou.reference_silhouette), from the nerf stage's render | photo pairs. One figure
+    for fields trained with masks (composited on white) and without (the background learnt): the
+    whole-photo PSNR of the one is set by the mask's edge, of the other by the background."""
+    import json
+
+    import cv2
+
+    from bench.masks_iou import reference_silhouette
+    from pipeline.evaluate import load_geometry
+
+    ref, _ = load_geometry(reference)
+    cams = {c["name"]: c for c in json.loads((workspace / "rays" / "cameras.json").read_text())}
+    valid = np.load(workspace / "rays" / "valid.npy", mmap_mode="r")
+    sq, n = 0.0, 0
+    for png in sorted((workspace / "nerf" / "holdout").glob("*.png")):
+        c = next((c for name, c in cams.items() if name.rsplit(".", 1)[0] == png.stem or name == png.stem), None)
+        pair = cv2.imread(str(png)).astype(np.float64) / 255.0
+        if c is None or pair.shape[1] != 2 * c["width"]:
+            continue
+        H, W = c["height"], c["width"]
+        sil = reference_silhouette(ref, np.asarray(c["K"]), np.asarray(c["c2w_world"]), H, W)
+        sil &= np.asarray(valid[c["offset"]:c["offset"] + H * W]).reshape(H, W) > 0
+        d = pair[:, :W][sil] - pair[:, W:][sil]
+        sq, n = sq + float((d * d).sum()), n + d.size
+    return {"psnr_heldout_object_db": round(-10 * np.log10(sq / n), 3)} if n else {}
+
+
 def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
     nerf, mesh = report.get("nerf", {}), report.get("mesh", {})
     err = mesh.get("error", {}) if isinstance(mesh, dict) else {}
@@ -220,6 +249,11 @@ def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
     if job["method"] == "ours-sfm" and pe:
         row["pose_rotation_error_deg_median"] = pe.get("rotation_error_deg_median")
         row["pose_centre_error_rel_median"] = pe.get("center_error_rel_median")
+    if prep.get("truth_mesh") and job["scene"] in SUITE_SCENES and (workspace / "nerf" / "holdout").is_dir():
+        try:
+            row.update(object_psnr(workspace, prep["truth_mesh"]))
+        except Exception as e:
+            row["object_psnr_note"] = f"{type(e).__name__}: {e}"
     if prep.get("truth_mesh") and (workspace / "depth" / "views.json").exists():
         try:
             row.update(depth_error(workspace, prep["truth_mesh"]) or {})

@@ -314,6 +314,60 @@ def texture_html(ws: Path, t: dict) -> str:
     return out
 
 
+def mask_overlay(photo_bgr: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The photo with its mask: the background dimmed, the mask's edge drawn in green."""
+    import cv2
+
+    out = photo_bgr.astype(np.float32)
+    obj = mask > 127
+    out[~obj] *= 0.35
+    edge = cv2.morphologyEx(obj.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    out[edge] = (60, 220, 60)
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def masks_html(ws: Path, max_photos: int = 12) -> str:
+    """The object masks over the photos, where they came from, and any photo whose automatic mask was
+    dropped with its reason."""
+    import cv2
+
+    record_path = ws / "rays" / "rays.json"
+    if not record_path.is_file():
+        return ""
+    rec = json.loads(record_path.read_text()).get("masks", {})
+    source = rec.get("source", "none")
+    if source == "none":
+        why = rec.get("reason") or "the photos came without masks and rays.mask_source is not auto"
+        return f"<h2>Object masks</h2><p>None: {html.escape(why)}.</p>"
+    words = {"user": "the user's own masks", "auto": "made automatically (GrabCut seeded by the object box and the "
+             "photos' confirmed depths, cut to the masks' visual hull)"}[source]
+    out = f"<h2>Object masks</h2><p>{html.escape(words)}"
+    if source == "auto":
+        out += f", {rec.get('seconds', 0):.1f} s"
+        if rec.get("support_plane"):
+            out += (f"; the object stands on a plane holding {100 * rec['support_plane']['share_of_points']:.0f} % of "
+                    "the photo-consistent points, made background")
+    out += ".</p>"
+    dropped = [v for v in rec.get("views", []) if v.get("dropped")]
+    if dropped:
+        out += "<p>Dropped (these photos take the other photos' visual hull instead):</p><ul>" + "".join(
+            f"<li>{html.escape(v['name'])}: {html.escape(v['dropped'])}</li>" for v in dropped) + "</ul>"
+    tiles = []
+    for img_path in sorted((ws / "rays" / "images").glob("*.png"))[:max_photos]:
+        mask_path = ws / "rays" / "masks" / img_path.name
+        photo = cv2.imread(str(img_path))
+        mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) if mask_path.is_file() else None
+        if photo is None or mask is None:
+            continue
+        s = min(1.0, 240 / max(photo.shape[:2]))
+        tile = cv2.resize(mask_overlay(photo, mask), None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        ok, png = cv2.imencode(".png", tile)
+        name = img_path.name[:-4]
+        tiles.append(f'<figure><img src="{_png_uri(png.tobytes())}" alt="mask of {html.escape(name)}">'
+                     f"<figcaption>{html.escape(name)}</figcaption></figure>")
+    return out + "<div class=grid>" + "".join(tiles) + "</div>"
+
+
 def write_report_html(workspace: Path) -> Path:
     import matplotlib
 
@@ -391,6 +445,8 @@ def write_report_html(workspace: Path) -> Path:
             ax.plot([m[0, 3], e[0]], [m[1, 3], e[1]], [m[2, 3], e[2]], c="tab:red", lw=0.8)
         ax.set_title("cameras (red) and sparse points, normalised frame")
         parts.append(f'<h2>Cameras</h2><img src="{_figure_uri(fig)}" alt="cameras">')
+
+    parts.append(masks_html(ws))
 
     # NeRF
     nerf = report.get("nerf")

@@ -133,6 +133,14 @@ def run(ctx: StageContext) -> dict:
             for v, m in zip(views, made):
                 # padding has no photo behind it: no evidence of background (as for the user's masks)
                 v["mask"] = np.where(v["valid"] == 0, 255, m).astype(np.uint8)
+            # the box is the masks' visual hull, as with the user's masks (the photo-consistent box
+            # holds whatever the photos agree on: the ground around the object too)
+            hull_box = object_box(cfg, views, good, True, ctx.log)
+            if hull_box[2].startswith("visual hull"):
+                lo, hi = hull_box[0], hull_box[1]
+                box_source = "visual hull of the automatic masks"
+                box_info = {**box_info, **hull_box[3]}
+            notes += hull_box[4]
     if has_masks:
         (ctx.out_dir / "masks").mkdir()
     centre, scale, norm_from_world, half = normalisation(lo, hi, cfg.box_margin, cfg.scene_radius)
