@@ -152,3 +152,35 @@ def density_normals(density_fn, points: torch.Tensor) -> torch.Tensor:
 def live_samples(transmittance: torch.Tensor, threshold: float = T_TERMINATE) -> torch.Tensor:
     """(R,S) bool: samples still worth evaluating (early ray termination)."""
     return transmittance > threshold
+
+
+def sdf_density(sdf: torch.Tensor, beta: torch.Tensor | float) -> torch.Tensor:
+    """Density from a signed distance (VolSDF): sigma = (1/beta) Psi_beta(-sdf), Psi_beta the CDF of a
+    zero-mean Laplace distribution of scale beta; positive sdf outside the surface. Along a ray crossing
+    a plane head on, the optical depth reaches exactly 1/2 at the surface (1 - e^-1/2 = 39 % opacity) and
+    grows by 1/beta per unit of depth behind it. Written branch by branch so that neither branch's exp
+    overflows (a far-away sample has sdf >> beta)."""
+    beta = torch.as_tensor(beta, dtype=sdf.dtype, device=sdf.device)
+    inside = 1.0 - 0.5 * torch.exp(sdf.clamp(max=0.0) / beta)
+    outside = 0.5 * torch.exp(-sdf.clamp(min=0.0) / beta)
+    return torch.where(sdf <= 0, inside, outside) / beta
+
+
+def sdf_optical_depth_through_plane(u: torch.Tensor, beta: float) -> torch.Tensor:
+    """Closed form of the optical depth along a ray meeting a plane head on, u the distance travelled
+    past the surface (negative before it): integral of sdf_density(-u') du' from -inf to u."""
+    return torch.where(u <= 0, 0.5 * torch.exp(u / beta), u / beta + 0.5 * torch.exp(-u / beta))
+
+
+def grid_gradient(values: torch.Tensor, voxel_size: float | tuple) -> torch.Tensor:
+    """(X,Y,Z) samples on a lattice -> (X-2,Y-2,Z-2,3) central-difference gradient at the inner vertices."""
+    h = torch.as_tensor(voxel_size, dtype=values.dtype, device=values.device).expand(3)
+    gx = (values[2:, 1:-1, 1:-1] - values[:-2, 1:-1, 1:-1]) / (2 * h[0])
+    gy = (values[1:-1, 2:, 1:-1] - values[1:-1, :-2, 1:-1]) / (2 * h[1])
+    gz = (values[1:-1, 1:-1, 2:] - values[1:-1, 1:-1, :-2]) / (2 * h[2])
+    return torch.stack([gx, gy, gz], -1)
+
+
+def eikonal_loss(gradient: torch.Tensor) -> torch.Tensor:
+    """Mean of (|grad sdf| - 1)^2 over (..., 3) gradients: zero on a true distance field."""
+    return ((gradient.norm(dim=-1) - 1.0) ** 2).mean()
