@@ -210,7 +210,53 @@ def suite_tables(res: dict) -> list[str]:
             L.append(f"| **worst** | {_f(max((r.get('seconds_to_mesh_after_rays') or 0) for r in ok), '{:.0f}')} | "
                      f"{_f(_pct(worst))} |" + " |" * 7)
         L += [_measured_when(list(rows.values())), ""]
-    return L + ablation_table(res)
+    return L + ablation_table(res) + issue37_ablation(res)
+
+
+ISSUE37_ROWS = [("sweep alone (the mvs depths, no field)", "mvs-320"), ("field alone", "abl37-field"),
+                ("+ automatic masks", "abl37-masks"), ("+ sweep initialisation", "abl37-seed"),
+                ("+ sweep initialisation + depth prior", "abl37-prior"), ("+ SDF", None),
+                ("all: the defaults (seed, prior, outside grid, the mvs depths fused)", "field"),
+                ("all + automatic masks (the mvs depths fused inside them)", "field-masks")]
+
+
+def issue37_ablation(res: dict) -> list[str]:
+    """Issue 37's ablation on the suite: the field alone, then one lever at a time, at the field rows'
+    320x256, 128 voxels and 500 steps."""
+    runs = {(r["scene"], r["method"]): r for r in res.get("runs", [])
+            if r.get("list") == res.get("list") and r["scene"] in SUITE_SCENES and r.get("status") == "ok"}
+    if not any(m == "abl37-field" for _, m in runs):
+        return []
+    L = ["### the field's levers (issue 37)", "",
+         "Each row on all eight captures at 320x256, 128 voxels, 500 steps (`field-on-suite`), without the texture. "
+         "Field alone: no seed, no depth prior, the field's own depths fused (the outside grid stays). With masks "
+         "the field is trained on the masked photos composited on white, so its whole-photo PSNR is set by the "
+         "masks' edge and the object's PSNR (inside the reference cloud's outline in each held-out photo) is the "
+         "figure to compare. Gap = training − held-out PSNR (whole photo). Seconds: mvs + nerf + depth + fuse + "
+         "mesh, medians, on 2 cores.", "",
+         "| row | method | median Chamfer % | worst % | median F@1% | held-out PSNR dB (photo) | "
+         "held-out PSNR dB (object) | gap dB | seconds |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for label, m in ISSUE37_ROWS:
+        rows = [runs[(s, m)] for s in SUITE_SCENES if (s, m) in runs] if m else []
+        if not rows:
+            L.append(f"| {label} | {m or 'not built'} |" + " – |" * 7)
+            continue
+        ch = [r.get("chamfer_rel_diagonal") for r in rows]
+        gaps = [r["psnr_train_db"] - r["psnr_heldout_db"] for r in rows
+                if r.get("psnr_train_db") is not None and r.get("psnr_heldout_db") is not None]
+        L.append("| " + " | ".join([
+            label, f"`{m}`" + (f" ({len(rows)}/8)" if len(rows) < 8 else ""), _f(_pct(_median(ch))),
+            _f(_pct(max(c for c in ch if c is not None))), _f(_median([r.get("fscore") for r in rows]), "{:.3f}"),
+            _f(_median([r.get("psnr_heldout_db") for r in rows])),
+            _f(_median([r.get("psnr_heldout_object_db") for r in rows])), _f(_median(gaps)),
+            _f(_median([r.get("seconds_to_mesh_after_rays") for r in rows]), "{:.0f}")]) + " |")
+    methods = [m for _, m in ISSUE37_ROWS if m and any((s, m) in runs for s in SUITE_SCENES)]
+    L += ["", "Chamfer % of the diagonal per capture:", "",
+          "| capture | " + " | ".join(f"`{m}`" for m in methods) + " |", "|---|" + "---:|" * len(methods)]
+    for scene in SUITE_SCENES:
+        L.append(f"| {scene[3:]} | " + " | ".join(
+            _f(_pct(runs[(scene, m)].get("chamfer_rel_diagonal"))) if (scene, m) in runs else "–" for m in methods) + " |")
+    return L + [""]
 
 
 def ablation_table(res: dict) -> list[str]:

@@ -218,11 +218,13 @@ def object_psnr(workspace: Path, reference: Path) -> dict:
         if c is None or pair.shape[1] != 2 * c["width"]:
             continue
         H, W = c["height"], c["width"]
+        # against the photo itself: with masks the pair's photo is composited on white outside them
+        photo = cv2.imread(str(workspace / "rays" / "images" / (c["name"] + ".png"))).astype(np.float64) / 255.0
         sil = reference_silhouette(ref, np.asarray(c["K"]), np.asarray(c["c2w_world"]), H, W)
         sil &= np.asarray(valid[c["offset"]:c["offset"] + H * W]).reshape(H, W) > 0
-        d = pair[:, :W][sil] - pair[:, W:][sil]
+        d = pair[:, :W][sil] - photo[sil]
         sq, n = sq + float((d * d).sum()), n + d.size
-    return {"psnr_heldout_object_db": round(-10 * np.log10(sq / n), 3)} if n else {}
+    return {"psnr_heldout_object_db": round(float(-10 * np.log10(sq / n)), 3)} if n else {}
 
 
 def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
