@@ -20,23 +20,11 @@ import numpy as np
 from bench.registry import BENCH, SCENES, SUITE_SCENES, WORK
 from bench.run import prepare_scene
 from pipeline.config import load_config
-from pipeline.evaluate import load_geometry
+from pipeline.evaluate import load_geometry, reference_silhouette
 from pipeline.runner import RunInputs, reconstruct
 from vision import segmentation as seg
 
 OVERRIDES = ["rays.downscale=4", "rays.mask_source=auto"]
-
-
-def reference_silhouette(points: np.ndarray, K, c2w, height: int, width: int) -> np.ndarray:
-    """The reference cloud's outline in a view: points splatted, gaps the size of its spacing closed."""
-    import cv2
-
-    uv, z = seg.project_points(points, K, c2w)
-    sil = seg.splat(uv[z > 0], height, width).astype(np.uint8)
-    # the cloud's spacing in this view: the median distance from a covered pixel to the next one
-    r = 3
-    sil = cv2.morphologyEx(sil, cv2.MORPH_CLOSE, seg.disk(r))
-    return seg.largest_components(seg.fill_holes(sil > 0), 0.05)
 
 
 def montage(rays_dir, cams, refs, path, cols: int = 6):

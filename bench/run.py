@@ -198,15 +198,14 @@ def _error_fields(err: dict) -> dict:
 
 def object_psnr(workspace: Path, reference: Path) -> dict:
     """Held-out PSNR on the object alone: the pixels inside the reference cloud's outline in each held-out
-    photo (bench.masks_iou.reference_silhouette), from the nerf stage's render | photo pairs. One figure
+    photo (pipeline.evaluate.reference_silhouette), from the nerf stage's render | photo pairs. One figure
     for fields trained with masks (composited on white) and without (the background learnt): the
     whole-photo PSNR of the one is set by the mask's edge, of the other by the background."""
     import json
 
     import cv2
 
-    from bench.masks_iou import reference_silhouette
-    from pipeline.evaluate import load_geometry
+    from pipeline.evaluate import load_geometry, reference_silhouette
 
     ref, _ = load_geometry(reference)
     cams = {c["name"]: c for c in json.loads((workspace / "rays" / "cameras.json").read_text())}

@@ -253,3 +253,16 @@ def mesh_error_against_truth(workspace: Path, truth_mesh: Path, truth_cameras: P
     if info.get("metres_per_sfm_unit"):
         out["metric_scale_error_rel"] = abs(info["metres_per_sfm_unit"] / s - 1.0)
     return out
+
+
+def reference_silhouette(points: np.ndarray, K, c2w, height: int, width: int) -> np.ndarray:
+    """The reference cloud's outline in a view: points splatted, gaps the size of its spacing closed."""
+    import cv2
+
+    from vision import segmentation as seg
+
+    uv, z = seg.project_points(points, K, c2w)
+    sil = seg.splat(uv[z > 0], height, width).astype(np.uint8)
+    # gaps of up to 6 pixels between the splatted points closed (the clouds' spacing at 320x256)
+    sil = cv2.morphologyEx(sil, cv2.MORPH_CLOSE, seg.disk(3))
+    return seg.largest_components(seg.fill_holes(sil > 0), 0.05)
