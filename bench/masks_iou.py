@@ -7,7 +7,7 @@ For each robovision suite capture: the rays stage as the suite's field rows run 
 projected into it (its points splatted at their spacing, closed and filled: the object's silhouette as
 the reference sees it). The reference covers the object alone, so the stand it sits on and the table are
 background here, as they are for the Chamfer figure. A montage of masks over photos goes to
-bench/plots/masks_<scene>.png.
+bench/plots/masks_<scene>.jpg.
 """
 from __future__ import annotations
 
@@ -39,12 +39,12 @@ def montage(rays_dir, cams, refs, path, cols: int = 6):
             over[m > 127] = 0.5 * over[m > 127] + 0.5 * np.array([40, 200, 40])
         edge = cv2.morphologyEx(ref.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
         over[edge] = (0, 0, 255)
-        tiles.append(cv2.resize(np.clip(over, 0, 255).astype(np.uint8), (320, 256)))
+        tiles.append(cv2.resize(np.clip(over, 0, 255).astype(np.uint8), (200, 160), interpolation=cv2.INTER_AREA))
     while len(tiles) % cols:
         tiles.append(np.zeros_like(tiles[0]))
     rows = [np.concatenate(tiles[i:i + cols], 1) for i in range(0, len(tiles), cols)]
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), np.concatenate(rows, 0))
+    cv2.imwrite(str(path), np.concatenate(rows, 0), [cv2.IMWRITE_JPEG_QUALITY, 85])
 
 
 def measure(name: str) -> dict:
@@ -62,15 +62,18 @@ def measure(name: str) -> dict:
     rays_dir = ws / "rays"
     cams = json.loads((rays_dir / "cameras.json").read_text())
     record = json.loads((rays_dir / "rays.json").read_text())["masks"]
-    refs, ious = [], []
+    refs, ious, recalls = [], [], []
     for c in cams:
         ref = reference_silhouette(reference, np.asarray(c["K"]), np.asarray(c["c2w_world"]), c["height"], c["width"])
         refs.append(ref)
         m = cv2.imread(str(rays_dir / "masks" / (c["name"] + ".png")), cv2.IMREAD_GRAYSCALE)
         ious.append(seg.iou(m > 127, ref) if m is not None else 0.0)
-    montage(rays_dir, cams, refs, BENCH / "plots" / f"masks_{name}.png")
+        recalls.append(float((m[ref] > 127).mean()) if m is not None and ref.any() else 0.0)
+    montage(rays_dir, cams, refs, BENCH / "plots" / f"masks_{name}.jpg")
     return {"source": record.get("source"), "iou_median": round(float(np.median(ious)), 4),
             "iou_min": round(float(np.min(ious)), 4), "iou": [round(x, 4) for x in ious],
+            "reference_covered_median": round(float(np.median(recalls)), 4),
+            "object_fraction_median": round(float(np.median([v.get("object_fraction", 0) for v in record.get("views", [])])), 4),
             "dropped": record.get("dropped"), "mask_seconds": record.get("seconds"),
             "rays_seconds": round(seconds, 1)}
 
@@ -83,7 +86,8 @@ def main(argv=None) -> int:
     rows = out.get("captures", {})
     for name in names:
         rows[name] = r = measure(name)
-        print(f"{name}: IoU median {r['iou_median']:.3f}, worst {r['iou_min']:.3f}, dropped {r['dropped']}, "
+        print(f"{name}: IoU median {r['iou_median']:.3f}, worst {r['iou_min']:.3f}, reference covered "
+              f"{r['reference_covered_median']:.3f}, dropped {r['dropped']}, "
               f"{r['mask_seconds']} s", flush=True)
     out.update({"measured": time.strftime("%Y-%m-%d %H:%M:%S"), "config": "balanced + " + " ".join(OVERRIDES),
                 "captures": rows})
