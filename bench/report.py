@@ -480,6 +480,46 @@ def depth_prior_table(path: Path | None = None) -> list[str]:
     return L + [""]
 
 
+def masks_table(path: Path | None = None, dtu_path: Path | None = None) -> list[str]:
+    """The automatic masks against the reference clouds' outlines (bench/masks.json, `python -m
+    bench.masks_iou`) and DTU scan65 with, without and with automatic masks (bench/dtu_masks.json,
+    `python -m bench.dtu_masks`)."""
+    e, d = _bench_json(path, "masks.json"), _bench_json(dtu_path, "dtu_masks.json")
+    if e is None and d is None:
+        return []
+    L = ["## Automatic object masks (`rays.mask_source=auto`)", ""]
+    if e is not None:
+        rows = e["captures"]
+        L += [f"`python -m bench.masks_iou` ({e['measured']}, {e['config']}): each photo's mask against the "
+              "reference cloud splatted into it, closed and filled. The references are PMVS clouds of what the "
+              "cameras saw well, often a band of the object: the share of the reference's outline inside the mask "
+              "is the figure that a mask missing the object would lose; the IoU is capped by what the reference "
+              "lacks (bench/plots/masks_<capture>.jpg: masks in green, the reference's outline in red).", "",
+              "| capture | IoU median | IoU worst | reference covered (median) | photo share masked | dropped | seconds |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+        for name, r in rows.items():
+            L.append(f"| {name[3:]} | {r['iou_median']:.3f} | {r['iou_min']:.3f} | "
+                     f"{r.get('reference_covered_median', 0):.3f} | {r.get('object_fraction_median', 0):.3f} | "
+                     f"{r.get('dropped')} | {r.get('mask_seconds')} |")
+        L.append(f"| **median** | {_median([r['iou_median'] for r in rows.values()]):.3f} | "
+                 f"{min(r['iou_min'] for r in rows.values()):.3f} | "
+                 f"{_median([r.get('reference_covered_median', 0) for r in rows.values()]):.3f} | | | |")
+        L.append("")
+    if d is not None:
+        L += [f"DTU scan65 (`python -m bench.dtu_masks`, {d['measured']}, preset {d['config']}, the true cameras, "
+              "every 8th photo held out): held-out PSNR on the pixels of DTU's masks of the photos, for the run "
+              "with DTU's masks, without masks, and with the automatic ones; the automatic masks' IoU against "
+              "DTU's on every photo.", "",
+              "| run | held-out PSNR dB on the masks' pixels | whole photo | training | steps | mask IoU median / worst | seconds |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+        for name, r in d["variants"].items():
+            iou = f"{r['mask_iou_median']:.3f} / {r['mask_iou_min']:.3f}" if r.get("mask_iou_median") is not None else "–"
+            L.append(f"| {name} | {_f(r.get('psnr_heldout_on_mask_db'))} | {_f(r.get('psnr_heldout_db'))} | "
+                     f"{_f(r.get('psnr_train_db'))} | {r.get('nerf_steps')} | {iou} | {_f(r.get('seconds'), '{:.0f}')} |")
+        L.append("")
+    return L
+
+
 def texture_table(path: Path | None = None) -> list[str]:
     """The textured copy on finished workspaces (bench/texture.json, `python -m bench.texture_study`)."""
     e = _bench_json(path, "texture.json")
@@ -624,6 +664,7 @@ def write_benchmarks(res: dict, path: Path | None = None, plots_dir: Path | None
     L += batch_table()
     L += depth_prior_table()
     L += texture_table()
+    L += masks_table()
     L += formats_table()
     for scene in scenes:
         if scene.startswith("rv-"):
