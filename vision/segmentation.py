@@ -120,19 +120,27 @@ def feature_image(bgr: np.ndarray, contrast_radius_px: int = 2) -> np.ndarray:
 
 
 def seed_labels(box_outline: np.ndarray, object_px: np.ndarray, background_px: np.ndarray,
-                object_radius_px: int = 1, probable_radius_px: int = 8) -> np.ndarray:
+                object_radius_px: int = 1, probable_radius_px: int = 8, inside: str = "near") -> np.ndarray:
     """GrabCut's starting labels (H,W) uint8: outside the box's outline and where a confirmed depth lies
     beyond the box, background for sure; where one lies inside the box, object for sure (grown by
     ``object_radius_px``); the rest of the outline probably object near the object's pixels (their
     filled outline grown by ``probable_radius_px``), probably background further off."""
     import cv2
 
-    labels = np.full(box_outline.shape, GC_PR_BGD, np.uint8)
+    labels = np.full(box_outline.shape, GC_PR_FGD if inside == "object" else GC_PR_BGD, np.uint8)
     obj = object_px.astype(np.uint8)
-    if obj.any():
+    if obj.any() and inside == "near":
         near = cv2.dilate(fill_holes(cv2.morphologyEx(obj, cv2.MORPH_CLOSE, disk(probable_radius_px)))
                           .astype(np.uint8), disk(probable_radius_px))
         labels[near > 0] = GC_PR_FGD
+    elif obj.any() and inside == "hull":
+        # the seeds' convex outline: a smooth part of the object between textured ones has no seed
+        pts = cv2.findNonZero(cv2.morphologyEx(obj, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8)) if obj.sum() > 50 else obj)
+        if pts is None:
+            pts = cv2.findNonZero(obj)
+        hull = np.zeros_like(obj)
+        cv2.fillConvexPoly(hull, cv2.convexHull(pts), 1)
+        labels[cv2.dilate(hull, disk(probable_radius_px)) > 0] = GC_PR_FGD
     labels[background_px] = GC_BGD
     if object_radius_px > 0:
         obj = cv2.dilate(obj, disk(object_radius_px))
@@ -220,15 +228,18 @@ def _refit_plane(points: np.ndarray):
     return n, -float(n @ c)
 
 
-def carve_hull(masks: list, Ks: list, c2ws: list, lo, hi, res: int, min_views: int = 2):
+def carve_hull(masks: list, Ks: list, c2ws: list, lo, hi, res: int, min_views: int = 2,
+               tolerated_misses: float = 0.0):
     """The visual hull of ``masks`` on a res^3 lattice of voxel centres over [lo, hi]: a voxel stays when
-    every view that sees it has it inside its mask, and at least ``min_views`` see it. Returns
+    every view that sees it has it inside its mask, and at least ``min_views`` see it. With
+    ``tolerated_misses`` f, a voxel stays while at most f of the views that see it (rounded down) have it
+    outside their masks: one wrong mask among many does not carve what the others agree on. Returns
     (centres (M,3) of the kept voxels, voxel size (3,))."""
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     step = (hi - lo) / res
     axes = [lo[i] + (np.arange(res) + 0.5) * step[i] for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    keep = np.ones(len(grid), bool)
+    misses = np.zeros(len(grid), np.int32)
     seen = np.zeros(len(grid), np.int32)
     for m, K, c2w in zip(masks, Ks, c2ws):
         H, W = m.shape
@@ -237,9 +248,9 @@ def carve_hull(masks: list, Ks: list, c2ws: list, lo, hi, res: int, min_views: i
         inside = (z > 0) & (c >= 0) & (c < W) & (r >= 0) & (r < H)
         hit = np.zeros(len(grid), bool)
         hit[inside] = m[r[inside].astype(np.int64), c[inside].astype(np.int64)]
-        keep &= hit | ~inside
+        misses += inside & ~hit
         seen += inside
-    keep &= seen >= min_views
+    keep = (misses <= np.floor(tolerated_misses * seen)) & (seen >= min_views)
     return grid[keep], step
 
 

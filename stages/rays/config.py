@@ -63,6 +63,10 @@ class RaysConfig:
     """A point within this fraction of the box's diagonal of that plane lies on it."""
     mask_grabcut_iterations: int = 5
     """GrabCut's rounds of colour model and cut per photo."""
+    mask_hull_tolerance: float = 0.0
+    """The masks' visual hull keeps a voxel while at most this share of the photos that see it have it
+    outside their masks (0: the strict hull. 0.1 and 0.2 keep more of the table around DTU scan65 than they
+    win back of its crown: median IoU 0.78 -> 0.74 -> 0.70)."""
     mask_min_hull_iou: float = 0.5
     """An automatic mask overlapping the other photos' visual hull outline by less than this IoU is
     dropped (the hull's outline is used for that photo instead)."""
