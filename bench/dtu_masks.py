@@ -43,7 +43,8 @@ def score(ws: Path, image_dir: Path, mask_dir: Path) -> dict:
         per[png.stem] = round(-10 * np.log10(float((d * d).mean())), 3)
         sq, n = sq + float((d * d).sum()), n + d.size
     out = {"psnr_heldout_on_mask_db": round(-10 * np.log10(sq / n), 3) if n else None, "per_photo": per}
-    if (ws / "rays" / "masks").is_dir():
+    made_here = json.loads((ws / "rays" / "rays.json").read_text())["masks"]["source"] == "auto"
+    if made_here and (ws / "rays" / "masks").is_dir():
         ious = []
         for p in sorted((ws / "rays" / "masks").glob("*.png")):
             truth = cv2.imread(str(mask_dir / p.name[:-4]), cv2.IMREAD_GRAYSCALE)

@@ -125,9 +125,7 @@ def run(ctx: StageContext) -> dict:
     if cfg.mask_source == "auto" and not has_masks:
         from .masks import auto_masks
 
-        seen = [np.array([pts_all[i].xyz for i in v["point_ids"] if pts_all[i].track.length() >= cfg.min_track_length])
-                .reshape(-1, 3) for v in views]
-        made, mask_record = auto_masks(cfg, views, lo, hi, consistent_points, seen, ctx.log)
+        made, mask_record = auto_masks(cfg, views, lo, hi, consistent_points, ctx.log)
         if made is not None:
             has_masks = True
             for v, m in zip(views, made):

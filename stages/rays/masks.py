@@ -1,8 +1,10 @@
 """Automatic object masks (``rays.mask_source: auto`` on a capture without the user's masks).
 
 Per photo, GrabCut seeded by what the views already agree on (vision/segmentation.py): outside the
-object box's outline is background; a pixel whose photo-consistent or SfM depth lies inside the box is
-object, one whose depth lies beyond the box is background. Then the masks' visual hull: a photo's mask
+object box's outline is background; a pixel whose photo-consistent depth (the box sweep's, confirmed
+by other views) lies inside the box is object, one whose depth lies beyond the box is background. (The
+SfM points as seeds too made the masks worse: median IoU against DTU scan65's masks 0.80 -> 0.55, the
+suite's against its references 0.84 -> 0.77; a track of three photos is not a dense agreement.) Then the masks' visual hull: a photo's mask
 is cut to the hull's outline there (what the other photos allow), and a photo whose mask comes out
 empty, full-frame, or far from the hull's outline is dropped with a printed reason; it takes the
 others' hull outline instead. No hull at all: no masks, and the capture goes on without them.
@@ -59,7 +61,7 @@ def seed_pixels(world: np.ndarray, label: np.ndarray, K, c2w, shape: tuple):
     return out[0], out[1]
 
 
-def auto_masks(cfg, views: list, lo, hi, consistent, sfm_points_of_view: list, log=print):
+def auto_masks(cfg, views: list, lo, hi, consistent, log=print):
     """(H,W) uint8 masks (255 object) for ``views`` (dicts with K, c2w world, rgb BGR, valid), or None
     when the hull is empty; and what was done, per view and in all, for rays.json."""
     import cv2
@@ -103,10 +105,7 @@ def auto_masks(cfg, views: list, lo, hi, consistent, sfm_points_of_view: list, l
         K = np.diag([sc, h / H, 1.0]) @ v["K"]
         outline = seg.box_silhouette(K, v["c2w"], h, w, grown_lo, grown_hi)
         own = cons[1] == i
-        sfm = np.asarray(sfm_points_of_view[i], np.float64).reshape(-1, 3)
-        world = np.concatenate([cons[0][own], sfm])
-        label = np.concatenate([cons_label[own], classify_points(sfm, lo, hi, grown_lo, grown_hi, plane,
-                                                                   np.ones(len(sfm), bool))])
+        world, label = cons[0][own], cons_label[own]
         obj_px, bg_px = seed_pixels(world, label, K, v["c2w"], (h, w))
         small_bgr = cv2.resize(v["rgb"], (w, h), interpolation=cv2.INTER_AREA)
         if cfg.mask_seed_sharpness > 0 and obj_px.any():
