@@ -5,7 +5,7 @@
 For each robovision suite capture: the rays stage as the suite's field rows run it (true cameras,
 ``rays.downscale=4``) with ``rays.mask_source=auto``, then each photo's mask against the reference cloud
 projected into it (its points splatted at their spacing, closed and filled: the object's silhouette as
-the reference sees it). The reference covers the object alone, so the stand it sits on and the table are
+the reference sees it), on the photo's real pixels (not the undistortion's padding). The reference covers the object alone, so the stand it sits on and the table are
 background here, as they are for the Chamfer figure. A montage of masks over photos goes to
 bench/plots/masks_<scene>.jpg.
 """
@@ -63,10 +63,16 @@ def measure(name: str) -> dict:
     cams = json.loads((rays_dir / "cameras.json").read_text())
     record = json.loads((rays_dir / "rays.json").read_text())["masks"]
     refs, ious, recalls = [], [], []
+    valid = np.load(rays_dir / "valid.npy", mmap_mode="r")
     for c in cams:
         ref = reference_silhouette(reference, np.asarray(c["K"]), np.asarray(c["c2w_world"]), c["height"], c["width"])
         refs.append(ref)
         m = cv2.imread(str(rays_dir / "masks" / (c["name"] + ".png")), cv2.IMREAD_GRAYSCALE)
+        # padding (no photo behind it) is marked object so that no stage carves it; it is not judged
+        real = np.asarray(valid[c["offset"]:c["offset"] + c["height"] * c["width"]]).reshape(c["height"], c["width"]) > 0
+        ref &= real
+        if m is not None:
+            m = np.where(real, m, 0)
         ious.append(seg.iou(m > 127, ref) if m is not None else 0.0)
         recalls.append(float((m[ref] > 127).mean()) if m is not None and ref.any() else 0.0)
     montage(rays_dir, cams, refs, BENCH / "plots" / f"masks_{name}.jpg")

@@ -3,8 +3,8 @@
 Per photo, GrabCut seeded by what the views already agree on (vision/segmentation.py): outside the
 object box's outline is background; a pixel whose photo-consistent depth (the box sweep's, confirmed
 by other views) lies inside the box is object, one whose depth lies beyond the box is background. (The
-SfM points as seeds too made the masks worse: median IoU against DTU scan65's masks 0.80 -> 0.55, the
-suite's against its references 0.84 -> 0.77; a track of three photos is not a dense agreement.) Then the masks' visual hull: a photo's mask
+SfM points as seeds too made the masks worse: median IoU against DTU scan65's masks 0.80 -> 0.55; a
+track of three photos is not a dense agreement.) Then the masks' visual hull: a photo's mask
 is cut to the hull's outline there (what the other photos allow), and a photo whose mask comes out
 empty, full-frame, or far from the hull's outline is dropped with a printed reason; it takes the
 others' hull outline instead. No hull at all: no masks, and the capture goes on without them.
