@@ -9,8 +9,9 @@ is cut to the hull's outline there (what the other photos allow), and a photo wh
 empty, full-frame, or far from the hull's outline is dropped with a printed reason; it takes the
 others' hull outline instead. No hull at all: no masks, and the capture goes on without them.
 
-The photos are segmented at ``rays.mask_max_side`` pixels at most (GrabCut is quadratic in patience,
-not in accuracy, beyond that) and the masks brought back to the views' size.
+The photos are segmented at ``rays.mask_max_side`` pixels at most (GrabCut's time grows with the pixels;
+its masks hardly sharpen beyond that) and the masks brought back to the views' size. (Carving the hull
+again without the masks that disagree with it was measured: DTU 0.797 -> 0.795, the suite unchanged.)
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ INSIDE = "hull"
 """GrabCut starts with the seeds' convex outline as probably object, the rest of the box's outline as probably
 background: a smooth part of the object between textured ones (DTU scan65's white crown) has no seed of its
 own. Measured against "near" (the seeds closed by a small disk) and "object" (all the outline, GrabCut's
-rectangle start): DTU median IoU 0.78 / 0.73 / 0.50, the suite against its references 0.84 / 0.84 / 0.72."""
+rectangle start): DTU median IoU 0.80 / 0.73 / 0.50, the suite against its references 0.84 / 0.84 / 0.72."""
 ON_PLANE_SIGMA, OFF_PLANE_SIGMA = 2.0, 2.5
 """A point within 2 sigma of the support plane is on it (background), one 2.5 sigma above it may seed the
 object: wider bands cut the foot of an object whose sides share the ground's texture (the
