@@ -120,22 +120,24 @@ def feature_image(bgr: np.ndarray, contrast_radius_px: int = 2) -> np.ndarray:
 
 
 def seed_labels(box_outline: np.ndarray, object_px: np.ndarray, background_px: np.ndarray,
-                object_radius_px: int = 1, probable_radius_px: int = 8, inside: str = "near") -> np.ndarray:
+                object_radius_px: int = 1, probable_radius_px: int = 8) -> np.ndarray:
     """GrabCut's starting labels (H,W) uint8: outside the box's outline and where a confirmed depth lies
     beyond the box, background for sure; where one lies inside the box, object for sure (grown by
-    ``object_radius_px``); the rest of the outline probably object near the object's pixels (their
-    filled outline grown by ``probable_radius_px``), probably background further off."""
+    ``object_radius_px``); inside the object seeds' convex outline (grown by ``probable_radius_px``)
+    probably object, elsewhere in the box's outline probably background.
+
+    The convex outline, because a smooth part of the object between textured ones has no seed of its own
+    (DTU scan65's white crown). Measured against the seeds closed by a small disk and against the whole
+    box outline as probably object (GrabCut's rectangle start): median IoU against DTU's masks 0.80 /
+    0.73 / 0.50, the robovision suite against its references 0.84 / 0.84 / 0.72."""
     import cv2
 
-    labels = np.full(box_outline.shape, GC_PR_FGD if inside == "object" else GC_PR_BGD, np.uint8)
+    labels = np.full(box_outline.shape, GC_PR_BGD, np.uint8)
     obj = object_px.astype(np.uint8)
-    if obj.any() and inside == "near":
-        near = cv2.dilate(fill_holes(cv2.morphologyEx(obj, cv2.MORPH_CLOSE, disk(probable_radius_px)))
-                          .astype(np.uint8), disk(probable_radius_px))
-        labels[near > 0] = GC_PR_FGD
-    elif obj.any() and inside == "hull":
-        # the seeds' convex outline: a smooth part of the object between textured ones has no seed
-        pts = cv2.findNonZero(cv2.morphologyEx(obj, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8)) if obj.sum() > 50 else obj)
+    if obj.any():
+        # a 2x2 opening first drops lone seeds, which would stretch the outline to a stray match
+        opened = cv2.morphologyEx(obj, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8)) if obj.sum() > 50 else obj
+        pts = cv2.findNonZero(opened)
         if pts is None:
             pts = cv2.findNonZero(obj)
         hull = np.zeros_like(obj)

@@ -23,11 +23,6 @@ from vision import segmentation as seg
 from vision import stereo
 
 
-INSIDE = "hull"
-"""GrabCut starts with the seeds' convex outline as probably object, the rest of the box's outline as probably
-background: a smooth part of the object between textured ones (DTU scan65's white crown) has no seed of its
-own. Measured against "near" (the seeds closed by a small disk) and "object" (all the outline, GrabCut's
-rectangle start): DTU median IoU 0.80 / 0.73 / 0.50, the suite against its references 0.84 / 0.84 / 0.72."""
 ON_PLANE_SIGMA, OFF_PLANE_SIGMA = 2.0, 2.5
 """A point within 2 sigma of the support plane is on it (background), one 2.5 sigma above it may seed the
 object: wider bands cut the foot of an object whose sides share the ground's texture (the
@@ -114,8 +109,7 @@ def auto_masks(cfg, views: list, lo, hi, consistent, log=print):
             # right one; it is not sharp
             sharp = seg.sharpness(cv2.cvtColor(small_bgr, cv2.COLOR_BGR2GRAY))
             obj_px &= sharp >= cfg.mask_seed_sharpness * float(np.median(sharp[obj_px]))
-        labels = seg.seed_labels(outline, obj_px, bg_px, probable_radius_px=max(2, round(0.02 * max(h, w))),
-                                 inside=INSIDE)
+        labels = seg.seed_labels(outline, obj_px, bg_px, probable_radius_px=max(2, round(0.02 * max(h, w))))
         m = seg.grabcut(seg.feature_image(small_bgr), labels, cfg.mask_grabcut_iterations)
         first.append(seg.fill_holes(seg.largest_components(m)))
         small.append({"K": K, "c2w": v["c2w"], "shape": (h, w), "seeds": (int(obj_px.sum()), int(bg_px.sum()))})
