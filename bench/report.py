@@ -228,12 +228,10 @@ def issue37_ablation(res: dict) -> list[str]:
     if not any(m == "abl37-field" for _, m in runs):
         return []
     L = ["### the field's levers (issue 37)", "",
-         "Each row on all eight captures at 320x256, 128 voxels, 500 steps (`field-on-suite`), without the texture. "
-         "Field alone: no seed, no depth prior, the field's own depths fused (the outside grid stays). With masks "
-         "the field is trained on the masked photos composited on white, so its whole-photo PSNR is set by the "
-         "masks' edge and the object's PSNR (inside the reference cloud's outline in each held-out photo) is the "
-         "figure to compare. Gap = training − held-out PSNR (whole photo). Seconds: mvs + nerf + depth + fuse + "
-         "mesh, medians, on 2 cores.", "",
+         "All eight captures at 320x256, 128 voxels, 500 steps, no texture. Object PSNR: inside the reference's "
+         "outline, against the photo (the masked fields' whole-photo PSNR is set by the masks' edge on white). "
+         "Gap = training − held-out (whole photo). Seconds: mvs to mesh. "
+         "(docs/notes/2026-12-24-automatic-masks-and-the-fields-levers.md)", "",
          "| row | method | median Chamfer % | worst % | median F@1% | held-out PSNR dB (photo) | "
          "held-out PSNR dB (object) | gap dB | seconds |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for label, m in ISSUE37_ROWS:
@@ -490,11 +488,10 @@ def masks_table(path: Path | None = None, dtu_path: Path | None = None) -> list[
     L = ["## Automatic object masks (`rays.mask_source=auto`)", ""]
     if e is not None:
         rows = e["captures"]
-        L += [f"`python -m bench.masks_iou` ({e['measured']}, {e['config']}): each photo's mask against the "
-              "reference cloud splatted into it, closed and filled. The references are PMVS clouds of what the "
-              "cameras saw well, often a band of the object: the share of the reference's outline inside the mask "
-              "is the figure that a mask missing the object would lose; the IoU is capped by what the reference "
-              "lacks (bench/plots/masks_<capture>.jpg: masks in green, the reference's outline in red).", "",
+        L += [f"`python -m bench.masks_iou` ({e['measured']}, {e['config']}): each photo's mask against the reference "
+              "cloud's outline in it, on real pixels. The references are partial bands of the objects, so the IoU is "
+              "capped and the share of the outline covered is the figure a bad mask loses "
+              "(docs/notes/2026-12-24-automatic-masks-and-the-fields-levers.md; montages in bench/plots/masks_*.jpg).", "",
               "| capture | IoU median | IoU worst | reference covered (median) | photo share masked | dropped | seconds |",
               "|---|---:|---:|---:|---:|---:|---:|"]
         for name, r in rows.items():
@@ -506,10 +503,8 @@ def masks_table(path: Path | None = None, dtu_path: Path | None = None) -> list[
                  f"{_median([r.get('reference_covered_median', 0) for r in rows.values()]):.3f} | | | |")
         L.append("")
     if d is not None:
-        L += [f"DTU scan65 (`python -m bench.dtu_masks`, {d['measured']}, preset {d['config']}, the true cameras, "
-              "every 8th photo held out): held-out PSNR on the pixels of DTU's masks of the photos, for the run "
-              "with DTU's masks, without masks, and with the automatic ones; the automatic masks' IoU against "
-              "DTU's on every photo.", "",
+        L += [f"DTU scan65 (`python -m bench.dtu_masks`, {d['measured']}, {d['config']}): held-out PSNR on the pixels "
+              "of DTU's masks, with DTU's masks, without masks, with the automatic ones.", "",
               "| run | held-out PSNR dB on the masks' pixels | whole photo | training | steps | mask IoU median / worst | seconds |",
               "|---|---:|---:|---:|---:|---:|---:|"]
         for name, r in d["variants"].items():
