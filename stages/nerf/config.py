@@ -87,6 +87,17 @@ class NerfConfig:
     lr_colour: float = 0.1
     lr_decay: float = 0.1
     """Learning rates fall by this factor over the schedule."""
+    geometry: Literal["density", "sdf"] = "density"
+    """What the grid's first channel is: 'density' (raw density, sigma = softplus(raw + shift) / voxel) or
+    'sdf' (a signed distance in voxels, sigma from VolSDF's Laplace CDF of scale ``sdf_beta_voxels``, learnt;
+    renders through the torch path, not the compiled kernel). Measured against each other on the robovision
+    suite (docs/decisions.md: nerf.geometry)."""
+    sdf_beta_voxels: float = 1.0
+    """VolSDF's beta at the start, in voxels: how far the density spreads about the zero level set; learnt
+    from there, never below half a voxel (the marching step)."""
+    sdf_eikonal_weight: float = 1e-3
+    """Weight of the eikonal term, (|grad sdf| - 1)^2 at the vertices a step read: keeps the grid a
+    distance, so that beta means a width."""
     tv_density: float = 0.0
     """Total-variation weight on the density grid: each step, the grid rows its render read are pulled
     towards their six neighbours (grid.tv_gradient_rows, the compiled tv_add_rows), so it costs what the

@@ -186,13 +186,22 @@ class GridField(torch.nn.Module):
             col.append(trilinear(self.colour, self.res, chunk))
         # a vertex outside the old box reads the old boundary; make it empty instead
         outside = ((pts < self.aabb[0]) | (pts > self.aabb[1])).any(-1)
-        d = torch.cat(dens)
-        d[outside] = -20.0
+        old_voxel = self.voxel_size
         self.aabb = aabb.to(self.aabb)
         self.res = res
+        d = self.regridded(torch.cat(dens), old_voxel / self.voxel_size)
+        d[outside] = self.empty_value
         self.density = torch.nn.Parameter(d.contiguous())
         self.colour = torch.nn.Parameter(torch.cat(col).contiguous())
         self.occupancy = torch.ones([r - 1 for r in res], dtype=torch.bool, device=self.aabb.device)
+
+    empty_value = -20.0
+    """The first channel's value for empty space where a re-grid has nothing to read."""
+
+    def regridded(self, values: torch.Tensor, voxel_ratio: float) -> torch.Tensor:
+        """The first channel read at a new grid's vertices, in the new grid's units (old voxel / new voxel
+        = ``voxel_ratio``): raw density is per voxel already (sigma divides by the voxel size)."""
+        return values
 
     @torch.no_grad()
     def raise_sh_degree(self, degree: int) -> None:
@@ -243,6 +252,100 @@ class GridField(torch.nn.Module):
     def from_spec(cls, spec: dict) -> "GridField":
         field = cls(torch.tensor(spec["aabb"]), tuple(spec["res"]), spec["sh_degree"], spec["alpha_init"],
                     spec["step_voxels"], spec.get("env_res"))
+        out = spec.get("outside")
+        if out:
+            field.outside = OutsideGrid(torch.tensor(out["aabb"]), out["res"], out["samples"], out["alpha_init"])
+        return field
+
+
+class SDFGridField(GridField):
+    """The same grid with a signed distance instead of a raw density (VolSDF): the first channel is the
+    distance to the surface in voxels (positive outside), sigma = Psi_beta(-sdf) / beta with Psi_beta the
+    Laplace CDF, beta learnt in voxels (never below half a voxel, the marching step, or the quadrature
+    misses the surface's rise). The surface is then a level set the eikonal term keeps a distance, not
+    wherever the density happens to pile up. It renders through render_grid's torch path: the compiled
+    kernel knows softplus only."""
+
+    kind = "sdf"
+
+    def __init__(self, aabb, res, sh_degree=0, alpha_init=1e-2, step_voxels=0.5, env_res=None,
+                 beta_voxels: float = 1.0):
+        super().__init__(aabb, res, sh_degree, alpha_init, step_voxels, env_res)
+        self.log_beta = torch.nn.Parameter(torch.tensor(math.log(max(beta_voxels, 0.5 * step_voxels + 1e-6))))
+        with torch.no_grad():
+            self.density.copy_(self.sphere_sdf())
+
+    @property
+    def beta(self) -> torch.Tensor:
+        """Beta in normalised units."""
+        return self.log_beta.exp().clamp_min(0.5 * self.step_voxels) * self.voxel_size
+
+    def sphere_sdf(self) -> torch.Tensor:
+        """(N,1) distance in voxels to the sphere inscribed in the box at half its smallest half-size: the
+        start without seeds (VolSDF's), a blob the photos carve."""
+        pts = self.vertex_points()
+        centre = (self.aabb[0] + self.aabb[1]) / 2
+        radius = 0.5 * float(((self.aabb[1] - self.aabb[0]) / 2).min())
+        return (((pts - centre).norm(dim=-1) - radius) / self.voxel_size)[:, None]
+
+    def vertex_points(self) -> torch.Tensor:
+        axes = [torch.linspace(float(self.aabb[0, i]), float(self.aabb[1, i]), self.res[i], device=self.aabb.device)
+                for i in range(3)]
+        return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+    def sigma(self, x: torch.Tensor, grid_grad: bool = True) -> torch.Tensor:
+        grid = self.density if grid_grad else self.density.detach()
+        sdf = trilinear(grid, self.res, self.to_grid(x), self.touched[0] if self.touched else None)[:, 0]
+        return render.sdf_density(sdf * self.voxel_size, self.beta)
+
+    empty_value = 4.0
+    """Outside the surface, a few voxels: a vertex outside the old box after a re-grid."""
+
+    def regridded(self, values: torch.Tensor, voxel_ratio: float) -> torch.Tensor:
+        """Distances stay distances: in voxels of the new grid."""
+        return values * voxel_ratio
+
+    def cell_min_sdf(self) -> torch.Tensor:
+        r = self.density.view(*self.res)
+        r = torch.minimum(r[:, :, 1:], r[:, :, :-1])
+        r = torch.minimum(r[:, 1:], r[:, :-1])
+        return torch.minimum(r[1:], r[:-1])
+
+    @torch.no_grad()
+    def cell_max_alpha(self) -> torch.Tensor:
+        """Density falls as the distance grows, and trilinear interpolation stays within the corners: the
+        smallest corner's distance gives a cell's largest density."""
+        sigma = render.sdf_density(self.cell_min_sdf() * self.voxel_size, self.beta)
+        return -torch.expm1(-sigma * self.step)
+
+    @torch.no_grad()
+    def cells_above(self, alpha: float) -> torch.Tensor:
+        return self.cell_max_alpha() > alpha
+
+    def eikonal_rows(self, rows: torch.Tensor, weight: float) -> tuple[torch.Tensor, float]:
+        """The eikonal term's gradient on ``rows`` (vertex indices), neighbours held as the TV pull holds
+        them: per row, the forward-difference gradient g (voxels per voxel, so |g| = 1 on a distance)
+        and d/ds of weight / M * sum (|g| - 1)^2. Returns (the (M,1) gradient, the term's mean)."""
+        res, strides = self.res, (self.res[1] * self.res[2], self.res[2], 1)
+        ijk = torch.stack([rows // strides[0], (rows // strides[1]) % res[1], rows % res[2]], 1)
+        inner = ((ijk < torch.tensor(res, device=rows.device) - 1).all(1))
+        r = rows[inner]
+        s = self.density.detach()[:, 0]
+        g = torch.stack([s[r + strides[d]] - s[r] for d in range(3)], 1)
+        n = g.norm(dim=1).clamp_min(1e-9)
+        term = (n - 1.0) ** 2
+        grad = torch.zeros(len(rows), 1, device=rows.device)
+        # d|g|/ds_v = -sum_d g_d / |g|: s_v enters every forward difference with a minus sign
+        grad[inner, 0] = 2.0 * (n - 1.0) * (-g.sum(1) / n) * (weight / max(len(r), 1))
+        return grad, float(term.mean()) if len(r) else 0.0
+
+    def spec(self) -> dict:
+        return dict(super().spec(), beta_voxels=float(self.log_beta.detach().exp()))
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> "SDFGridField":
+        field = cls(torch.tensor(spec["aabb"]), tuple(spec["res"]), spec["sh_degree"], spec["alpha_init"],
+                    spec["step_voxels"], spec.get("env_res"), spec.get("beta_voxels", 1.0))
         out = spec.get("outside")
         if out:
             field.outside = OutsideGrid(torch.tensor(out["aabb"]), out["res"], out["samples"], out["alpha_init"])
@@ -365,6 +468,8 @@ def fused_render_applies(field: GridField, rays_o: torch.Tensor) -> bool:
     """Whether the compiled render can take this batch (CPU float32, a degree it shades)."""
     from .grid import fused_ops
 
+    if field.kind != "grid":
+        return False
     k = fused_ops(field.density, field.colour, rays_o)
     return k is not None and field.sh_degree <= 2 and hasattr(k, "render_forward")
 

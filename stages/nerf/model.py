@@ -118,7 +118,10 @@ def render_views(model, views: Views, background, chunk: int = 8192, want_depth=
 
 
 def build_model(spec: dict):
-    return GridField.from_spec(spec) if spec["kind"] == "grid" else VanillaNeRF.from_spec(spec)
+    from .field import SDFGridField
+
+    kinds = {"grid": GridField, "sdf": SDFGridField}
+    return kinds[spec["kind"]].from_spec(spec) if spec["kind"] in kinds else VanillaNeRF.from_spec(spec)
 
 
 def load_model(nerf_dir, device="cpu"):

@@ -1,7 +1,7 @@
 """The field starts where the photos already agree: before the first step, the density grid is made
 opaque where the mvs stage's depths put a surface and clear in front of it along each ray (space
 carving), so that training refines a surface instead of finding one from fog; cells no depth speaks
-of keep the fresh grid's faint density."""
+of keep the fresh grid's faint density. A signed-distance grid starts as the distance to that surface."""
 from __future__ import annotations
 
 import torch
@@ -65,6 +65,19 @@ def seed_density(field: GridField, rays_o: torch.Tensor, rays_d: torch.Tensor, t
         free.index_add_(0, vertex(x), torch.ones(len(x), device=dev))
     opaque = (surf > 0) & (surf >= free)
     clear = (free > 0) & ~opaque
+    if field.kind == "sdf":
+        import numpy as np
+        from scipy.ndimage import distance_transform_edt
+
+        # a thin sheet about the opaque shell: a vertex's distance to it, less half a voxel (on a sphere's
+        # depths the median then renders 0.8 voxel in front and 90 % opaque; less a whole voxel, 1.5 in
+        # front; none, 0.15 in front and 78 % opaque). Unknown space stays outside: without masks the
+        # background's rays carve nothing in the box, and a solid there would wall the cameras in
+        shell = opaque.reshape(field.res).cpu().numpy()
+        dist = distance_transform_edt(~shell) if shell.any() else np.full(shell.shape, 4.0)
+        sdf = torch.from_numpy(dist.reshape(-1).astype(np.float32)).to(dev) - 0.5
+        field.density.data[:, 0] = sdf
+        return {"opaque_vertices": int(opaque.sum()), "clear_vertices": int(clear.sum()), "vertices": n}
     raw = field.density.data[:, 0]
     raw[opaque] = surface_log_density - field.shift
     raw[clear] = free_log_density - field.shift

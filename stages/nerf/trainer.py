@@ -18,7 +18,7 @@ import torch
 
 from .capacity import Visibility, choose_resolution, view_dependence
 from .data import TrainingError, Views
-from .field import GridField, OutsideGrid, render_grid
+from .field import GridField, OutsideGrid, SDFGridField, render_grid
 from .model import (
     DENSITY_RAW_BOUNDS,
     build_model,
@@ -121,7 +121,13 @@ class Trainer:
             self.decide(f"grid resolution {res[0]}x{res[1]}x{res[2]} from {why['resolution_limited_by']} "
                         f"(pixel footprint {why['pixel_footprint']:.4f}, voxel {why['voxel_size_target']:.4f} "
                         f"normalised units); coarse-to-fine levels {[list(l) for l in self.levels]}")
-            self.model = GridField(aabb_t, self.levels[0], 0, cfg.alpha_init, cfg.step_voxels, env_res).to(device)
+            if cfg.geometry == "sdf":
+                self.model = SDFGridField(aabb_t, self.levels[0], 0, cfg.alpha_init, cfg.step_voxels, env_res,
+                                          cfg.sdf_beta_voxels).to(device)
+                self.decide(f"geometry: a signed distance on the grid (VolSDF density, beta {cfg.sdf_beta_voxels:g} "
+                            f"voxels to start, eikonal weight {cfg.sdf_eikonal_weight:g})")
+            else:
+                self.model = GridField(aabb_t, self.levels[0], 0, cfg.alpha_init, cfg.step_voxels, env_res).to(device)
             if use_outside:
                 self.model.outside = OutsideGrid(aabb_t, cfg.outside_resolution, cfg.outside_samples,
                                                  cfg.alpha_init).to(device)
@@ -240,6 +246,8 @@ class Trainer:
             self.opt = RowAdam([self.model.density, self.model.colour], [cfg.lr_density, cfg.lr_colour],
                                bounds=[DENSITY_RAW_BOUNDS, None])
             aux = [{"params": [self.bg_raw], "lr": 1e-2}] if self.bg_raw.requires_grad else []
+            if isinstance(self.model, SDFGridField):
+                aux.append({"params": [self.model.log_beta], "lr": 1e-2})
             if self.model.env is not None:
                 aux.append({"params": [self.model.env], "lr": cfg.env_lr})
             if self.model.outside is not None:
@@ -308,6 +316,7 @@ class Trainer:
             loss.backward()
             if grid:
                 self.add_total_variation()
+                self.add_eikonal()
                 ok = self.opt.step(list(self.touched))
             else:
                 ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.model.parameters())
@@ -360,6 +369,27 @@ class Trainer:
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
             p.grad[rows] += tv_gradient_rows(p.detach(), m.res, rows, float(weight))
+
+    @torch.no_grad()
+    def add_eikonal(self):
+        """nerf.sdf_eikonal_weight: the eikonal pull on the distance grid's rows this step read
+        (SDFGridField.eikonal_rows), added to their gradient as the TV pull is."""
+        m = self.model
+        if not isinstance(m, SDFGridField) or self.cfg.sdf_eikonal_weight <= 0 or not self.touched[0]:
+            return
+        p = m.density
+        mark = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)
+        for r in self.touched[0]:
+            if r.dtype == torch.bool:
+                mark |= r
+            else:
+                mark[r.reshape(-1)] = True
+        rows = mark.nonzero().squeeze(1)
+        grad, term = m.eikonal_rows(rows, float(self.cfg.sdf_eikonal_weight))
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        p.grad[rows] += grad
+        self.eikonal_term = term
 
     @torch.no_grad()
     def holdout_psnr(self) -> float | None:
