@@ -69,6 +69,18 @@ def quality(report: dict) -> list[tuple[str, str]]:
     if t.get("holdout_psnr_textured_db") is not None:
         rows.append(("the textured mesh from those photos' cameras (PSNR on its pixels)",
                      f"{t['holdout_psnr_textured_db']:.1f} dB (vertex colours {t.get('holdout_psnr_vertex_db', float('nan')):.1f} dB)"))
+    depth = report.get("depth") or {}
+    ev = depth.get("held_out_evidence")
+    if ev:
+        fused = ("the mvs stage's (the plane sweep's), the field's only in their holes" if depth.get("merge_mvs") == "fill"
+                 else "per pixel, the one the photos score higher")
+        rows.append(("depths in the mesh", f"{fused}. On the {ev['views']} held-out photos the training photos confirm "
+                     f"the field's depth on {100 * ev['confirmed_fraction_field']:.1f} % of the pixels and the sweep's on "
+                     f"{100 * ev['confirmed_fraction_mvs']:.1f} %; where both have one they agree within 2 pixels on "
+                     f"{100 * (ev['agree_fraction'] or 0):.0f} %"
+                     + (". The field's extra depths are photo-consistent but lie further from the measured surfaces "
+                        "of the robovision suite, so the sweep's are fused (docs/decisions.md: depth.merge_mvs)"
+                        if depth.get("merge_mvs") == "fill" else "")))
     err = (report.get("mesh") or {}).get("error") or {}
     if err.get("chamfer_rel_diagonal") is not None:
         rows.append(("mesh error against the truth (Chamfer distance)",

@@ -86,6 +86,24 @@ def aggregate_top_k(scores: torch.Tensor, k: int) -> torch.Tensor:
     return scores.topk(k, dim=-1).values.mean(-1)
 
 
+def depth_map_scores(ref_gray: torch.Tensor, K_ref: np.ndarray, c2w_ref: np.ndarray, z: np.ndarray, sources: list,
+                     offsets: np.ndarray, top_k: int = 2, min_std: float = 0.01, chunk: int = 4096) -> np.ndarray:
+    """(H,W) photo-consistency of a depth map as it is (no search): each pixel's best-``top_k`` NCC with
+    the ``sources`` at its depth z (camera z, 0: no depth); NO_SCORE where there is no depth or no
+    source can judge."""
+    out = np.full(z.shape, NO_SCORE, np.float32)
+    rows, cols = np.nonzero(z > 0)
+    if len(rows) == 0 or not sources:
+        return out
+    pixels = np.stack([cols, rows], 1).astype(np.float64)
+    z_px = torch.from_numpy(z[rows, cols].astype(np.float64))[:, None]
+    scores = [aggregate_top_k(ncc_scores(ref_gray, K_ref, c2w_ref, pixels[s:s + chunk], z_px[s:s + chunk], sources,
+                                         offsets, min_std), top_k)[:, 0].cpu().numpy()
+              for s in range(0, len(pixels), chunk)]
+    out[rows, cols] = np.concatenate(scores)
+    return out
+
+
 def choose_sources(c2ws: list, ref: int, centre: np.ndarray, count: int, min_angle_deg: float = 3.0,
                    max_angle_deg: float = 60.0) -> list[int]:
     """Indices of the ``count`` views whose direction to ``centre`` is closest to the reference's, but

@@ -9,7 +9,8 @@ Artifacts in OUT/depth/:
                   photometric refinement; photometric_score (H,W) float32, the winning NCC (-1: not
                   judged); ray_depth_median / ray_depth_expected (H,W) float32 ray distances;
                   confidence (H,W) float32 accumulated opacity; rgb (H,W,3) uint8; normals (H,W,3)
-                  float16 (scene frame)
+                  float16 (scene frame); z_depth_field (H,W) float32, with the mvs depths merged: the field's
+                  own refined depth before the merge
   preview/<name>.png   colour-mapped depth | confidence, for people
   views.json      per view: name, valid pixel fraction, why pixels were dropped, refinement figures, the
                   fraction of its fused depths that are the mvs stage's
@@ -30,9 +31,30 @@ from .views import DepthViews
 from .workers import ray_views
 
 NAME = "depth"
-VERSION = 6
+VERSION = 7
 REQUIRES = ("rays", "mvs", "nerf")
 SECTION = "depth"
+
+
+def held_out_evidence(out_dir, views: DepthViews, names: list[str], cfg) -> dict | None:
+    """evidence.compare_on_held_out on this stage's held-out views: the field's own depths (before the
+    merge) and the mvs stage's, from the files just written."""
+    from .evidence import compare_on_held_out
+
+    index = {n: i for i, n in enumerate(views.names)}
+    held = [index[n] for n in names if n in views.held]
+    train = [index[n] for n in views.names if n not in views.held]
+    field_z, mvs_z = {}, {}
+    for i in held:
+        with np.load(out_dir / f"{views.names[i]}.npz") as f:
+            if "z_depth_field" not in f.files:
+                continue
+            field_z[i] = f["z_depth_field"]
+        with np.load(views.mvs_dir / f"{views.names[i]}.npz") as f:
+            mvs_z[i] = f["z_depth"]
+    if not field_z or not train:
+        return None
+    return compare_on_held_out(held, train, field_z, mvs_z, views.grays_t, views.work, views.centre, views.min_std, cfg)
 
 
 def run(ctx: StageContext) -> dict:
@@ -145,6 +167,14 @@ def run(ctx: StageContext) -> dict:
                 + ("the field's where the photos judge it better" if merge == "score" else
                    "the field fills none of their holes: depth.fill_radius_px 0" if cfg.fill_radius_px == 0 and
                    not views.has_masks else "the field fills their holes") + ")")
+    if model is not None and report["merge_mvs"] != "off":
+        evidence = held_out_evidence(ctx.out_dir, views, names, cfg)
+        if evidence is not None:
+            report["held_out_evidence"] = evidence
+            ctx.log(f"[depth] on the {evidence['views']} held-out views, judged by the training photos: depths the "
+                    f"photos confirm on {100 * evidence['confirmed_fraction_field']:.1f} % of the pixels from the field, "
+                    f"{100 * evidence['confirmed_fraction_mvs']:.1f} % from the mvs stage; where both have one they "
+                    f"agree within 2 px on {100 * (evidence['agree_fraction'] or 0):.0f} %")
     if selection is not None:
         report["view_selection"] = selection
     if min_views > 0:

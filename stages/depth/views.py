@@ -35,6 +35,7 @@ class DepthViews:
                              "no depth (mvs.sweep auto skips the sweep on a capture with masks): set mvs.sweep=always")
         self.mvs_rows = {r["name"]: r for r in mvs["views"]}
         train, held = read_split(self.rays_dir)
+        self.held = set(held)
         self.device = torch.device(device)
         self.model = spec = self.background = None
         self.exposure_gain = 1.0
@@ -125,6 +126,7 @@ class DepthViews:
                 # than the sweep's aggregated one, so this leans to the field)
                 with np.load(self.mvs_dir / f"{name}.npz") as f:
                     z_mvs, s_mvs = f["z_depth"], f["photometric_score"]
+                arrays["z_depth_field"] = np.where(ok, z, 0.0).astype(np.float32)  # what the field alone gave
                 s_field = arrays.get("photometric_score", np.full(z.shape, -1.0, np.float32))
                 if merge == "fill" and cfg.fill_radius_px >= 0 and not self.has_masks:
                     import cv2

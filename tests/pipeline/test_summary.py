@@ -119,3 +119,14 @@ def test_the_page_puts_the_summary_first(real):
     raw = page.index("<details><summary>All figures")
     assert "chamfer_rel_diagonal" not in page[:raw]
     assert "Textured mesh" in page
+
+
+def test_the_depths_in_the_mesh_are_said_with_both_sources_figures(real):
+    _, report, _, _ = real
+    assert "depths in the mesh" not in dict(summary.quality(report))  # the sample's masks: the field's alone
+    r = copy.deepcopy(report)
+    r["depth"].update(merge_mvs="fill", held_out_evidence={
+        "views": 2, "confirmed_fraction_field": 0.3078, "confirmed_fraction_mvs": 0.1909, "shared_fraction": 0.18,
+        "agree_fraction": 0.869, "median_ncc_shared_field": 0.85, "median_ncc_shared_mvs": 0.84})
+    line = dict(summary.quality(r))["depths in the mesh"]
+    assert "30.8 %" in line and "19.1 %" in line and "87 %" in line and "the sweep's are fused" in line
