@@ -100,6 +100,8 @@ SUITE_METHODS = {
     "abl37-masks": method("field-on-suite") + method("abl37-field") + method("abl37-masks"),
     "abl37-seed": method("field-on-suite") + method("abl37-field") + method("abl37-seed"),
     "abl37-prior": method("field-on-suite") + method("abl37-field") + method("abl37-seed") + method("abl37-prior"),
+    "abl37-judged": method("field-on-suite") + method("abl37-field") + method("abl37-seed") + method("abl37-prior")
+    + method("abl37-judged"),
     "abl37-sdf": method("field-on-suite") + method("abl37-field") + method("abl37-seed") + method("abl37-prior")
     + method("abl37-sdf"),
     "field-masks": method("field-on-suite") + method("abl37-all-masks"),
@@ -153,8 +155,8 @@ SUITE_JOBS = ([J(s, "ours", 0) for s in SUITE_SCENES] + [J(s, "sgbm", 0) for s i
                        + [J(s, "nerf", 60) for s in SUITE_SCENES] + [J(s, "nerf-ds", 60) for s in SUITE_SCENES]
                        + [J(s, "fixed", 60) for s in SUITE_SCENES]
                        + [J(s, m, 60) for s in ABLATION_SCENES for m in ("abl-none", "abl-tv", "abl-distortion")]
-                       + [J(s, m, 0) for m in ("abl37-field", "abl37-masks", "abl37-seed", "abl37-prior", "abl37-sdf",
-                                                 "field-masks")
+                       + [J(s, m, 0) for m in ("abl37-field", "abl37-masks", "abl37-seed", "abl37-prior", "abl37-judged",
+                                                 "abl37-sdf", "field-masks")
                           for s in SUITE_SCENES])
 """Cheapest rows first, so a cut-short run still fills the suite's main columns."""
 LISTS["standard"] = LISTS["standard"] + SUITE_JOBS

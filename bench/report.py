@@ -215,7 +215,9 @@ def suite_tables(res: dict) -> list[str]:
 
 ISSUE37_ROWS = [("sweep alone (the mvs depths, no field)", "mvs-320"), ("field alone", "abl37-field"),
                 ("+ automatic masks", "abl37-masks"), ("+ sweep initialisation", "abl37-seed"),
-                ("+ sweep initialisation + depth prior", "abl37-prior"), ("+ SDF", None),
+                ("+ sweep initialisation + depth prior", "abl37-prior"),
+                ("+ sweep initialisation + depth prior, the depths no photo judges dropped", "abl37-judged"),
+                ("+ sweep initialisation + depth prior + SDF", "abl37-sdf"),
                 ("all: the defaults (seed, prior, outside grid, the mvs depths fused)", "field"),
                 ("all + automatic masks (the mvs depths fused inside them)", "field-masks")]
 
@@ -254,6 +256,36 @@ def issue37_ablation(res: dict) -> list[str]:
     for scene in SUITE_SCENES:
         L.append(f"| {scene[3:]} | " + " | ".join(
             _f(_pct(runs[(scene, m)].get("chamfer_rel_diagonal"))) if (scene, m) in runs else "–" for m in methods) + " |")
+    return L + [""] + issue37_per_capture(runs)
+
+
+def issue37_per_capture(runs: dict, method: str = "field") -> list[str]:
+    """The defaults per capture against issue 37's targets (Chamfer <= 1.5 %, gap <= 2 dB), and where the
+    Chamfer goes: precision (the mesh within 1 % of the diagonal of the reference) against recall (the
+    reference within 1 % of the mesh). The references are partial scans: mesh beyond them counts as error."""
+    rows = [(s, runs[(s, method)]) for s in SUITE_SCENES if (s, method) in runs]
+    if not rows:
+        return []
+    L = [f"The defaults (`{method}`) per capture against the targets (Chamfer <= 1.5 %, gap <= 2 dB), and where "
+         "the error lies. Precision: the mesh within 1 % of the diagonal of the partial reference; recall: the "
+         "reference within 1 % of the mesh. The training views' backgrounds are learnt by the outside grid, one "
+         "view each, and do not carry to the held-out views.", "",
+         "| capture | Chamfer % | precision | recall | held-out PSNR dB (photo / object) | gap dB | what the figures say |",
+         "|---|---:|---:|---:|---:|---:|---|"]
+    for scene, r in rows:
+        ch, p, rc = r.get("chamfer_rel_diagonal"), r.get("precision"), r.get("recall")
+        gap = (r["psnr_train_db"] - r["psnr_heldout_db"]) if r.get("psnr_train_db") is not None and \
+            r.get("psnr_heldout_db") is not None else None
+        said = []
+        if ch is not None and ch > 0.015 and p is not None and rc is not None and rc >= 0.9 and p < rc:
+            said.append(f"Chamfer over the target: {100 * (1 - p):.0f} % of the mesh lies beyond 1 % of the reference, "
+                        f"which the mesh covers to {100 * rc:.0f} %")
+        if gap is not None and gap > 2.0 and r.get("psnr_heldout_object_db") is not None:
+            said.append(f"gap over the target: the held-out error lies off the object (the object "
+                        f"{r['psnr_heldout_object_db'] - r['psnr_heldout_db']:.1f} dB above the whole photo)")
+        L.append(f"| {scene[3:]} | {_f(_pct(ch))} | {_f(p, '{:.3f}')} | {_f(rc, '{:.3f}')} | "
+                 f"{_f(r.get('psnr_heldout_db'))} / {_f(r.get('psnr_heldout_object_db'))} | {_f(gap)} | "
+                 f"{'; '.join(said) or 'within the targets'} |")
     return L + [""]
 
 
