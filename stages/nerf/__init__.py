@@ -154,7 +154,7 @@ def run(ctx: StageContext) -> dict:
                         "capacity": trainer.capacity, "seen_cells": trainer.seen_info, "geometry": model.kind})
     if model.kind == "sdf":
         figures.update({"sdf_beta_voxels": round(float(model.log_beta.detach().exp()), 4),
-                        "sdf_eikonal_term": round(getattr(trainer, "eikonal_term", 0.0), 5)})
+                        "sdf_eikonal_term": round(trainer.eikonal_term, 5)})
     if rows:
         train_db = f"{figures['train_psnr_db']:.2f} dB" if figures["train_psnr_db"] is not None else "not rendered"
         ctx.log(f"[nerf] held-out PSNR {figures['holdout_psnr_db']:.2f} dB, SSIM {figures['holdout_ssim']:.3f} "

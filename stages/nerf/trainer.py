@@ -83,6 +83,17 @@ def load_checkpoint(path: Path, device) -> dict | None:
         return None
 
 
+def rows_read(p: torch.Tensor, reads: list) -> torch.Tensor:
+    """The row indices of grid ``p`` that a step's reads recorded (row masks or corner-index tensors)."""
+    mark = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)
+    for r in reads:
+        if r.dtype == torch.bool:
+            mark |= r
+        else:
+            mark[r.reshape(-1)] = True
+    return mark.nonzero().squeeze(1)
+
+
 class Trainer:
     def __init__(self, cfg, train: Views, held: Views, cams_train: list, aabb: np.ndarray, has_masks: bool,
                  device, log, masks_train=None, checkpoint: Path | None = None, depth_prior=None):
@@ -92,6 +103,8 @@ class Trainer:
         self.decisions: list[str] = []
         self.curve: list[dict] = []
         self.events: dict = {"nonfinite_steps": 0, "lr_drops": 0}
+        self.eikonal_term = 0.0
+        """The signed-distance grid's last eikonal term (the report's sdf_eikonal_term)."""
         torch.manual_seed(cfg.seed)
         self.gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
         self.bg_raw = torch.zeros(3, device=device, requires_grad=not has_masks)
@@ -359,13 +372,7 @@ class Trainer:
                 mark = reads[0] if one else k.touched_rows(p.row_grad, list(reads))[0]
                 k.tv_add_rows(p.detach(), p.row_grad, mark, list(m.res), float(weight))
                 continue
-            mark = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)
-            for r in reads:
-                if r.dtype == torch.bool:
-                    mark |= r
-                else:
-                    mark[r.reshape(-1)] = True
-            rows = mark.nonzero().squeeze(1)
+            rows = rows_read(p, reads)
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
             p.grad[rows] += tv_gradient_rows(p.detach(), m.res, rows, float(weight))
@@ -378,13 +385,7 @@ class Trainer:
         if not isinstance(m, SDFGridField) or self.cfg.sdf_eikonal_weight <= 0 or not self.touched[0]:
             return
         p = m.density
-        mark = torch.zeros(p.shape[0], dtype=torch.bool, device=p.device)
-        for r in self.touched[0]:
-            if r.dtype == torch.bool:
-                mark |= r
-            else:
-                mark[r.reshape(-1)] = True
-        rows = mark.nonzero().squeeze(1)
+        rows = rows_read(p, self.touched[0])
         grad, term = m.eikonal_rows(rows, float(self.cfg.sdf_eikonal_weight))
         if p.grad is None:
             p.grad = torch.zeros_like(p)

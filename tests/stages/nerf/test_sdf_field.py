@@ -104,5 +104,5 @@ def test_a_saved_sdf_field_loads_as_one():
 
     field = SDFGridField(BOX, (9, 9, 9), beta_voxels=2.0)
     again = build_model(field.spec())
-    assert isinstance(again, SDFGridField) and abs(math.exp(float(again.log_beta)) - 2.0) < 1e-5
+    assert isinstance(again, SDFGridField) and abs(math.exp(float(again.log_beta.detach())) - 2.0) < 1e-5
     assert type(build_model(GridField(BOX, (9, 9, 9)).spec())) is GridField
