@@ -27,6 +27,14 @@ def contract(u: torch.Tensor) -> torch.Tensor:
     return torch.where(far, (2.0 - 1.0 / n_safe) * u / n_safe, u)
 
 
+def over_cell_corners(vertices: torch.Tensor, pairwise) -> torch.Tensor:
+    """(X,Y,Z) vertex values -> (X-1,Y-1,Z-1): ``pairwise`` (torch.maximum, torch.minimum) of each cell's 8
+    corners, as three pairwise passes along z, y, x (a few elementwise passes instead of a pooling)."""
+    r = pairwise(vertices[:, :, 1:], vertices[:, :, :-1])
+    r = pairwise(r[:, 1:], r[:, :-1])
+    return pairwise(r[1:], r[:-1])
+
+
 class OutsideGrid(torch.nn.Module):
     """What lies beyond the object box, for photos without masks: a coarse density and colour grid over
     the contracted surroundings of the box it was made for (the first, unshrunk one), rendered along each
@@ -215,10 +223,7 @@ class GridField(torch.nn.Module):
     def cell_max_raw(self) -> torch.Tensor:
         """The largest raw density over each cell's 8 corners, as three pairwise maxima (along z, y, x):
         a few elementwise passes instead of max_pool3d, which was most of an occupancy update."""
-        r = self.density.view(*self.res)
-        r = torch.maximum(r[:, :, 1:], r[:, :, :-1])
-        r = torch.maximum(r[:, 1:], r[:, :-1])
-        return torch.maximum(r[1:], r[:-1])
+        return over_cell_corners(self.density.view(*self.res), torch.maximum)
 
     @torch.no_grad()
     def cell_max_alpha(self) -> torch.Tensor:
@@ -306,10 +311,7 @@ class SDFGridField(GridField):
         return values * voxel_ratio
 
     def cell_min_sdf(self) -> torch.Tensor:
-        r = self.density.view(*self.res)
-        r = torch.minimum(r[:, :, 1:], r[:, :, :-1])
-        r = torch.minimum(r[:, 1:], r[:, :-1])
-        return torch.minimum(r[1:], r[:-1])
+        return over_cell_corners(self.density.view(*self.res), torch.minimum)
 
     @torch.no_grad()
     def cell_max_alpha(self) -> torch.Tensor:
