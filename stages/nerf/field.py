@@ -27,6 +27,13 @@ def contract(u: torch.Tensor) -> torch.Tensor:
     return torch.where(far, (2.0 - 1.0 / n_safe) * u / n_safe, u)
 
 
+def lattice_points(aabb: torch.Tensor, res: tuple) -> torch.Tensor:
+    """(prod(res),3) vertex positions of a grid of ``res`` vertices spanning the box ``aabb``, in the grids'
+    flat row order (x slowest)."""
+    axes = [torch.linspace(float(aabb[0, i]), float(aabb[1, i]), res[i], device=aabb.device) for i in range(3)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
 def over_cell_corners(vertices: torch.Tensor, pairwise) -> torch.Tensor:
     """(X,Y,Z) vertex values -> (X-1,Y-1,Z-1): ``pairwise`` (torch.maximum, torch.minimum) of each cell's 8
     corners, as three pairwise passes along z, y, x (a few elementwise passes instead of a pooling)."""
@@ -184,9 +191,7 @@ class GridField(torch.nn.Module):
     def resample(self, aabb: torch.Tensor, res: tuple[int, int, int]) -> None:
         """Re-grid over a new box and resolution (coarse-to-fine, shrinking to the occupied box)."""
         res = tuple(int(r) for r in res)
-        axes = [torch.linspace(float(aabb[0, i]), float(aabb[1, i]), res[i], device=self.aabb.device)
-                for i in range(3)]
-        pts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        pts = lattice_points(aabb.to(self.aabb.device), res)
         g = self.to_grid(pts)
         dens, col = [], []
         for chunk in torch.split(g, 1 << 18):
@@ -247,6 +252,11 @@ class GridField(torch.nn.Module):
         return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
     # ------------------------------------------------------------------ serialisation
+    @staticmethod
+    def spec_arguments(spec: dict) -> dict:
+        """A subclass's own constructor arguments, from its spec."""
+        return {}
+
     def spec(self) -> dict:
         return {"kind": self.kind, "res": list(self.res), "sh_degree": self.sh_degree,
                 "aabb": self.aabb.tolist(), "alpha_init": self.alpha_init, "step_voxels": self.step_voxels,
@@ -256,7 +266,7 @@ class GridField(torch.nn.Module):
     @classmethod
     def from_spec(cls, spec: dict) -> "GridField":
         field = cls(torch.tensor(spec["aabb"]), tuple(spec["res"]), spec["sh_degree"], spec["alpha_init"],
-                    spec["step_voxels"], spec.get("env_res"))
+                    spec["step_voxels"], spec.get("env_res"), **cls.spec_arguments(spec))
         out = spec.get("outside")
         if out:
             field.outside = OutsideGrid(torch.tensor(out["aabb"]), out["res"], out["samples"], out["alpha_init"])
@@ -294,9 +304,7 @@ class SDFGridField(GridField):
         return (((pts - centre).norm(dim=-1) - radius) / self.voxel_size)[:, None]
 
     def vertex_points(self) -> torch.Tensor:
-        axes = [torch.linspace(float(self.aabb[0, i]), float(self.aabb[1, i]), self.res[i], device=self.aabb.device)
-                for i in range(3)]
-        return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        return lattice_points(self.aabb, self.res)
 
     def sigma(self, x: torch.Tensor, grid_grad: bool = True) -> torch.Tensor:
         grid = self.density if grid_grad else self.density.detach()
@@ -344,14 +352,9 @@ class SDFGridField(GridField):
     def spec(self) -> dict:
         return dict(super().spec(), beta_voxels=float(self.log_beta.detach().exp()))
 
-    @classmethod
-    def from_spec(cls, spec: dict) -> "SDFGridField":
-        field = cls(torch.tensor(spec["aabb"]), tuple(spec["res"]), spec["sh_degree"], spec["alpha_init"],
-                    spec["step_voxels"], spec.get("env_res"), spec.get("beta_voxels", 1.0))
-        out = spec.get("outside")
-        if out:
-            field.outside = OutsideGrid(torch.tensor(out["aabb"]), out["res"], out["samples"], out["alpha_init"])
-        return field
+    @staticmethod
+    def spec_arguments(spec: dict) -> dict:
+        return {"beta_voxels": spec.get("beta_voxels", 1.0)}
 
 
 # ---------------------------------------------------------------------------------- marching
