@@ -266,10 +266,8 @@ def issue37_per_capture(runs: dict, method: str = "field") -> list[str]:
     rows = [(s, runs[(s, method)]) for s in SUITE_SCENES if (s, method) in runs]
     if not rows:
         return []
-    L = [f"The defaults (`{method}`) per capture against the targets (Chamfer <= 1.5 %, gap <= 2 dB), and where "
-         "the error lies. Precision: the mesh within 1 % of the diagonal of the partial reference; recall: the "
-         "reference within 1 % of the mesh. The training views' backgrounds are learnt by the outside grid, one "
-         "view each, and do not carry to the held-out views.", "",
+    L = [f"The defaults (`{method}`) per capture against the targets (Chamfer <= 1.5 %, gap <= 2 dB); precision and "
+         "recall at 1 % of the diagonal (docs/notes/2026-12-24-the-sdf-and-the-evidence-for-the-depths.md).", "",
          "| capture | Chamfer % | precision | recall | held-out PSNR dB (photo / object) | gap dB | what the figures say |",
          "|---|---:|---:|---:|---:|---:|---|"]
     for scene, r in rows:
