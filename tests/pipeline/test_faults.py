@@ -53,9 +53,10 @@ def _cfg():
     return load_config("tiny", overrides=POSED_FULL_SETS)
 
 
-# the nerf case retrains the field (~50 s): `make test-all` runs it; a kill during training and its rerun are
-# in test_signal_during_training_then_rerun_gives_the_same_mesh, which `make test` keeps
-@pytest.mark.parametrize("stage", ["mvs", pytest.param("nerf", marks=pytest.mark.slow)] + LATER[2:])
+# the mvs and nerf cases retrain the field (~50 s each): `make test-all` runs them; a kill during training
+# and its rerun are in test_signal_during_training_then_rerun_gives_the_same_mesh, which `make test` keeps,
+# and the depth, fuse and mesh cases test the same resume on the stages after the field
+@pytest.mark.parametrize("stage", [pytest.param(s, marks=pytest.mark.slow) for s in ("mvs", "nerf")] + LATER[2:])
 def test_crash_in_a_stage_keeps_the_finished_ones_and_the_rerun_matches(stage, posed_full_run, tmp_path, monkeypatch):
     import importlib
 

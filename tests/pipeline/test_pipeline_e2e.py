@@ -277,6 +277,9 @@ def test_report_3d_view_draws_the_mesh_in_headless_chromium(posed_full_run, tmp_
     assert textured == 1
     assert coloured > 0.2 * drawn, (coloured, drawn)
 
+# ~150 s on 2 cores, a tenth of `make test`: `make test-all` runs it, and `make bench-suite` measures all
+# eight robovision captures at the balanced preset
+@pytest.mark.slow
 def test_robovision_mesh_against_its_reference_cloud(tmp_path):
     """The real object with its calibrated cameras (metres) as --poses: the exported mesh, mapped back to
     the cameras' frame, against the PMVS reference cloud (metres; the mesh cropped to the cloud's box).
