@@ -83,10 +83,7 @@ def plane_sweep(ref: np.ndarray, K_ref: np.ndarray, c2w_ref: np.ndarray, sources
             per_source.append(window_ncc(ref, ref_mu, ref_sd, warped, inside, radius, min_std))
         score = top_k_mean(per_source, top_k) if per_source else np.full(shape, NO_SCORE, np.float32)
         if aggregate_radius > 0:
-            judged = (score > NO_SCORE).astype(np.float32)
-            n = box_mean(judged, aggregate_radius)
-            total = box_mean(np.where(score > NO_SCORE, score, 0.0).astype(np.float32), aggregate_radius)
-            score = np.where((score > NO_SCORE) & (n > 0.5), total / np.maximum(n, 1e-6), NO_SCORE).astype(np.float32)
+            score = aggregate_scores(score, aggregate_radius)
         if z_lo is not None:
             score = np.where((z >= z_lo) & (z <= z_hi), score, NO_SCORE).astype(np.float32)
         # the plane after the current winner: the winner's far neighbour
@@ -301,15 +298,43 @@ def _source_maps(K_ref, c2w_ref, K_src, c2w_src, shape):
     return Ap, b.astype(np.float32)
 
 
+def aggregate_scores(score: np.ndarray, radius: int) -> np.ndarray:
+    """Cost aggregation: each judged pixel's score averaged over the judged pixels of its (2r+1)^2
+    neighbourhood (neighbours on one surface vote together); NO_SCORE where fewer than half are judged."""
+    judged = (score > NO_SCORE).astype(np.float32)
+    n = box_mean(judged, radius)
+    total = box_mean(np.where(score > NO_SCORE, score, 0.0).astype(np.float32), radius)
+    return np.where((score > NO_SCORE) & (n > 0.5), total / np.maximum(n, 1e-6), NO_SCORE).astype(np.float32)
+
+
+def grow_depths(z: np.ndarray, rings: int) -> np.ndarray:
+    """``z`` (H,W; 0 = no depth) grown into its holes by ``rings`` pixels, each new pixel the mean of its
+    3x3 neighbours' depths: a window at the rim of a depth map then lies on depths everywhere, as a
+    fronto-parallel patch about the rim pixel would."""
+    z = np.asarray(z, np.float32).copy()
+    for _ in range(int(rings)):
+        has = (z > 0).astype(np.float32)
+        if has.all() or not has.any():
+            break
+        n = box_mean(has, 1)
+        mean = box_mean(z * has, 1) / np.maximum(n, 1e-6)
+        z = np.where(has > 0, z, np.where(n > 0, mean, 0.0)).astype(np.float32)
+    return z
+
+
 def depth_map_sweep(ref: np.ndarray, K_ref: np.ndarray, c2w_ref: np.ndarray, sources: list, z_init: np.ndarray,
                     steps: np.ndarray, radius: int = 2, top_k: int = 2, min_std: float = 0.01,
-                    wanted: np.ndarray | None = None):
+                    wanted: np.ndarray | None = None, aggregate_radius: int = 0, grow_rim: bool = False):
     """Each pixel's depth searched along its own ray around ``z_init`` (H,W; 0 = no depth): hypothesis k
     is z_init * exp(steps[k]) (``steps`` ascending log-depth offsets), scored by the NCC of windows in
     which every pixel sits at its own hypothesis (the window follows the surface ``z_init`` describes,
     not a fronto-parallel plane), best refined by a parabola. One remap per source per hypothesis, so a
     full image costs a few plane-sweep planes. ``wanted`` (H,W bool): the pixels whose depth is asked
     for (default: all with z_init > 0); the others' z_init only shapes their neighbours' windows.
+    ``aggregate_radius`` > 0 averages each hypothesis's score over the neighbourhood before the winner
+    is taken: hypothesis k of neighbouring pixels lies on one surface, ``z_init``'s moved by one offset.
+    ``grow_rim``: the depths grown under the windows that reach past the rim of ``z_init`` (grow_depths),
+    so that the rim pixels are judged too; without it their windows are incomplete and judge nothing.
     Returns (z (H,W), score (H,W)); 0 / NO_SCORE where not wanted or nothing was judged."""
     import cv2
 
@@ -318,6 +343,9 @@ def depth_map_sweep(ref: np.ndarray, K_ref: np.ndarray, c2w_ref: np.ndarray, sou
     steps = np.asarray(steps, np.float64)
     has = np.asarray(z_init) > 0
     z0 = np.where(has, z_init, 0.0).astype(np.float32)
+    if grow_rim:
+        z0 = grow_depths(z0, radius + aggregate_radius)  # only has's pixels are still asked for
+    covered = z0 > 0
     ref_mu, ref_sd = window_stats(ref, radius)
     maps = [_source_maps(K_ref, c2w_ref, K, c2w, shape) + (np.ascontiguousarray(g, np.float32),)
             for g, K, c2w in sources]
@@ -332,11 +360,13 @@ def depth_map_sweep(ref: np.ndarray, K_ref: np.ndarray, c2w_ref: np.ndarray, sou
             mx = (z * Ap[0] + b[0]) / w - 0.5  # OpenCV indexes pixel centres at integers
             my = (z * Ap[1] + b[1]) / w - 0.5
             Hs, Ws = gray.shape
-            inside = front & has & (mx >= 0) & (mx <= Ws - 1) & (my >= 0) & (my <= Hs - 1)
+            inside = front & covered & (mx >= 0) & (mx <= Ws - 1) & (my >= 0) & (my <= Hs - 1)
             warped = cv2.remap(gray, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
             per_source.append(window_ncc(ref, ref_mu, ref_sd, warped, inside, radius, min_std))
         scores[k] = top_k_mean(per_source, top_k)
+        if aggregate_radius > 0:
+            scores[k] = aggregate_scores(scores[k], aggregate_radius)
     best_k = scores.argmax(0)
     best = np.take_along_axis(scores, best_k[None], 0)[0]
     judged = has & (best > NO_SCORE) & (True if wanted is None else np.asarray(wanted, bool))

@@ -57,6 +57,15 @@ class DepthConfig:
     refine_search_px: list[float] = field(default_factory=lambda: [-4.0, 16.0])
     """Sweep range along the ray, from the rendered depth, in pixel footprints at the view's depth
     (negative: towards the camera). Longer behind: a false floor sits in front of the true surface."""
+    refine_search: Literal["ray", "surface"] = "surface"
+    """How the refinement compares views: 'surface', windows that follow the rendered surface (every pixel
+    at its own depth), the whole surface moved along the rays one offset at a time, each offset's scores
+    aggregated over ``refine_aggregate_radius`` before the winner is taken (the mvs stage's cost
+    aggregation); 'ray', a fronto-parallel patch about each pixel moved alone along its ray. Surface:
+    the masked fields' depths on the robovision suite 1.19 against 1.52 % median Chamfer, the sample's
+    0.188 against 0.227 %, at a third of the time (docs/decisions.md: depth.refine_search)."""
+    refine_aggregate_radius: int = 2
+    """'surface' only: each offset's score averaged over this radius (0: none)."""
     refine_step_px: float = 1.0
     """Sweep step, in pixel footprints; the winner is refined on a grid 4x finer."""
     refine_patch_radius: int = 2

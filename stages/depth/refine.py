@@ -28,10 +28,24 @@ def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cam
     lo, hi = cfg.refine_search_px
     along_ray = np.arange(lo, hi + 1e-9, cfg.refine_step_px) * footprint
     sources = [(grays[j], np.asarray(cams[j]["K"], np.float64), np.asarray(cams[j]["c2w"], np.float64)) for j in src]
-    pixels = np.stack([cols, rows], 1)
-    z_best, s_best, _ = photoconsistency.sweep_depth(
-        grays[index], K, np.asarray(c["c2w"], np.float64), pixels, z[rows, cols].astype(np.float64), sources,
-        photoconsistency.patch_offsets(cfg.refine_patch_radius, 1), along_ray, top_k=cfg.refine_top_k, min_std=min_std)
+    if cfg.refine_search == "surface":
+        from vision import stereo
+
+        # hypothesis k: the rendered surface moved along every ray by the same number of footprints, so
+        # that neighbours' scores at one k are of one surface and can be aggregated
+        focal = float(np.sqrt(K[0, 0] * K[1, 1]))
+        steps = np.log1p(np.arange(lo, hi + 1e-9, cfg.refine_step_px) / focal)
+        z_map, s_map = stereo.depth_map_sweep(
+            np.asarray(grays[index], np.float32), K, np.asarray(c["c2w"], np.float64),
+            [(np.asarray(g, np.float32), Kj, c2w) for g, Kj, c2w in sources], np.where(ok, z, 0.0), steps,
+            cfg.refine_patch_radius, cfg.refine_top_k, min_std, ok, cfg.refine_aggregate_radius, grow_rim=True)
+        z_best, s_best = z_map[rows, cols], s_map[rows, cols]
+    else:
+        pixels = np.stack([cols, rows], 1)
+        z_best, s_best, _ = photoconsistency.sweep_depth(
+            grays[index], K, np.asarray(c["c2w"], np.float64), pixels, z[rows, cols].astype(np.float64), sources,
+            photoconsistency.patch_offsets(cfg.refine_patch_radius, 1), along_ray, top_k=cfg.refine_top_k,
+            min_std=min_std)
     use = s_best >= cfg.refine_min_score
     # judged and found wanting: no depth in the range looks like the photos (occluded, specular, or the
     # rendered depth is off by more than the range). Unjudged (textureless, seen by no source): the

@@ -84,6 +84,41 @@ def test_depth_map_sweep_refines_a_coarse_depth_map():
     assert np.all(z[10:20, 10:20] == 0) and np.all(score[10:20, 10:20] == stereo.NO_SCORE)
 
 
+def test_aggregating_each_offsets_scores_over_neighbours_beats_noise():
+    """Photos with noise at 0.8 of the texture's contrast: the surface-following sweep with each offset's
+    scores averaged over 5x5 neighbours lands nearer the true plane, and strays a footprint far less often."""
+    rng = np.random.default_rng(0)
+
+    def noisy(c2w):
+        img = _np(render_plane(c2w)[0])
+        return np.clip(img + rng.normal(0.0, 0.1, img.shape).astype(np.float32), 0, 1)
+
+    z_true = render_plane(REF)[1]
+    footprint = z_true / K[0, 0]
+    ref, srcs = noisy(REF), [(noisy(c), K, c) for c in SOURCES]
+    steps = np.arange(-6, 7) * np.log1p(1.0 / K[0, 0])
+    inner = np.zeros((H, W), bool)
+    inner[8:-8, 8:-8] = True
+    errors = {}
+    for radius in (0, 2):
+        z, _ = stereo.depth_map_sweep(ref, K, REF, srcs, z_true + 3 * footprint, steps, 2, 2, 0.01, None, radius)
+        ok = inner & (z > 0)
+        assert ok.sum() > 0.3 * inner.sum()
+        errors[radius] = np.abs(z - z_true)[ok] / footprint[ok]
+    assert np.median(errors[2]) < 0.8 * np.median(errors[0]), (np.median(errors[0]), np.median(errors[2]))
+    assert np.mean(errors[2] > 1) < 0.6 * np.mean(errors[0] > 1)
+
+
+def test_grown_depths_fill_the_rim_with_their_neighbours_and_stop_after_the_rings():
+    z = np.zeros((9, 9), np.float32)
+    z[:, :4] = 2.0
+    grown = stereo.grow_depths(z, 2)
+    assert np.all(grown[:, :4] == 2.0)  # what was there stays
+    np.testing.assert_allclose(grown[:, 4:6], 2.0)  # two rings, each the mean of its neighbours
+    assert np.all(grown[:, 6:] == 0)
+    assert np.all(stereo.grow_depths(np.zeros((5, 5)), 3) == 0)
+
+
 def test_consistency_confirms_true_depths_and_not_a_wrong_one():
     cams = [REF, *SOURCES]
     depths = [render_plane(c)[1] for c in cams]

@@ -1,6 +1,9 @@
 """The depth stage's photometric refinement of one view: judged depths move to where the photos agree,
 unjudged ones stay, disagreeing ones go (on the closed-form plane renders of tests/vision)."""
+import dataclasses
+
 import numpy as np
+import pytest
 import torch
 
 from vision import photoconsistency
@@ -14,8 +17,9 @@ def _cams():
     return [{"K": K.tolist(), "c2w": c.tolist()} for c in [REF, *SOURCES]]
 
 
-def test_the_depth_stage_refines_judged_depths_keeps_unjudged_and_drops_disagreeing():
-    cfg = DepthConfig()
+@pytest.mark.parametrize("search", ["ray", "surface"])
+def test_the_depth_stage_refines_judged_depths_keeps_unjudged_and_drops_disagreeing(search):
+    cfg = dataclasses.replace(DepthConfig(), refine_search=search)
     imgs = [render_plane(c)[0] for c in [REF, *SOURCES]]
     z_true = render_plane(REF)[1]
     ok = np.zeros((H, W), bool)
@@ -24,7 +28,8 @@ def test_the_depth_stage_refines_judged_depths_keeps_unjudged_and_drops_disagree
     z_init = np.where(ok, z_true + 3 * footprint, 0.0)
     z, score, row = refine_view(cfg, z_init, ok, 0, imgs, _cams(), np.zeros(3))
     err = np.abs(z - z_true)[ok] / footprint
-    assert np.median(err) < 0.15 and row["refined_fraction"] > 0.9 and row["sources"] == 3
+    assert np.median(err) < 0.15 and row["refined_fraction"] > 0.9
+    assert row["sources"] == 3
     assert np.all(z[~ok] == 0) and np.all(score[~ok] == photoconsistency.NO_SCORE)
 
     # a textureless view: nothing can be judged, the rendered depth stays

@@ -14,10 +14,10 @@ from vision.depth_maps import ray_distance_to_z
 from vision.geometry import apply_transform, pixel_centers, pixels_to_rays
 
 
+# ~4 min on 2 cores. Measured 2026-12-24: the field's depths median 0.0026 against the sweep's 0.0043
+# normalised units (90th percentile 0.0115 against 0.0185), 81 365 against 75 248 pixels on the object;
+# with the fronto-parallel refinement (depth.refine_search=ray) 0.0050, which failed
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 37: not yet; at the tiny preset the field's refined depths are "
-                   "16 % worse than the sweep's on the object (median 0.0050 against 0.0043 normalised units, "
-                   "2026-12-24), which is why the depth stage fuses the mvs depths without masks")
 def test_field_depths_are_no_worse_than_the_sweeps_on_a_textured_background(turntable, tmp_path):
     ws = tmp_path / "ws"
     report = reconstruct(RunInputs(image_dir=turntable / "images", poses=turntable / "transforms.json"), ws,
