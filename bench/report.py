@@ -222,6 +222,20 @@ ISSUE37_ROWS = [("sweep alone (the mvs depths, no field)", "mvs-320"), ("field a
                 ("all + automatic masks (the mvs depths fused inside them)", "field-masks")]
 
 
+# depth.refine_search became 'surface' here (before, every field's depths were refined with 'ray'); rows
+# measured since record it
+REFINE_SURFACE_SINCE = "2026-12-24 12:40"
+
+
+def _refinement(rows: list[dict]) -> str:
+    """The depth refinement a row's fields' depths had: recorded, or the default of when it ran."""
+    if not any(r.get("nerf_model") not in (None, "none") for r in rows):
+        return "–"
+    kinds = {r.get("depth_refine_search") or ("surface" if (r.get("finished_at") or "") >= REFINE_SURFACE_SINCE
+                                              else "ray") for r in rows}
+    return ", ".join(sorted(kinds))
+
+
 def issue37_ablation(res: dict) -> list[str]:
     """Issue 37's ablation on the suite: the field alone, then one lever at a time, at the field rows'
     320x256, 128 voxels and 500 steps."""
@@ -232,14 +246,18 @@ def issue37_ablation(res: dict) -> list[str]:
     L = ["### the field's levers (issue 37)", "",
          "All eight captures at 320x256, 128 voxels, 500 steps, no texture. Object PSNR: inside the reference's "
          "outline, against the photo (the masked fields' whole-photo PSNR is set by the masks' edge on white). "
-         "Gap = training − held-out (whole photo). Seconds: mvs to mesh. "
+         "Gap = training − held-out (whole photo). Seconds: mvs to mesh. The field's depths refined by: "
+         "`depth.refine_search` (`surface`, the default since 2026-12-24: "
+         "docs/notes/2026-12-24-the-field-refined-along-its-own-surface.md; the mvs depths, which the "
+         "defaults fuse without masks, are not refined). "
          "(docs/notes/2026-12-24-automatic-masks-and-the-fields-levers.md)", "",
          "| row | method | median Chamfer % | worst % | median F@1% | held-out PSNR dB (photo) | "
-         "held-out PSNR dB (object) | gap dB | seconds |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+         "held-out PSNR dB (object) | gap dB | seconds | the field's depths refined by |",
+         "|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for label, m in ISSUE37_ROWS:
         rows = [runs[(s, m)] for s in SUITE_SCENES if (s, m) in runs] if m else []
         if not rows:
-            L.append(f"| {label} | {m or 'not built'} |" + " – |" * 7)
+            L.append(f"| {label} | {m or 'not built'} |" + " – |" * 8)
             continue
         ch = [r.get("chamfer_rel_diagonal") for r in rows]
         gaps = [r["psnr_train_db"] - r["psnr_heldout_db"] for r in rows
@@ -249,7 +267,8 @@ def issue37_ablation(res: dict) -> list[str]:
             _f(_pct(max(c for c in ch if c is not None))), _f(_median([r.get("fscore") for r in rows]), "{:.3f}"),
             _f(_median([r.get("psnr_heldout_db") for r in rows])),
             _f(_median([r.get("psnr_heldout_object_db") for r in rows])), _f(_median(gaps)),
-            _f(_median([r.get("seconds_to_mesh_after_rays") for r in rows]), "{:.0f}")]) + " |")
+            _f(_median([r.get("seconds_to_mesh_after_rays") for r in rows]), "{:.0f}"),
+            _refinement(rows)]) + " |")
     methods = [m for _, m in ISSUE37_ROWS if m and any((s, m) in runs for s in SUITE_SCENES)]
     L += ["", "Chamfer % of the diagonal per capture:", "",
           "| capture | " + " | ".join(f"`{m}`" for m in methods) + " |", "|---|" + "---:|" * len(methods)]

@@ -238,6 +238,7 @@ def _summarise(report: dict, workspace: Path, prep: dict, job: dict) -> dict:
         "psnr_heldout_db": nerf.get("holdout_psnr_db"), "ssim_heldout": nerf.get("holdout_ssim"),
         "psnr_train_db": nerf.get("train_psnr_db"), "nerf_model": nerf.get("model"),
         "depth_source": report.get("depth", {}).get("source"),
+        "depth_refine_search": report.get("depth", {}).get("refine_search"),
         "box_source": report.get("rays", {}).get("box_source"),
         "mesh_unseen_fraction": err.get("mesh_unseen_fraction"), "chamfer_rel_diagonal_all": err.get("chamfer_rel_diagonal_all"),
         "nerf_steps": nerf.get("steps"), "nerf_params": nerf.get("params"), "nerf_param_mb": nerf.get("param_mb"),

@@ -148,6 +148,7 @@ def run(ctx: StageContext) -> dict:
               "texture_min_std_median": round(float(np.median(min_std)), 5),
               "dropped_unconfirmed": n_consistent}
     if model is not None and cfg.photometric_refine:
+        report["refine_search"] = cfg.refine_search
         report["refined_fraction"] = round(refined / max(refinable, 1), 4)
         report["rejected_fraction"] = round(rejected / max(refinable, 1), 4)
         report["refine_seconds"] = round(refine_s, 2)
