@@ -55,8 +55,9 @@ class DepthConfig:
     field's depths lose to them on every real capture measured: docs/decisions.md: depth.merge_mvs); -1:
     every hole. With masks, which bound the field to the object, every hole."""
     refine_search_px: list[float] = field(default_factory=lambda: [-4.0, 16.0])
-    """Sweep range along the ray, from the rendered depth, in pixel footprints at the view's depth
-    (negative: towards the camera). Longer behind: a false floor sits in front of the true surface."""
+    """Sweep range along the ray, from the rendered depth, in pixel footprints (at the view's median depth
+    for 'ray', at each pixel's own for 'surface'; negative: towards the camera). Longer behind: a false
+    floor sits in front of the true surface."""
     refine_search: Literal["ray", "surface"] = "surface"
     """How the refinement compares views: 'surface', windows that follow the rendered surface (every pixel
     at its own depth), the whole surface moved along the rays one offset at a time, each offset's scores

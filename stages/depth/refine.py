@@ -10,8 +10,11 @@ from vision.geometry import pixel_footprint
 
 def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cams: list, centre: np.ndarray,
                 min_std: float = 0.01):
-    """Photometric plane sweep of view ``index``'s valid depths (see vision.photoconsistency). Returns the
-    new z map, the winning scores and figures for the report. A depth is kept only where at least
+    """Photometric sweep of view ``index``'s valid depths along their rays, over ``cfg.refine_search_px``:
+    the rendered surface moved whole with windows that follow it (``refine_search`` 'surface',
+    vision.stereo.depth_map_sweep) or a fronto-parallel patch about each pixel moved alone ('ray',
+    vision.photoconsistency.sweep_depth). Returns the new z map, the winning scores and figures for the
+    report. A depth is kept only where at least
     ``refine_top_k`` views agree (a source that cannot judge scores NO_SCORE in the mean); a patch is
     textureless below ``min_std`` (the depth stage passes a multiple of the photo's own noise)."""
     from vision import photoconsistency
@@ -25,16 +28,14 @@ def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cam
         return z, score, {"refined_fraction": 0.0, "rejected_fraction": 0.0, "sources": len(src)}
     # one pixel footprint at the view's typical depth: the sweep's natural step
     footprint = pixel_footprint(np.median(z[ok]), K)
-    lo, hi = cfg.refine_search_px
-    along_ray = np.arange(lo, hi + 1e-9, cfg.refine_step_px) * footprint
+    offsets_px = np.arange(cfg.refine_search_px[0], cfg.refine_search_px[1] + 1e-9, cfg.refine_step_px)
     sources = [(grays[j], np.asarray(cams[j]["K"], np.float64), np.asarray(cams[j]["c2w"], np.float64)) for j in src]
     if cfg.refine_search == "surface":
         from vision import stereo
 
-        # hypothesis k: the rendered surface moved along every ray by the same number of footprints, so
-        # that neighbours' scores at one k are of one surface and can be aggregated
-        focal = float(np.sqrt(K[0, 0] * K[1, 1]))
-        steps = np.log1p(np.arange(lo, hi + 1e-9, cfg.refine_step_px) / focal)
+        # hypothesis k: the rendered surface moved along every ray by the same number of footprints (each
+        # at its own depth), so that neighbours' scores at one k are of one surface and can be aggregated
+        steps = np.log1p(offsets_px / float(np.sqrt(K[0, 0] * K[1, 1])))
         z_map, s_map = stereo.depth_map_sweep(
             np.asarray(grays[index], np.float32), K, np.asarray(c["c2w"], np.float64),
             [(np.asarray(g, np.float32), Kj, c2w) for g, Kj, c2w in sources], np.where(ok, z, 0.0), steps,
@@ -44,7 +45,7 @@ def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cam
         pixels = np.stack([cols, rows], 1)
         z_best, s_best, _ = photoconsistency.sweep_depth(
             grays[index], K, np.asarray(c["c2w"], np.float64), pixels, z[rows, cols].astype(np.float64), sources,
-            photoconsistency.patch_offsets(cfg.refine_patch_radius, 1), along_ray, top_k=cfg.refine_top_k,
+            photoconsistency.patch_offsets(cfg.refine_patch_radius, 1), offsets_px * footprint, top_k=cfg.refine_top_k,
             min_std=min_std)
     use = s_best >= cfg.refine_min_score
     # judged and found wanting: no depth in the range looks like the photos (occluded, specular, or the
