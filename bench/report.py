@@ -224,7 +224,7 @@ ISSUE37_ROWS = [("sweep alone (the mvs depths, no field)", "mvs-320"), ("field a
 
 # depth.refine_search became 'surface' here (before, every field's depths were refined with 'ray'); rows
 # measured since record it
-REFINE_SURFACE_SINCE = "2026-12-24 12:40"
+REFINE_SURFACE_SINCE = "2026-12-24 12:26"  # commit 288c538
 
 
 def _refinement(rows: list[dict]) -> str:
