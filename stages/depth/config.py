@@ -68,7 +68,8 @@ class DepthConfig:
     refine_aggregate_radius: int = 2
     """'surface' only: each offset's score averaged over this radius (0: none)."""
     refine_step_px: float = 1.0
-    """Sweep step, in pixel footprints; the winner is refined on a grid 4x finer."""
+    """Sweep step, in pixel footprints; the winner is refined on a grid 4x finer ('ray') or by a parabola
+    through its neighbours ('surface')."""
     refine_patch_radius: int = 2
     """Patch of (2r+1)^2 pixels compared between views (r=2: 5x5). Larger patches see more texture, and
     slanted surfaces stop looking fronto-parallel (docs/decisions.md: depth.refine_patch_radius)."""

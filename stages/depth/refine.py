@@ -14,9 +14,9 @@ def refine_view(cfg, z: np.ndarray, ok: np.ndarray, index: int, grays: list, cam
     the rendered surface moved whole with windows that follow it (``refine_search`` 'surface',
     vision.stereo.depth_map_sweep) or a fronto-parallel patch about each pixel moved alone ('ray',
     vision.photoconsistency.sweep_depth). Returns the new z map, the winning scores and figures for the
-    report. A depth is kept only where at least
-    ``refine_top_k`` views agree (a source that cannot judge scores NO_SCORE in the mean); a patch is
-    textureless below ``min_std`` (the depth stage passes a multiple of the photo's own noise)."""
+    report. A depth is kept only where at least ``refine_top_k`` views agree (a source that cannot judge
+    scores NO_SCORE in the mean); a patch is textureless below ``min_std`` (the depth stage passes a
+    multiple of the photo's own noise)."""
     from vision import photoconsistency
 
     c = cams[index]
