@@ -25,6 +25,13 @@ def pytest_configure(config):
     try:
         import pycolmap  # noqa: F401
     except ImportError as e:
+        venv_python = ROOT / ".venv" / "bin" / "python"
+        if venv_python.exists() and not os.environ.get("NERF_PHOTOGRAMMETRY_REEXEC"):
+            # `pytest` from another Python (a shell's default) where `make test` has made the venv: the same
+            # run in the venv's Python, with the same arguments, from the same folder
+            os.environ["NERF_PHOTOGRAMMETRY_REEXEC"] = "1"
+            sys.stdout.flush()
+            os.execv(str(venv_python), [str(venv_python), "-m", "pytest", *config.invocation_params.args])
         raise pytest.UsageError(f"{e}: this Python lacks the pinned packages. Run `make test` (it creates .venv "
                                 "and installs requirements.txt), or .venv/bin/python -m pytest") from None
 
